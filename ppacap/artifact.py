@@ -1,0 +1,435 @@
+"""Reading and writing ppacap artifacts: MCAP files of JSON messages with flat JSON Schemas.
+
+The writer (over ``mcap.writer.Writer``) closes a chunk at least once per second of log time
+and repeats schema and channel records in every chunk that uses them, so each chunk decodes on
+its own: a recorder killed at any moment loses at most about one second, and a damaged chunk
+takes no other chunk with it.
+
+The reader walks the file linearly and trusts nothing: a record whose length runs past the end
+of the file ends the read as a truncation, a chunk that fails to decompress or whose CRC does not
+match is reported and skipped, and no allocation is sized by an unchecked length field. The
+mcap library's own readers return nothing for a file with no footer, hence this one.
+"""
+
+from __future__ import annotations
+
+import heapq
+import io
+import json
+import os
+import struct
+import zlib
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import lz4.frame
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Message as McapMessage, Schema
+from mcap.writer import CompressionType, IndexType, Writer
+from pydantic import ValidationError
+
+from ppacap import __version__
+from ppacap.errors import PpacapError
+from ppacap.messages import MESSAGE_TYPES, Message, schema_bytes
+
+MAGIC = b"\x89MCAP0\r\n"
+PROFILE = "ppacap"
+MESSAGE_ENCODING = "json"
+SCHEMA_ENCODING = "jsonschema"
+MAX_CHUNK_BYTES = 1 << 30
+"""Largest uncompressed chunk the reader accepts; a larger declared size is taken as corruption."""
+
+_RECORD_HEADER = struct.Struct("<BQ")
+_PARSE_ERRORS = (McapError, struct.error, UnicodeDecodeError, ValueError, KeyError, EOFError)
+
+
+class ArtifactError(PpacapError):
+    """A file that cannot be read as a ppacap artifact, or a message that does not decode."""
+
+
+class Compression(str, Enum):
+    ZSTD = "zstd"
+    LZ4 = "lz4"
+    NONE = "none"
+
+
+_MCAP_COMPRESSION = {
+    Compression.ZSTD: CompressionType.ZSTD,
+    Compression.LZ4: CompressionType.LZ4,
+    Compression.NONE: CompressionType.NONE,
+}
+
+
+def message_stamp_ns(message: Message) -> int | None:
+    """The time a message carries itself (``stamp_ns`` or a Foxglove ``timestamp``), if any."""
+    stamp = getattr(message, "stamp_ns", None)
+    if stamp is not None:
+        return int(stamp)
+    timestamp = getattr(message, "timestamp", None)
+    return timestamp.to_ns() if timestamp is not None else None
+
+
+class RecordingWriter:
+    """Chunked, compressed MCAP writer for ppacap messages; use as a context manager.
+
+    ``write`` takes the log time from the message itself, so MCAP log_time and the message stamp
+    are always the same number of nanoseconds.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str] | BinaryIO,
+        *,
+        compression: Compression = Compression.ZSTD,
+        chunk_size_bytes: int = 4 << 20,
+        flush_interval_ns: int = 1_000_000_000,
+        metadata: dict[str, str] | None = None,
+    ) -> None:
+        self._owns_stream = not hasattr(path, "write")
+        self._stream: BinaryIO = open(path, "wb") if self._owns_stream else path  # type: ignore[arg-type, assignment]
+        # mcap's own size-triggered chunking is disabled: chunks are closed here, so that schema
+        # and channel records can be repeated at the start of every chunk.
+        self._mcap = Writer(
+            self._stream,
+            chunk_size=1 << 62,
+            compression=_MCAP_COMPRESSION[Compression(compression)],
+            index_types=IndexType.ALL,
+        )
+        self._chunk_builder = self._mcap._Writer__chunk_builder  # type: ignore[attr-defined]
+        self._mcap.start(profile=PROFILE, library=f"ppacap {__version__}")
+        if metadata:
+            self._mcap.add_metadata("ppacap", metadata)
+        self._chunk_size_bytes = chunk_size_bytes
+        self._flush_interval_ns = flush_interval_ns
+        self._schemas: dict[str, Schema] = {}
+        self._channels: dict[str, Channel] = {}
+        self._in_chunk: set[str] = set()
+        self._chunk_start_ns: int | None = None
+        self._chunk_bytes = 0
+        self.message_count = 0
+        self._closed = False
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def _channel(self, topic: str, schema_name: str, schema_data: bytes) -> Channel:
+        channel = self._channels.get(topic)
+        if channel is None:
+            schema = self._schemas.get(schema_name)
+            if schema is None:
+                schema_id = self._mcap.register_schema(schema_name, SCHEMA_ENCODING, schema_data)
+                schema = Schema(id=schema_id, name=schema_name, encoding=SCHEMA_ENCODING, data=schema_data)
+                self._schemas[schema_name] = schema
+                self._in_chunk.add("schema:" + schema_name)
+            channel_id = self._mcap.register_channel(topic, MESSAGE_ENCODING, schema.id)
+            channel = Channel(id=channel_id, topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=schema.id, metadata={})
+            self._channels[topic] = channel
+            self._in_chunk.add("channel:" + topic)
+        else:
+            schema = self._schemas[schema_name]
+            if schema.id != channel.schema_id:
+                raise ValueError(f"topic {topic!r} already carries another schema than {schema_name}")
+        if "schema:" + schema_name not in self._in_chunk:
+            self._chunk_builder.add_schema(schema)
+            self._in_chunk.add("schema:" + schema_name)
+        if "channel:" + topic not in self._in_chunk:
+            self._chunk_builder.add_channel(channel)
+            self._in_chunk.add("channel:" + topic)
+        return channel
+
+    def write(self, topic: str, message: Message, *, stamp_ns: int | None = None) -> None:
+        """Append one message; its log time is its own stamp (or ``stamp_ns`` for unstamped types)."""
+        own = message_stamp_ns(message)
+        if own is None and stamp_ns is None:
+            raise ValueError(f"{message.schema_name} carries no time: pass stamp_ns")
+        if own is not None and stamp_ns is not None and own != stamp_ns:
+            raise ValueError(f"stamp_ns {stamp_ns} differs from the message's own time {own}")
+        log_time_ns = own if own is not None else stamp_ns
+        self.write_raw(
+            topic,
+            schema_name=message.schema_name,
+            schema_data=schema_bytes(type(message)),
+            data=message.to_json_bytes(),
+            log_time_ns=log_time_ns,  # type: ignore[arg-type]
+        )
+
+    def write_raw(self, topic: str, *, schema_name: str, schema_data: bytes, data: bytes, log_time_ns: int) -> None:
+        """Append already-encoded JSON (used to copy messages between files without decoding)."""
+        if self._closed:
+            raise ValueError("write to a closed RecordingWriter")
+        if log_time_ns < 0:
+            raise ValueError(f"negative log time {log_time_ns}")
+        if self._chunk_start_ns is not None and log_time_ns - self._chunk_start_ns >= self._flush_interval_ns:
+            self.flush()
+        channel = self._channel(topic, schema_name, schema_data)
+        self._mcap.add_message(channel.id, log_time=log_time_ns, data=data, publish_time=log_time_ns)
+        self.message_count += 1
+        if self._chunk_start_ns is None:
+            self._chunk_start_ns = log_time_ns
+        self._chunk_bytes += len(data)
+        if self._chunk_bytes >= self._chunk_size_bytes:
+            self.flush()
+
+    def flush(self) -> None:
+        """Close the open chunk and hand it to the OS (it survives a killed process)."""
+        self._mcap.flush()
+        self._in_chunk.clear()
+        self._chunk_start_ns = None
+        self._chunk_bytes = 0
+
+    def close(self) -> None:
+        """Write the summary and footer. Safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        self._mcap.finish()
+        self._stream.flush()
+        if self._owns_stream:
+            self._stream.close()
+
+
+@dataclass
+class RawMessage:
+    """One message as stored: topic, schema, log time and JSON payload."""
+
+    topic: str
+    schema_name: str
+    log_time_ns: int
+    data: bytes
+    message_encoding: str = MESSAGE_ENCODING
+    schema_encoding: str = SCHEMA_ENCODING
+    schema_data: bytes = b""
+
+    def decode(self) -> Message | dict[str, Any]:
+        """The message as its pydantic type, or a plain dict for a schema ppacap does not know."""
+        if self.message_encoding != MESSAGE_ENCODING:
+            raise ArtifactError(f"topic {self.topic}: message encoding {self.message_encoding!r} is not json")
+        model = MESSAGE_TYPES.get(self.schema_name)
+        try:
+            if model is None:
+                return json.loads(self.data)
+            return model.from_json_bytes(self.data)
+        except (ValidationError, ValueError) as exc:
+            first = str(exc).splitlines()
+            detail = "; ".join(first[:3]) if first else type(exc).__name__
+            raise ArtifactError(
+                f"topic {self.topic}: message at {self.log_time_ns} ns is not a valid {self.schema_name}: {detail}"
+            ) from None
+
+
+@dataclass
+class ReadReport:
+    """What a linear read found: counts, truncation, skipped chunks and other problems."""
+
+    path: str
+    size_bytes: int = 0
+    messages: int = 0
+    chunks: int = 0
+    complete: bool = False
+    truncated_at: int | None = None
+    skipped_chunks: list[str] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def truncated(self) -> bool:
+        return self.truncated_at is not None
+
+
+class _Corrupt(Exception):
+    pass
+
+
+def _decompress(compression: str, data: bytes, uncompressed_size: int) -> bytes:
+    if uncompressed_size > MAX_CHUNK_BYTES:
+        raise _Corrupt(f"declared size {uncompressed_size} exceeds {MAX_CHUNK_BYTES}")
+    try:
+        if compression == "":
+            out = data
+        elif compression == "zstd":
+            out = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)).read(uncompressed_size + 1)
+        elif compression == "lz4":
+            out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=uncompressed_size + 1)
+        else:
+            raise _Corrupt(f"unknown compression {compression!r}")
+    except (zstandard.ZstdError, RuntimeError, ValueError, OSError) as exc:
+        raise _Corrupt(f"{compression} decompression failed: {exc}") from None
+    if len(out) != uncompressed_size:
+        raise _Corrupt(f"decompressed {len(out)} bytes, header says {uncompressed_size}")
+    return out
+
+
+def _parse(record_type: type, content: bytes, *extra: int) -> Any:
+    return record_type.read(ReadDataStream(io.BytesIO(content)), *extra)
+
+
+class ArtifactReader:
+    """Linear, damage-tolerant reader of one MCAP file.
+
+    Iterating yields messages in file order (sorted by log time within each chunk); ``report``
+    fills in as the read goes. Raises ArtifactError up front for a missing file or one that is
+    not MCAP; damage later in the file never raises.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        try:
+            size = self.path.stat().st_size
+            with open(self.path, "rb") as handle:
+                head = handle.read(len(MAGIC))
+        except FileNotFoundError:
+            raise ArtifactError(f"{self.path}: no such file") from None
+        except IsADirectoryError:
+            raise ArtifactError(f"{self.path}: is a directory, not an MCAP file") from None
+        except OSError as exc:
+            raise ArtifactError(f"{self.path}: cannot read: {exc.strerror}") from None
+        if not MAGIC.startswith(head) or (len(head) < len(MAGIC) and size > len(head)):
+            raise ArtifactError(f"{self.path}: not an MCAP file (bad magic bytes)")
+        self.report = ReadReport(path=str(self.path), size_bytes=size)
+        self.position = 0
+
+    def __iter__(self) -> Iterator[RawMessage]:
+        return self.messages()
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
+        """Messages of the file, optionally only those on ``topics``."""
+        wanted = None if topics is None else set(topics)
+        report = self.report
+        report.messages = report.chunks = 0
+        report.complete, report.truncated_at = False, None
+        report.skipped_chunks.clear()
+        report.problems.clear()
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        size = report.size_bytes
+        with open(self.path, "rb") as handle:
+            if handle.read(len(MAGIC)) != MAGIC:
+                report.truncated_at = 0
+                return
+            pos = len(MAGIC)
+            while True:
+                self.position = pos
+                header = handle.read(_RECORD_HEADER.size)
+                if len(header) < _RECORD_HEADER.size:
+                    report.truncated_at = pos
+                    break
+                opcode, length = _RECORD_HEADER.unpack(header)
+                if length > size - pos - _RECORD_HEADER.size:
+                    report.truncated_at = pos
+                    break
+                content = handle.read(length)
+                record_pos, pos = pos, pos + _RECORD_HEADER.size + length
+                if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+                    report.complete = True
+                    break
+                if opcode == Opcode.CHUNK:
+                    report.chunks += 1
+                    try:
+                        chunk = _parse(Chunk, content)
+                        if chunk.uncompressed_size > MAX_CHUNK_BYTES:
+                            raise _Corrupt(f"declared size {chunk.uncompressed_size} exceeds {MAX_CHUNK_BYTES}")
+                        data = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
+                        if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+                            raise _Corrupt("CRC mismatch")
+                        batch = list(self._chunk_records(data, schemas, channels, wanted))
+                    except (_Corrupt, *_PARSE_ERRORS) as exc:
+                        report.skipped_chunks.append(f"chunk at byte {record_pos}: {exc}")
+                        continue
+                    batch.sort(key=lambda m: m.log_time_ns)
+                    report.messages += len(batch)
+                    yield from batch
+                    continue
+                try:
+                    message = self._record(opcode, content, schemas, channels, wanted)
+                except _PARSE_ERRORS as exc:
+                    report.problems.append(f"record at byte {record_pos} (opcode {opcode:#x}): {exc}")
+                    continue
+                if message is not None:
+                    report.messages += 1
+                    yield message
+        self.position = size
+
+    def _chunk_records(
+        self, data: bytes, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
+    ) -> Iterator[RawMessage]:
+        view = memoryview(data)
+        pos, end = 0, len(data)
+        while pos < end:
+            if end - pos < _RECORD_HEADER.size:
+                raise _Corrupt("record header cut inside chunk")
+            opcode, length = _RECORD_HEADER.unpack_from(view, pos)
+            start = pos + _RECORD_HEADER.size
+            if length > end - start:
+                raise _Corrupt("record runs past the end of its chunk")
+            pos = start + length
+            message = self._record(opcode, bytes(view[start:pos]), schemas, channels, wanted)
+            if message is not None:
+                yield message
+
+    def _record(
+        self,
+        opcode: int,
+        content: bytes,
+        schemas: dict[int, Schema],
+        channels: dict[int, Channel],
+        wanted: set[str] | None,
+    ) -> RawMessage | None:
+        if opcode == Opcode.SCHEMA:
+            schema = _parse(Schema, content)
+            schemas[schema.id] = schema
+        elif opcode == Opcode.CHANNEL:
+            channel = _parse(Channel, content)
+            channels[channel.id] = channel
+        elif opcode == Opcode.MESSAGE:
+            record = _parse(McapMessage, content, len(content))
+            channel = channels.get(record.channel_id)
+            if channel is None:
+                self.report.problems.append(f"message on unknown channel {record.channel_id} dropped")
+                return None
+            if wanted is not None and channel.topic not in wanted:
+                return None
+            schema = schemas.get(channel.schema_id)
+            return RawMessage(
+                topic=channel.topic,
+                schema_name=schema.name if schema else "",
+                log_time_ns=record.log_time,
+                data=record.data,
+                message_encoding=channel.message_encoding,
+                schema_encoding=schema.encoding if schema else "",
+                schema_data=schema.data if schema else b"",
+            )
+        return None
+
+
+def open_readers(paths: Iterable[str | os.PathLike[str]]) -> list[ArtifactReader]:
+    """Readers for several files; every file is checked before any is read."""
+    readers = [ArtifactReader(path) for path in paths]
+    if not readers:
+        raise ArtifactError("no input files")
+    return readers
+
+
+def merged(readers: list[ArtifactReader], topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
+    """Messages of several files merged by log time (ties keep the order of ``readers``)."""
+    wanted = None if topics is None else list(topics)
+    streams = [reader.messages(wanted) for reader in readers]
+    if len(streams) == 1:
+        return streams[0]
+    return heapq.merge(*streams, key=lambda message: message.log_time_ns)
+
+
+def read_messages(
+    paths: str | os.PathLike[str] | Iterable[str | os.PathLike[str]], topics: Iterable[str] | None = None
+) -> Iterator[RawMessage]:
+    """Convenience: messages of one or several files, merged by log time."""
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    return merged(open_readers(paths), topics)

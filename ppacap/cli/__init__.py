@@ -1,0 +1,65 @@
+"""The ``ppacap`` command line: parses arguments and calls library functions, nothing more."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import click
+import typer
+import typer.core
+
+from ppacap import __version__
+from ppacap.errors import PpacapError
+
+
+class _Group(typer.core.TyperGroup):
+    """Turns every user-facing failure into one line ``error: ...`` and exit code 2."""
+
+    def main(self, args: Sequence[str] | None = None, prog_name: str | None = None, **extra: Any) -> Any:
+        extra["standalone_mode"] = False
+        try:
+            code = super().main(args, prog_name, **extra)
+        except PpacapError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(2)
+        except click.ClickException as exc:
+            click.echo(f"error: {exc.format_message()}", err=True)
+            sys.exit(exc.exit_code)
+        except (click.exceptions.Abort, KeyboardInterrupt):
+            click.echo("error: interrupted", err=True)
+            sys.exit(130)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+app = typer.Typer(
+    cls=_Group,
+    help="ppacap: drone-based capture of a moving person with PPA view planning.\n\n"
+    "Stages read and write MCAP files (open them in Foxglove); `ppacap run` executes a declared pipeline with caching.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+    rich_markup_mode=None,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"ppacap {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+) -> None:
+    """ppacap command line."""
+
+
+def main() -> None:
+    """Console entry point."""
+    app()
+
+
+from ppacap.cli import commands  # noqa: E402,F401  (registers the commands on import)

@@ -1,0 +1,170 @@
+"""Command definitions. Each parses its arguments and calls into the library."""
+
+from __future__ import annotations
+
+import contextlib
+import inspect
+import json
+from collections.abc import Iterator
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from ppacap.cache import CacheStore
+from ppacap.cli import app
+from ppacap.cli.params import INPUTS, OUT, build_params, params_signature, with_signature
+from ppacap.errors import PpacapError
+from ppacap.info import FileSummary, summarize
+from ppacap.pipeline import load_pipeline, run_pipeline
+from ppacap.runner import CachePolicy, RunOutcome, run_stage
+from ppacap.stage import Stage
+from ppacap.stages import STAGES
+
+stderr = Console(stderr=True)
+
+CacheDir = Annotated[
+    Path | None,
+    typer.Option("--cache-dir", help="Stage cache location (default: $PPACAP_CACHE_DIR or the user cache directory)."),
+]
+Force = Annotated[bool, typer.Option("--force", help="Recompute even when a cached result is up to date.")]
+
+
+@contextlib.contextmanager
+def _progress(label: str) -> Iterator[Any]:
+    """A byte-based progress bar with an ETA on stderr; the callback takes (done, total)."""
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        DownloadColumn(),
+        TimeRemainingColumn(),
+        console=stderr,
+        transient=True,
+    ) as progress:
+        task = progress.add_task(label, total=None)
+        yield lambda done, total: progress.update(task, completed=done, total=total)
+
+
+def _report(outcome: RunOutcome) -> None:
+    typer.echo(outcome.describe())
+    for warning in outcome.warnings:
+        typer.echo(f"warning: {warning}", err=True)
+
+
+def _policy(force: bool) -> CachePolicy:
+    return CachePolicy.FORCE if force else CachePolicy.USE
+
+
+def _add_stage_command(stage: Stage) -> None:
+    def command(**values: Any) -> None:
+        params = build_params(stage.params_model, values)
+        with _progress(stage.name) as on_progress:
+            outcome = run_stage(
+                stage,
+                params,
+                values["inputs"],
+                values["out"],
+                cache=CacheStore(values["cache_dir"]),
+                policy=_policy(values["force"]),
+                on_progress=on_progress,
+            )
+        _report(outcome)
+
+    extra = [
+        inspect.Parameter("force", inspect.Parameter.KEYWORD_ONLY, annotation=Force, default=False),
+        inspect.Parameter("cache_dir", inspect.Parameter.KEYWORD_ONLY, annotation=CacheDir, default=None),
+    ]
+    with_signature(command, [INPUTS, OUT, *params_signature(stage.params_model), *extra])
+    command.__doc__ = f"{stage.summary}\n\nStage '{stage.name}' version {stage.version}; cached by params and input contents."
+    app.command(stage.name)(command)
+
+
+for _stage in STAGES.values():
+    _add_stage_command(_stage)
+
+
+class InfoFormat(str, Enum):
+    TABLE = "table"
+    JSON = "json"
+
+
+def _print_summary(summary: FileSummary) -> None:
+    state = "complete" if summary.complete else f"recovered from truncation at byte {summary.truncated_at}"
+    typer.echo(
+        f"{summary.path}: {summary.messages} messages, {summary.duration_s:.3f} s, "
+        f"{summary.size_bytes / 1e6:.2f} MB, {state}"
+    )
+    for skipped in summary.skipped_chunks:
+        typer.echo(f"  skipped {skipped}")
+    for problem in summary.problems:
+        typer.echo(f"  problem: {problem}")
+    table = Table(box=None, pad_edge=False)
+    for column, justify in (("topic", "left"), ("schema", "left"), ("messages", "right"), ("rate Hz", "right")):
+        table.add_column(column, justify=justify)
+    for topic in summary.topics:
+        table.add_row(topic.topic, topic.schema_name, str(topic.messages), f"{topic.rate_hz:.2f}")
+    Console(width=120).print(table)
+
+
+@app.command()
+def info(
+    files: Annotated[list[Path], typer.Argument(help="MCAP files to summarize.")],
+    format: Annotated[InfoFormat, typer.Option("--format", help="Output format.")] = InfoFormat.TABLE,
+) -> None:
+    """Topics, schemas, message counts, time span and rates of recordings.
+
+    Reads each file linearly, so a recording whose writer was killed is summarized up to its
+    last complete chunk; damaged chunks are reported and skipped.
+    """
+    summaries = [summarize(path) for path in files]
+    if format is InfoFormat.JSON:
+        typer.echo(json.dumps([s.as_json() for s in summaries], indent=2))
+        return
+    for summary in summaries:
+        _print_summary(summary)
+
+
+@app.command()
+def run(
+    pipeline: Annotated[Path, typer.Argument(help="Pipeline file, e.g. stages/example.toml.")],
+    force: Force = False,
+    cache_dir: CacheDir = None,
+) -> None:
+    """Run a declared pipeline of stages, skipping the ones whose cached result is up to date."""
+    loaded = load_pipeline(pipeline)
+    progress_stack = contextlib.ExitStack()
+
+    def on_start(node):
+        progress_stack.close()
+        return progress_stack.enter_context(_progress(node.name))
+
+    def on_done(outcome: RunOutcome) -> None:
+        progress_stack.close()
+        _report(outcome)
+
+    try:
+        run_pipeline(loaded, cache=CacheStore(cache_dir), policy=_policy(force), on_start=on_start, on_done=on_done)
+    finally:
+        progress_stack.close()
+
+
+def _later(name: str, issue: str, summary: str) -> None:
+    def command(args: Annotated[list[str] | None, typer.Argument(help="Arguments (none accepted yet).")] = None) -> None:
+        raise PpacapError(f"'ppacap {name}' is not available in this version: it arrives with {issue}")
+
+    command.__doc__ = f"{summary}\n\nNot available in this version: arrives with {issue}."
+    app.command(name, context_settings={"ignore_unknown_options": True, "allow_extra_args": True})(command)
+
+
+_later("fly", "the simulator and live-loop issues", "Fly the drone (built-in simulator by default, MAVLink for real vehicles) and record flight.mcap.")
+_later("detect", "the perception issue", "Detect the actor (box and 17 COCO keypoints) in every color frame.")
+_later("heading", "the perception issue", "Estimate the actor's heading from 2D keypoints with the MLP.")
+_later("track", "the perception issue", "Track the actor's ground-plane pose with a Kalman filter.")
+_later("plan", "the view-planning issue", "Plan next views by maximizing Pixels-Per-Area over the actor model.")
+_later("reconstruct", "the reconstruction issue", "Reconstruct the moving actor with colored ICP over short windows of frames.")
+_later("eval", "the evaluation issue", "Evaluate coverage and Chamfer distance; reproduce the paper's experiments.")
+_later("train-heading", "the perception issue", "Train the heading MLP on simulated keypoints.")

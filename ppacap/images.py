@@ -1,0 +1,89 @@
+"""Color and depth images to and from their Foxglove messages.
+
+Color: RGB uint8 (H, W, 3) <-> foxglove.CompressedImage (JPEG or PNG).
+Depth: metres float (H, W), 0 or NaN for no reading <-> foxglove.RawImage 16UC1 (millimetres,
+0 = no reading, the RealSense convention; beyond 65.535 m is no reading) or 32FC1 (metres,
+NaN = no reading).
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+import cv2
+import numpy as np
+
+from ppacap.errors import PpacapError
+from ppacap.messages.foxglove import CompressedImage, RawImage, Time
+
+MAX_DEPTH_16UC1_M = 65.535
+
+
+class DepthEncoding(str, Enum):
+    MM_16UC1 = "16UC1"
+    M_32FC1 = "32FC1"
+
+
+def color_message(rgb: np.ndarray, *, stamp_ns: int, frame_id: str, jpeg_quality: int = 90) -> CompressedImage:
+    """JPEG-encode an RGB uint8 image (H, W, 3)."""
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {rgb.dtype} {rgb.shape}")
+    ok, encoded = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return CompressedImage(timestamp=Time.from_ns(stamp_ns), frame_id=frame_id, data=encoded.tobytes(), format="jpeg")
+
+
+def decode_color(message: CompressedImage) -> np.ndarray:
+    """RGB uint8 (H, W, 3) from a CompressedImage."""
+    bgr = cv2.imdecode(np.frombuffer(message.data, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise PpacapError(f"image in frame {message.frame_id!r} is not a decodable {message.format}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def depth_message(
+    depth_m: np.ndarray, *, stamp_ns: int, frame_id: str, encoding: DepthEncoding = DepthEncoding.MM_16UC1
+) -> RawImage:
+    """Depth in metres (H, W) as a RawImage; non-finite or non-positive values mean no reading."""
+    depth_m = np.asarray(depth_m)
+    if depth_m.ndim != 2:
+        raise ValueError(f"expected an (H, W) depth image, got shape {depth_m.shape}")
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    if encoding is DepthEncoding.MM_16UC1:
+        valid &= depth_m <= MAX_DEPTH_16UC1_M
+        pixels = np.rint(np.where(valid, depth_m, 0.0) * 1000).astype("<u2")
+    else:
+        pixels = np.where(valid, depth_m, np.nan).astype("<f4")
+    height, width = pixels.shape
+    return RawImage(
+        timestamp=Time.from_ns(stamp_ns),
+        frame_id=frame_id,
+        width=width,
+        height=height,
+        encoding=encoding.value,
+        step=width * pixels.itemsize,
+        data=pixels.tobytes(),
+    )
+
+
+def decode_depth(message: RawImage) -> np.ndarray:
+    """Depth in metres, float32 (H, W), NaN where there is no reading."""
+    dtypes = {"16UC1": "<u2", "mono16": "<u2", "32FC1": "<f4"}
+    dtype = dtypes.get(message.encoding)
+    if dtype is None:
+        raise PpacapError(f"depth encoding {message.encoding!r} is not one of {sorted(dtypes)}")
+    itemsize = np.dtype(dtype).itemsize
+    if message.step < message.width * itemsize or len(message.data) < message.step * message.height:
+        raise PpacapError(
+            f"depth image {message.width}x{message.height} step {message.step}: {len(message.data)} bytes is too short"
+        )
+    rows = np.frombuffer(message.data, np.uint8, count=message.step * message.height).reshape(message.height, message.step)
+    pixels = rows[:, : message.width * itemsize].copy().view(dtype).reshape(message.height, message.width)
+    if dtype == "<u2":
+        depth = pixels.astype(np.float32) / 1000.0
+        depth[pixels == 0] = np.nan
+        return depth
+    depth = pixels.astype(np.float32)
+    depth[~(depth > 0)] = np.nan
+    return depth

@@ -1,0 +1,160 @@
+"""ppacap's own message types (schema names ``ppacap.*``).
+
+Schemas only grow: new fields are appended with defaults, readers ignore unknown fields, and a
+breaking change gets a new schema name (for example ``ppacap.ActorTrack2``).
+Times are integer nanoseconds (``stamp_ns``), equal to the MCAP log time of the message.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+from pydantic import Field
+
+from ppacap.messages.base import Message, Struct
+from ppacap.messages.foxglove import Pose, Vector3
+
+COCO_KEYPOINTS: tuple[str, ...] = (
+    "nose", "left_eye", "right_eye", "left_ear", "right_ear",
+    "left_shoulder", "right_shoulder", "left_elbow", "right_elbow",
+    "left_wrist", "right_wrist", "left_hip", "right_hip",
+    "left_knee", "right_knee", "left_ankle", "right_ankle",
+)  # fmt: skip
+"""The 17 COCO keypoints, in the order every Detection stores them."""
+
+
+class BoundingBox(Struct):
+    """Axis-aligned box in pixel coordinates (pixel centres at integer + 0.5, docs/conventions.md)."""
+
+    x_min_px: float = Field(description="Left edge")
+    y_min_px: float = Field(description="Top edge")
+    x_max_px: float = Field(description="Right edge")
+    y_max_px: float = Field(description="Bottom edge")
+
+
+class Keypoint2D(Struct):
+    x_px: float = Field(0.0, description="Column in pixels")
+    y_px: float = Field(0.0, description="Row in pixels")
+    score: float = Field(0.0, ge=0.0, le=1.0, description="Confidence; 0 when not detected")
+    visible: bool = Field(False, description="Detected and not occluded")
+
+
+class Detection(Message):
+    """The actor detected in one camera image: box and 17 COCO keypoints."""
+
+    schema_name = "ppacap.Detection"
+    stamp_ns: int = Field(description="Time of the image, ns")
+    frame_id: str = Field(description="Camera optical frame of the image")
+    bbox: BoundingBox
+    score: float = Field(ge=0.0, le=1.0, description="Detection confidence")
+    keypoints: list[Keypoint2D] = Field(
+        min_length=len(COCO_KEYPOINTS),
+        max_length=len(COCO_KEYPOINTS),
+        description="COCO order (ppacap.messages.COCO_KEYPOINTS)",
+    )
+    backend: str = Field("", description="Detector that produced it (truth, onnx, ...)")
+
+
+class YawSource(IntEnum):
+    """Where a yaw estimate came from; NONE means the message carries no yaw."""
+
+    NONE = 0
+    MLP = 1
+    VELOCITY = 2
+    FUSED = 3
+    TRUTH = 4
+
+
+class ActorObservation(Message):
+    """One measurement of the actor's ground-plane pose (x, y, yaw) in the world frame."""
+
+    schema_name = "ppacap.ActorObservation"
+    stamp_ns: int = Field(description="Time of the image it came from, ns")
+    frame_id: str = Field("world", description="Frame of x, y, yaw")
+    x_m: float = Field(description="Ground-plane x")
+    y_m: float = Field(description="Ground-plane y")
+    covariance_xy_m2: list[float] = Field(
+        min_length=4, max_length=4, description="2x2 row-major covariance of (x, y)"
+    )
+    yaw_rad: float = Field(0.0, description="Heading about +z from +x; valid unless yaw_source is NONE")
+    yaw_variance_rad2: float = Field(0.0, ge=0.0, description="Variance of yaw_rad")
+    yaw_source: YawSource = Field(YawSource.NONE, description="Origin of yaw_rad")
+
+
+class TrackStatus(IntEnum):
+    TRACKING = 0
+    COASTING = 1
+    LOST = 2
+
+
+class ActorTrack(Message):
+    """The tracker's filtered actor state after one update."""
+
+    schema_name = "ppacap.ActorTrack"
+    stamp_ns: int = Field(description="Time of the state, ns")
+    frame_id: str = Field("world", description="Frame of the state")
+    state_names: list[str] = Field(description="Names of the state entries, e.g. x_m, y_m, yaw_rad")
+    state: list[float] = Field(description="Filter state, in state_names order")
+    covariance: list[float] = Field(description="Row-major covariance, len(state)^2 entries")
+    status: TrackStatus = Field(description="TRACKING, COASTING (no recent update) or LOST")
+    missed_updates: int = Field(0, ge=0, description="Consecutive frames without an accepted update")
+
+
+class Constraint(IntEnum):
+    STEP = 0
+    SAFETY = 1
+    MIN_ALTITUDE = 2
+    GEOFENCE = 3
+
+
+class ViewPlan(Message):
+    """The next camera view chosen by a planner."""
+
+    schema_name = "ppacap.ViewPlan"
+    stamp_ns: int = Field(description="Planning time, ns")
+    frame_id: str = Field("world", description="Frame of target_pose and look_at")
+    planner: str = Field(description="Planner name (none, greedy, ppa-cuboid, ...)")
+    target_pose: Pose = Field(description="world_from_camera of the planned view")
+    look_at: Vector3 = Field(default_factory=Vector3, description="Point the camera aims at")
+    ppa_before: float = Field(0.0, description="Objective at the current view")
+    ppa_after: float = Field(0.0, description="Objective at the planned view")
+    active_constraints: list[Constraint] = Field(
+        default_factory=list, description="Constraints that bound the step"
+    )
+    iterations: int = Field(0, ge=0, description="Optimizer sub-steps taken")
+
+
+class DroneSource(IntEnum):
+    SIM = 0
+    MAVLINK = 1
+    RECORDED = 2
+
+
+class DroneState(Message):
+    """The drone's reported state."""
+
+    schema_name = "ppacap.DroneState"
+    stamp_ns: int = Field(description="Time of the state, ns")
+    frame_id: str = Field("world", description="Frame of pose and velocity")
+    pose: Pose = Field(description="world_from_drone")
+    velocity_mps: Vector3 = Field(default_factory=Vector3, description="Velocity in frame_id")
+    gimbal_pitch_rad: float = Field(0.0, description="Camera pitch below the horizon (positive down)")
+    source: DroneSource = Field(DroneSource.SIM, description="Where the state came from")
+    mode: str = Field("", description="Autopilot mode, when known")
+
+
+class ActorTruth(Message):
+    """Simulation ground truth: everything needed to regenerate the actor's exact mesh."""
+
+    schema_name = "ppacap.ActorTruth"
+    stamp_ns: int = Field(description="Simulation time, ns")
+    frame_id: str = Field("world", description="Frame of world_from_actor")
+    model: str = Field(description="Body model name, e.g. anny")
+    model_version: str = Field("", description="Body model package version")
+    shape: dict[str, float] = Field(default_factory=dict, description="Body-shape parameters by name")
+    world_from_actor: Pose = Field(description="Root pose of the actor")
+    speed_mps: float = Field(0.0, ge=0.0, description="Walking speed")
+    gait_phase: float = Field(0.0, ge=0.0, lt=1.0, description="Gait cycle phase in [0, 1)")
+    pose_params: list[float] = Field(
+        default_factory=list, description="Model-specific joint parameters, flattened"
+    )

@@ -1,0 +1,33 @@
+"""open3d, importable also where the system library libusb-1.0 is missing.
+
+open3d's Linux wheel links against libusb-1.0.so.0 and fails to import without it. When the
+system has no such library, the copy shipped by the PyPI package ``libusb-package`` is loaded
+with RTLD_GLOBAL first, which satisfies open3d's dependency. Import open3d only through here.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import sys
+from types import ModuleType
+
+
+def _ensure_libusb() -> None:
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        ctypes.CDLL("libusb-1.0.so.0", mode=ctypes.RTLD_GLOBAL)
+    except OSError:
+        import libusb_package
+
+        ctypes.CDLL(str(libusb_package.get_library_path()), mode=ctypes.RTLD_GLOBAL)
+
+
+@functools.cache
+def open3d() -> ModuleType:
+    """The open3d module (imported on first use: it takes about a second)."""
+    _ensure_libusb()
+    import open3d as o3d
+
+    return o3d

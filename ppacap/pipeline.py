@@ -1,0 +1,132 @@
+"""Declared pipelines: a TOML file of stage runs over files, executed as a DAG with caching.
+
+Format (paths relative to ``workdir``, itself relative to the pipeline file)::
+
+    workdir = ".."
+    [stages.trimmed]
+    stage = "trim"                               # a name from ppacap.stages.STAGES
+    inputs = ["examples/data/walk.mcap"]
+    output = "build/example/trimmed.mcap"
+    params = { end_s = 5.0 }
+
+A stage depends on every stage whose output it names among its inputs; stages run in
+dependency order and each is skipped when its cached result is up to date.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass
+from graphlib import CycleError, TopologicalSorter
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from ppacap.cache import CacheStore
+from ppacap.errors import PpacapError
+from ppacap.runner import CachePolicy, ProgressCallback, RunOutcome, run_stage
+from ppacap.stage import Params, Stage
+from ppacap.stages import STAGES
+
+_KEYS = {"stage", "inputs", "output", "params"}
+
+
+@dataclass(frozen=True)
+class PipelineNode:
+    name: str
+    stage: Stage
+    params: Params
+    inputs: tuple[Path, ...]
+    output: Path
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    path: Path
+    nodes: dict[str, PipelineNode]
+    order: tuple[str, ...]
+
+
+def _validation_message(exc: ValidationError) -> str:
+    return "; ".join(f"{'.'.join(str(p) for p in err['loc']) or 'params'}: {err['msg']}" for err in exc.errors())
+
+
+def load_pipeline(path: str | Path) -> Pipeline:
+    """Parse and check a pipeline file: stage names, params, paths and the dependency graph."""
+    path = Path(path)
+    try:
+        document = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise PpacapError(f"{path}: no such pipeline file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise PpacapError(f"{path}: not valid TOML: {exc}") from None
+    workdir = (path.parent / document.get("workdir", ".")).resolve()
+    declared = document.get("stages")
+    if not isinstance(declared, dict) or not declared:
+        raise PpacapError(f"{path}: no [stages.NAME] tables")
+    nodes: dict[str, PipelineNode] = {}
+    for name, table in declared.items():
+        where = f"{path}: stage '{name}'"
+        if not isinstance(table, dict):
+            raise PpacapError(f"{where}: must be a table")
+        unknown = set(table) - _KEYS
+        if unknown:
+            raise PpacapError(f"{where}: unknown keys {sorted(unknown)} (allowed: {sorted(_KEYS)})")
+        stage = STAGES.get(table.get("stage", ""))
+        if stage is None:
+            raise PpacapError(f"{where}: unknown stage {table.get('stage')!r} (known: {', '.join(sorted(STAGES))})")
+        try:
+            params = stage.params_model.model_validate(table.get("params", {}))
+        except ValidationError as exc:
+            raise PpacapError(f"{where}: {_validation_message(exc)}") from None
+        inputs = table.get("inputs")
+        if not isinstance(inputs, list) or not inputs or not all(isinstance(i, str) for i in inputs):
+            raise PpacapError(f"{where}: inputs must be a non-empty list of paths")
+        if not isinstance(table.get("output"), str):
+            raise PpacapError(f"{where}: output must be a path")
+        nodes[name] = PipelineNode(
+            name=name,
+            stage=stage,
+            params=params,
+            inputs=tuple(workdir / i for i in inputs),
+            output=workdir / table["output"],
+        )
+    producers: dict[Path, str] = {}
+    for node in nodes.values():
+        if node.output in producers:
+            raise PpacapError(f"{path}: stages '{producers[node.output]}' and '{node.name}' write the same output")
+        producers[node.output] = node.name
+    graph = {name: {producers[i] for i in node.inputs if i in producers} for name, node in nodes.items()}
+    try:
+        order = tuple(TopologicalSorter(graph).static_order())
+    except CycleError as exc:
+        raise PpacapError(f"{path}: stages form a cycle: {' -> '.join(exc.args[1])}") from None
+    for node in nodes.values():
+        for source in node.inputs:
+            if source not in producers and not source.exists():
+                raise PpacapError(f"{path}: stage '{node.name}': input {source} does not exist")
+    return Pipeline(path=path, nodes=nodes, order=order)
+
+
+def run_pipeline(
+    pipeline: Pipeline,
+    *,
+    cache: CacheStore | None = None,
+    policy: CachePolicy = CachePolicy.USE,
+    on_start: Callable[[PipelineNode], ProgressCallback | None] | None = None,
+    on_done: Callable[[RunOutcome], None] | None = None,
+) -> list[RunOutcome]:
+    """Run every stage in dependency order; return one outcome per stage."""
+    outcomes = []
+    for name in pipeline.order:
+        node = pipeline.nodes[name]
+        progress = on_start(node) if on_start else None
+        outcome = run_stage(
+            node.stage, node.params, node.inputs, node.output, cache=cache, policy=policy, on_progress=progress
+        )
+        outcome.stage = name
+        outcomes.append(outcome)
+        if on_done:
+            on_done(outcome)
+    return outcomes

@@ -1,0 +1,154 @@
+"""Offline execution of one stage, file to file, through the stage cache."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+
+from ppacap.artifact import ArtifactError, RecordingWriter, merged, open_readers
+from ppacap.cache import CacheStore, KeyParts, explain_change, file_digest
+from ppacap.errors import PpacapError
+from ppacap.stage import Envelope, Params, Stage
+
+ProgressCallback = Callable[[int, int], None]
+"""Called with (bytes read so far, total input bytes)."""
+
+
+class CachePolicy(str, Enum):
+    USE = "use"
+    """Reuse a verified cached output when the key matches."""
+    FORCE = "force"
+    """Recompute, then replace the cache entry."""
+
+
+class RunStatus(str, Enum):
+    RAN = "ran"
+    RESTORED = "restored"
+    UP_TO_DATE = "up-to-date"
+
+
+@dataclass
+class RunOutcome:
+    """What one stage run did and why."""
+
+    stage: str
+    output: Path
+    status: RunStatus
+    reason: str
+    key: str
+    messages_in: int = 0
+    messages_out: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+    def describe(self) -> str:
+        """One line in the manner of ``dvc repro``."""
+        if self.status is RunStatus.UP_TO_DATE:
+            return f"stage '{self.stage}' didn't change, skipping ({self.output})"
+        if self.status is RunStatus.RESTORED:
+            return f"stage '{self.stage}' restored from cache: {self.reason} ({self.output})"
+        return (
+            f"stage '{self.stage}' ran: {self.reason} "
+            f"({self.messages_in} messages in, {self.messages_out} out -> {self.output})"
+        )
+
+
+def _replace_from(source: Path, output: Path) -> None:
+    tmp = output.with_name(f".{output.name}.{uuid.uuid4().hex}.partial")
+    shutil.copyfile(source, tmp)
+    os.replace(tmp, output)
+
+
+def run_stage(
+    stage: Stage,
+    params: Params,
+    inputs: Sequence[str | os.PathLike[str]],
+    output: str | os.PathLike[str],
+    *,
+    cache: CacheStore | None = None,
+    policy: CachePolicy = CachePolicy.USE,
+    on_progress: ProgressCallback | None = None,
+) -> RunOutcome:
+    """Run ``stage`` over the inputs (merged by log time) into ``output``, reusing the cache.
+
+    The output is written to a temporary file and renamed into place only when complete, so an
+    interrupted run never leaves a partial output behind. Inputs are never modified.
+    """
+    cache = cache if cache is not None else CacheStore()
+    input_paths = [Path(p) for p in inputs]
+    output = Path(output)
+    readers = open_readers(input_paths)
+    if any(output.resolve() == p.resolve() for p in input_paths):
+        raise PpacapError(f"{output}: the output would overwrite an input")
+    parts = KeyParts.of(stage, params, [file_digest(p) for p in input_paths])
+    key = parts.key
+    path_names = [str(p) for p in input_paths]
+    change = explain_change(cache.last_run(output), parts, path_names)
+
+    if policy is CachePolicy.USE:
+        cached, note = cache.lookup(key)
+        if cached is not None:
+            cache.record_run(output, parts, path_names)
+            if output.exists() and file_digest(output) == file_digest(cached):
+                return RunOutcome(stage.name, output, RunStatus.UP_TO_DATE, "up to date", key)
+            why = "output missing" if not output.exists() else f"{change}; matching result was cached"
+            output.parent.mkdir(parents=True, exist_ok=True)
+            _replace_from(cached, output)
+            return RunOutcome(stage.name, output, RunStatus.RESTORED, why, key)
+        reason = f"{note}; {change}" if note else change
+    else:
+        reason = "forced"
+
+    output.parent.mkdir(parents=True, exist_ok=True)
+    partial = output.with_name(f".{output.name}.{uuid.uuid4().hex}.partial")
+    outcome = RunOutcome(stage.name, output, RunStatus.RAN, reason, key)
+    seen: Counter[str] = Counter()
+    total_bytes = sum(r.report.size_bytes for r in readers)
+    try:
+        processor = stage.processor(params)
+        with RecordingWriter(partial) as writer:
+
+            def emit(envelopes) -> None:
+                for envelope in envelopes:
+                    stage.check_output(envelope)
+                    raw = envelope.raw
+                    writer.write_raw(
+                        envelope.topic,
+                        schema_name=raw.schema_name,
+                        schema_data=raw.schema_data,
+                        data=raw.data,
+                        log_time_ns=envelope.stamp_ns,
+                    )
+
+            for raw in merged(readers, stage.input_topics or None):
+                seen[raw.topic] += 1
+                emit(processor.process(Envelope.from_raw(raw)))
+                if on_progress is not None and sum(seen.values()) % 64 == 0:
+                    on_progress(sum(r.position for r in readers), total_bytes)
+            emit(processor.finish())
+            outcome.messages_out = writer.message_count
+        missing = [topic for topic in stage.required_topics if not seen[topic]]
+        if missing:
+            names = ", ".join(path_names)
+            raise ArtifactError(f"stage {stage.name}: no messages on {', '.join(missing)} in {names}")
+        outcome.messages_in = sum(seen.values())
+        for reader in readers:
+            report = reader.report
+            if report.truncated:
+                outcome.warnings.append(
+                    f"{report.path}: truncated at byte {report.truncated_at}; used the {report.messages} messages before it"
+                )
+            outcome.warnings.extend(f"{report.path}: skipped {chunk}" for chunk in report.skipped_chunks)
+        cached = cache.store(parts, partial)
+        _replace_from(cached, output)
+        cache.record_run(output, parts, path_names)
+    finally:
+        partial.unlink(missing_ok=True)
+    if on_progress is not None:
+        on_progress(total_bytes, total_bytes)
+    return outcome

@@ -1,0 +1,130 @@
+"""The stage abstraction: a named, versioned, parameterized streaming transform over messages.
+
+A stage's processor is fed one ``Envelope`` at a time and returns the envelopes it produces.
+The same processor object serves offline runs (file to file, ``ppacap.runner.run_stage``) and
+live use in process (``processor.process(envelope)`` per message), so there is one
+implementation for both modes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Generic, Protocol, TypeVar
+
+from pydantic import BaseModel, ConfigDict
+
+from ppacap.artifact import RawMessage, message_stamp_ns
+from ppacap.messages import Message, schema_bytes
+
+
+class Params(BaseModel):
+    """Base of every stage's parameters: frozen, no unknown keys, every field described."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @classmethod
+    def __pydantic_init_subclass__(cls, **kwargs: Any) -> None:
+        super().__pydantic_init_subclass__(**kwargs)
+        undescribed = [name for name, info in cls.model_fields.items() if not info.description]
+        if undescribed:
+            raise TypeError(f"{cls.__name__}: every parameter needs a description: {undescribed}")
+
+
+P = TypeVar("P", bound=Params)
+
+
+class Envelope:
+    """A message with its topic and time; decodes (or encodes) lazily, so copies stay cheap."""
+
+    __slots__ = ("topic", "stamp_ns", "_message", "_raw")
+
+    def __init__(self, topic: str, stamp_ns: int, *, message: Message | None = None, raw: RawMessage | None = None):
+        if message is None and raw is None:
+            raise ValueError("an Envelope needs a message or raw data")
+        self.topic = topic
+        self.stamp_ns = stamp_ns
+        self._message = message
+        self._raw = raw
+
+    @classmethod
+    def of(cls, topic: str, message: Message, stamp_ns: int | None = None) -> Envelope:
+        """Wrap a message; its own stamp is used unless the type carries none."""
+        own = message_stamp_ns(message)
+        stamp = own if own is not None else stamp_ns
+        if stamp is None:
+            raise ValueError(f"{message.schema_name} carries no time: pass stamp_ns")
+        return cls(topic, stamp, message=message)
+
+    @classmethod
+    def from_raw(cls, raw: RawMessage) -> Envelope:
+        return cls(raw.topic, raw.log_time_ns, raw=raw)
+
+    @property
+    def message(self) -> Message | dict[str, Any]:
+        if self._message is None:
+            self._message = self._raw.decode()  # type: ignore[union-attr, assignment]
+        return self._message  # type: ignore[return-value]
+
+    @property
+    def schema_name(self) -> str:
+        return self._raw.schema_name if self._raw is not None else self._message.schema_name  # type: ignore[union-attr]
+
+    @property
+    def raw(self) -> RawMessage:
+        if self._raw is None:
+            message = self._message
+            self._raw = RawMessage(
+                topic=self.topic,
+                schema_name=message.schema_name,  # type: ignore[union-attr]
+                log_time_ns=self.stamp_ns,
+                data=message.to_json_bytes(),  # type: ignore[union-attr]
+                schema_data=schema_bytes(type(message)),  # type: ignore[arg-type]
+            )
+        return self._raw
+
+
+class Processor(Protocol):
+    """Streaming state of one stage run."""
+
+    def process(self, envelope: Envelope) -> Iterable[Envelope]:
+        """Consume one input message, in log-time order; return what it produces now."""
+        ...
+
+    def finish(self) -> Iterable[Envelope]:
+        """Flush whatever is still pending at the end of the input."""
+        ...
+
+
+@dataclass(frozen=True)
+class Stage(Generic[P]):
+    """A stage: name, version, parameter model, declared topics and a processor factory.
+
+    ``input_topics`` are the topics the stage consumes (empty: every topic); ``required_topics``
+    must carry at least one message; ``output_topics`` maps each produced topic to its schema
+    name (None: the stage passes input topics through, as ``trim`` does). Bump ``version``
+    whenever the output for the same params and inputs changes: it is part of the cache key.
+    """
+
+    name: str
+    version: int
+    summary: str
+    params_model: type[P]
+    factory: Callable[[P], Processor]
+    input_topics: tuple[str, ...] = ()
+    required_topics: tuple[str, ...] = ()
+    output_topics: dict[str, str] | None = field(default=None)
+
+    def processor(self, params: P | None = None) -> Processor:
+        """A fresh processor, for an offline run or the live loop."""
+        return self.factory(params if params is not None else self.params_model())
+
+    def check_output(self, envelope: Envelope) -> None:
+        """Refuse output on a topic or schema the stage did not declare."""
+        if self.output_topics is None:
+            return
+        expected = self.output_topics.get(envelope.topic)
+        if expected is None:
+            raise RuntimeError(f"stage {self.name} produced undeclared topic {envelope.topic}")
+        if envelope.schema_name != expected:
+            raise RuntimeError(f"stage {self.name}: topic {envelope.topic} must carry {expected}, got {envelope.schema_name}")

@@ -1,0 +1,9 @@
+"""The registry of stages that ``ppacap run`` pipelines and the stage commands can name."""
+
+from ppacap.stage import Stage
+from ppacap.stages.drone_path import DRONE_PATH
+from ppacap.stages.trim import TRIM
+
+STAGES: dict[str, Stage] = {stage.name: stage for stage in (TRIM, DRONE_PATH)}
+
+__all__ = ["STAGES"]
