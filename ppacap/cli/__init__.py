@@ -6,12 +6,16 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-import click
 import typer
 import typer.core
 
 from ppacap import __version__
 from ppacap.errors import PpacapError
+
+try:  # typer >= 0.20 carries its own copy of click
+    from typer._click.exceptions import ClickException
+except ImportError:  # pragma: no cover
+    from click import ClickException
 
 
 class _Group(typer.core.TyperGroup):
@@ -22,13 +26,13 @@ class _Group(typer.core.TyperGroup):
         try:
             code = super().main(args, prog_name, **extra)
         except PpacapError as exc:
-            click.echo(f"error: {exc}", err=True)
+            typer.echo(f"error: {exc}", err=True)
             sys.exit(2)
-        except click.ClickException as exc:
-            click.echo(f"error: {exc.format_message()}", err=True)
+        except ClickException as exc:
+            typer.echo(f"error: {exc.format_message()}", err=True)
             sys.exit(exc.exit_code)
-        except (click.exceptions.Abort, KeyboardInterrupt):
-            click.echo("error: interrupted", err=True)
+        except (typer.Abort, KeyboardInterrupt):
+            typer.echo("error: interrupted", err=True)
             sys.exit(130)
         sys.exit(code if isinstance(code, int) else 0)
 
@@ -37,7 +41,7 @@ app = typer.Typer(
     cls=_Group,
     help="ppacap: drone-based capture of a moving person with PPA view planning.\n\n"
     "Stages read and write MCAP files (open them in Foxglove); `ppacap run` executes a declared pipeline with caching.",
-    no_args_is_help=True,
+    invoke_without_command=True,
     pretty_exceptions_enable=False,
     add_completion=False,
     rich_markup_mode=None,
@@ -52,9 +56,12 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
+    ctx: typer.Context,
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
 ) -> None:
     """ppacap command line."""
+    if ctx.invoked_subcommand is None:
+        typer.echo(ctx.get_help())
 
 
 def main() -> None:

@@ -44,6 +44,7 @@ def _progress(label: str) -> Iterator[Any]:
         TimeRemainingColumn(),
         console=stderr,
         transient=True,
+        disable=not stderr.is_terminal,
     ) as progress:
         task = progress.add_task(label, total=None)
         yield lambda done, total: progress.update(task, completed=done, total=total)
@@ -81,10 +82,6 @@ def _add_stage_command(stage: Stage) -> None:
     with_signature(command, [INPUTS, OUT, *params_signature(stage.params_model), *extra])
     command.__doc__ = f"{stage.summary}\n\nStage '{stage.name}' version {stage.version}; cached by params and input contents."
     app.command(stage.name)(command)
-
-
-for _stage in STAGES.values():
-    _add_stage_command(_stage)
 
 
 class InfoFormat(str, Enum):
@@ -168,3 +165,6 @@ _later("plan", "the view-planning issue", "Plan next views by maximizing Pixels-
 _later("reconstruct", "the reconstruction issue", "Reconstruct the moving actor with colored ICP over short windows of frames.")
 _later("eval", "the evaluation issue", "Evaluate coverage and Chamfer distance; reproduce the paper's experiments.")
 _later("train-heading", "the perception issue", "Train the heading MLP on simulated keypoints.")
+
+for _stage in STAGES.values():
+    _add_stage_command(_stage)

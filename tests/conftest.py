@@ -1,0 +1,48 @@
+"""Shared fixtures; hypothesis runs derandomized (seeded) with no deadline on shared machines."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hypothesis import settings
+
+from ppacap.artifact import RecordingWriter
+from ppacap.messages.foxglove import Log, Time
+from ppacap.messages.ppacap import ActorObservation
+
+settings.register_profile("ppacap", deadline=None, derandomize=True, max_examples=60)
+settings.load_profile("ppacap")
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLE = REPO / "examples" / "data" / "walk.mcap"
+
+
+def observation(stamp_ns: int, x_m: float = 0.0) -> ActorObservation:
+    return ActorObservation(stamp_ns=stamp_ns, x_m=x_m, y_m=-x_m, covariance_xy_m2=[0.01, 0.0, 0.0, 0.01])
+
+
+def write_small(path: Path, *, seconds: float = 3.0, rate_hz: float = 15.0, **writer_args) -> list[tuple[str, int]]:
+    """A small recording of observations and logs; returns (topic, stamp_ns) of every message."""
+    written = []
+    with RecordingWriter(path, **writer_args) as writer:
+        for i in range(int(seconds * rate_hz)):
+            stamp_ns = int(i * 1e9 / rate_hz)
+            writer.write("/actor/observation", observation(stamp_ns, x_m=i * 0.05))
+            written.append(("/actor/observation", stamp_ns))
+            if i % 5 == 0:
+                writer.write("/log", Log(timestamp=Time.from_ns(stamp_ns), message=f"step {i}"))
+                written.append(("/log", stamp_ns))
+    return written
+
+
+@pytest.fixture(autouse=True)
+def _isolated_cache(tmp_path_factory, monkeypatch):
+    """Every test gets its own stage cache, never the user's."""
+    monkeypatch.setenv("PPACAP_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+
+
+@pytest.fixture
+def small_recording(tmp_path) -> tuple[Path, list[tuple[str, int]]]:
+    path = tmp_path / "small.mcap"
+    return path, write_small(path)

@@ -1,0 +1,166 @@
+"""Message types: flat schemas, Foxglove compatibility, schema files, round trips, growth."""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+from pathlib import Path
+
+import jsonschema
+import pytest
+from pydantic import ValidationError
+
+from ppacap.artifact import ArtifactReader, RecordingWriter
+from ppacap.messages import MESSAGE_TYPES, flat_json_schema, schema_bytes, write_schema_files
+from ppacap.messages import foxglove as fg
+from ppacap.messages.ppacap import (
+    ActorObservation,
+    ActorTrack,
+    ActorTruth,
+    BoundingBox,
+    Constraint,
+    Detection,
+    DroneState,
+    Keypoint2D,
+    TrackStatus,
+    ViewPlan,
+)
+from ppacap.transforms import Transform, make_transform, matrix_from_quat, pose_from_transform
+
+REPO = Path(__file__).resolve().parents[1]
+FOXGLOVE_SCHEMAS = REPO / "tests" / "data" / "foxglove"
+
+POSE = pose_from_transform(make_transform(matrix_from_quat([0.1, 0.2, 0.3, 0.9]), [1.0, -2.0, 3.0]))
+T = fg.Time(sec=12, nsec=345)
+
+
+def populated_examples() -> dict[str, fg.Message]:
+    """One message per type with every list non-empty, so nested layouts are exercised."""
+    color = fg.Color(r=0.1, g=0.2, b=0.3, a=0.4)
+    entity = fg.SceneEntity(
+        timestamp=T,
+        frame_id="world",
+        id="actor",
+        lifetime=fg.Duration.from_ns(-1),
+        metadata=[fg.KeyValuePair(key="k", value="v")],
+        arrows=[fg.ArrowPrimitive(pose=POSE, color=color)],
+        cubes=[fg.CubePrimitive(pose=POSE, size=fg.Vector3(x=0.5, y=0.3, z=1.7), color=color)],
+        spheres=[fg.SpherePrimitive(pose=POSE)],
+        cylinders=[fg.CylinderPrimitive(pose=POSE, top_scale=0.5)],
+        lines=[fg.LinePrimitive(points=[fg.Point3(x=1), fg.Point3(y=2)], colors=[color, color], indices=[0, 1])],
+        triangles=[fg.TriangleListPrimitive(points=[fg.Point3(), fg.Point3(x=1), fg.Point3(y=1)], indices=[0, 1, 2])],
+        texts=[fg.TextPrimitive(text="hello")],
+        models=[fg.ModelPrimitive(url="mesh.glb", media_type="model/gltf-binary", data=b"\x00\xff")],
+    )
+    transform = Transform(make_transform(matrix_from_quat([0, 0, 1, 1]), [1, 2, 3]), dst="world", src="drone")
+    keypoints = [Keypoint2D(x_px=i, y_px=2 * i, score=0.5, visible=i % 2 == 0) for i in range(17)]
+    messages = [
+        fg.CompressedImage(timestamp=T, frame_id="camera", data=b"\xff\xd8\xfb\xff", format="jpeg"),
+        fg.RawImage(timestamp=T, frame_id="camera", width=2, height=1, encoding="16UC1", step=4, data=b"\x01\x02\x03\xfb"),
+        fg.CameraCalibration(timestamp=T, frame_id="camera", width=640, height=480, D=[0.0] * 5, K=[1.0] * 9, P=[1.0] * 12),
+        transform.to_message(5),
+        fg.FrameTransforms(transforms=[transform.to_message(5), transform.inverse().to_message(5)]),
+        fg.PointCloud(
+            timestamp=T,
+            frame_id="world",
+            pose=POSE,
+            point_stride=12,
+            fields=[fg.PackedElementField(name=n, offset=4 * i, type=fg.NumericType.FLOAT32) for i, n in enumerate("xyz")],
+            data=bytes(range(24)),
+        ),
+        fg.SceneUpdate(deletions=[fg.SceneEntityDeletion(timestamp=T, type=fg.SceneEntityDeletionType.ALL)], entities=[entity]),
+        fg.PosesInFrame(timestamp=T, frame_id="world", poses=[POSE, POSE]),
+        fg.Log(timestamp=T, level=fg.LogLevel.WARNING, message="careful", file="x.py", line=3),
+        Detection(
+            stamp_ns=5,
+            frame_id="camera",
+            bbox=BoundingBox(x_min_px=1, y_min_px=2, x_max_px=30, y_max_px=80),
+            score=0.9,
+            keypoints=keypoints,
+            backend="truth",
+        ),
+        ActorObservation(stamp_ns=5, x_m=1.0, y_m=2.0, covariance_xy_m2=[1, 0, 0, 1], yaw_rad=0.5),
+        ActorTrack(
+            stamp_ns=5, state_names=["x_m", "y_m"], state=[1.0, 2.0], covariance=[1, 0, 0, 1], status=TrackStatus.COASTING
+        ),
+        ViewPlan(stamp_ns=5, planner="greedy", target_pose=POSE, active_constraints=[Constraint.SAFETY, Constraint.STEP]),
+        DroneState(stamp_ns=5, pose=POSE, velocity_mps=fg.Vector3(x=1.0)),
+        ActorTruth(stamp_ns=5, model="anny", shape={"height": 0.5}, world_from_actor=POSE, gait_phase=0.25, pose_params=[0.1]),
+    ]
+    return {type(m).schema_name: m for m in messages}
+
+
+def test_every_registered_type_has_an_example():
+    assert set(populated_examples()) == set(MESSAGE_TYPES)
+
+
+@pytest.mark.parametrize("name", sorted(MESSAGE_TYPES))
+def test_schemas_are_flat(name):
+    text = json.dumps(flat_json_schema(MESSAGE_TYPES[name]))
+    for construct in ('"$ref"', '"$defs"', '"anyOf"', '"oneOf"', '"allOf"', '"format": "binary"'):
+        assert construct not in text, f"{name} schema contains {construct}"
+    jsonschema.Draft202012Validator.check_schema(flat_json_schema(MESSAGE_TYPES[name]))
+
+
+def test_bytes_are_standard_base64_strings_in_schema_and_data():
+    schema = flat_json_schema(fg.CompressedImage)
+    assert schema["properties"]["data"]["type"] == "string"
+    assert schema["properties"]["data"]["contentEncoding"] == "base64"
+    encoded = json.loads(fg.CompressedImage(data=b"\xfb\xff\xfe").to_json_bytes())["data"]
+    assert encoded == base64.standard_b64encode(b"\xfb\xff\xfe").decode() == "+//+"
+
+
+@pytest.mark.parametrize("name", sorted(n for n in MESSAGE_TYPES if n.startswith("foxglove.")))
+def test_foxglove_messages_validate_against_official_schemas(name):
+    official = json.loads((FOXGLOVE_SCHEMAS / f"{name}.json").read_text())
+    model = MESSAGE_TYPES[name]
+    minimal = model(parent_frame_id="a", child_frame_id="b") if model is fg.FrameTransform else model()
+    for message in (minimal, populated_examples()[name]):
+        jsonschema.validate(json.loads(message.to_json_bytes()), official)
+
+
+@pytest.mark.parametrize("name", sorted(MESSAGE_TYPES))
+def test_messages_validate_against_own_flat_schema_and_round_trip(name):
+    message = populated_examples()[name]
+    data = message.to_json_bytes()
+    jsonschema.validate(json.loads(data), flat_json_schema(type(message)))
+    assert type(message).from_json_bytes(data) == message
+
+
+def test_schema_files_are_current(tmp_path):
+    """schemas/ is generated from the models: regenerate with `python -m ppacap.messages schemas`."""
+    fresh = {p.name: p.read_text() for p in write_schema_files(tmp_path)}
+    committed = {p.name: p.read_text() for p in (REPO / "schemas").glob("*.json")}
+    assert committed == fresh, "schemas/ is stale: run `python -m ppacap.messages schemas`"
+
+
+def test_schema_written_into_mcap_is_the_flat_schema(tmp_path):
+    path = tmp_path / "one.mcap"
+    with RecordingWriter(path) as writer:
+        writer.write("/det", populated_examples()["ppacap.Detection"])
+    (message,) = list(ArtifactReader(path))
+    assert message.schema_encoding == "jsonschema"
+    assert message.schema_data == schema_bytes(Detection)
+    assert json.loads(message.schema_data)["title"] == "ppacap.Detection"
+
+
+def test_readers_ignore_fields_appended_by_newer_writers():
+    data = json.loads(populated_examples()["ppacap.DroneState"].to_json_bytes())
+    data["battery_v"] = 15.2
+    assert DroneState.model_validate_json(json.dumps(data)).pose == POSE
+
+
+def test_nan_is_refused_at_construction():
+    with pytest.raises(ValidationError):
+        ActorObservation(stamp_ns=0, x_m=math.nan, y_m=0.0, covariance_xy_m2=[1, 0, 0, 1])
+
+
+def test_detection_needs_exactly_17_keypoints():
+    with pytest.raises(ValidationError):
+        Detection(stamp_ns=0, frame_id="c", bbox=BoundingBox(x_min_px=0, y_min_px=0, x_max_px=1, y_max_px=1), score=1, keypoints=[])
+
+
+def test_time_round_trip():
+    for stamp_ns in (0, 1, 999_999_999, 1_000_000_000, 1_734_000_000_123_456_789):
+        assert fg.Time.from_ns(stamp_ns).to_ns() == stamp_ns

@@ -1,0 +1,226 @@
+"""Stage framework and cache: hits do no work, changes invalidate, corruption is recomputed."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from pathlib import Path
+
+import pytest
+from pydantic import Field
+
+from conftest import EXAMPLE
+from ppacap import topics
+from ppacap.artifact import ArtifactError, ArtifactReader
+from ppacap.cache import CacheStore, KeyParts, canonical_json
+from ppacap.messages.foxglove import Log
+from ppacap.messages.ppacap import ActorObservation
+from ppacap.runner import CachePolicy, RunStatus, run_stage
+from ppacap.stage import Envelope, Params, Stage
+from ppacap.stages import STAGES
+from ppacap.stages.drone_path import DRONE_PATH, DronePathParams
+from ppacap.stages.trim import TRIM, TrimParams
+
+
+class ShiftParams(Params):
+    dx_m: float = Field(1.0, description="Added to every observation's x")
+
+
+CALLS = {"process": 0}
+
+
+class ShiftProcessor:
+    """Counts its calls, so a test can tell whether a run did any work."""
+
+    def __init__(self, params: ShiftParams) -> None:
+        self.params = params
+
+    def process(self, envelope: Envelope) -> Iterable[Envelope]:
+        CALLS["process"] += 1
+        observation = envelope.message
+        yield Envelope.of("/shifted", observation.model_copy(update={"x_m": observation.x_m + self.params.dx_m}))
+
+    def finish(self) -> Iterable[Envelope]:
+        return ()
+
+
+def shift_stage(version: int = 1) -> Stage:
+    return Stage(
+        name="shift",
+        version=version,
+        summary="test stage",
+        params_model=ShiftParams,
+        factory=ShiftProcessor,
+        input_topics=("/actor/observation",),
+        required_topics=("/actor/observation",),
+        output_topics={"/shifted": ActorObservation.schema_name},
+    )
+
+
+def run(tmp_path: Path, source: Path, *, params=None, version=1, policy=CachePolicy.USE, output="out.mcap"):
+    CALLS["process"] = 0
+    return run_stage(
+        shift_stage(version), params or ShiftParams(), [source], tmp_path / output, cache=CacheStore(tmp_path / "cache"), policy=policy
+    )
+
+
+def test_first_run_computes_and_rerun_is_a_hit_that_does_no_work(tmp_path, small_recording):
+    source, written = small_recording
+    first = run(tmp_path, source)
+    observations = sum(1 for topic, _ in written if topic == "/actor/observation")
+    assert first.status is RunStatus.RAN and CALLS["process"] == observations
+    assert first.reason == "no previous run for this output"
+    shifted = [m.decode() for m in ArtifactReader(tmp_path / "out.mcap")]
+    assert [m.x_m for m in shifted][:3] == pytest.approx([1.0, 1.05, 1.1])
+    second = run(tmp_path, source)
+    assert second.status is RunStatus.UP_TO_DATE and CALLS["process"] == 0
+    assert "didn't change, skipping" in second.describe()
+
+
+def test_missing_output_is_restored_from_cache_without_work(tmp_path, small_recording):
+    source, _ = small_recording
+    run(tmp_path, source)
+    (tmp_path / "out.mcap").unlink()
+    again = run(tmp_path, source)
+    assert again.status is RunStatus.RESTORED and again.reason == "output missing" and CALLS["process"] == 0
+    assert (tmp_path / "out.mcap").exists()
+
+
+def test_param_change_invalidates_and_says_which(tmp_path, small_recording):
+    source, _ = small_recording
+    run(tmp_path, source)
+    changed = run(tmp_path, source, params=ShiftParams(dx_m=2.0))
+    assert changed.status is RunStatus.RAN and CALLS["process"] > 0
+    assert changed.reason == "param dx_m changed (1.0 -> 2.0)"
+
+
+def test_version_change_invalidates(tmp_path, small_recording):
+    source, _ = small_recording
+    run(tmp_path, source)
+    bumped = run(tmp_path, source, version=2)
+    assert bumped.status is RunStatus.RAN and bumped.reason == "stage version changed (1 -> 2)"
+
+
+def test_input_change_invalidates(tmp_path, small_recording):
+    source, _ = small_recording
+    run(tmp_path, source)
+    from conftest import write_small
+
+    write_small(source, seconds=2.0)
+    changed = run(tmp_path, source)
+    assert changed.status is RunStatus.RAN and changed.reason == f"input {source} modified"
+
+
+def test_force_recomputes(tmp_path, small_recording):
+    source, _ = small_recording
+    run(tmp_path, source)
+    forced = run(tmp_path, source, policy=CachePolicy.FORCE)
+    assert forced.status is RunStatus.RAN and forced.reason == "forced" and CALLS["process"] > 0
+
+
+@pytest.mark.parametrize("damage", ["truncate-output", "garbage-entry", "remove-entry-json", "flip-output"])
+def test_corrupt_entry_is_detected_deleted_and_recomputed(tmp_path, small_recording, damage):
+    source, _ = small_recording
+    first = run(tmp_path, source)
+    entry = tmp_path / "cache" / "entries" / first.key[:2] / first.key
+    output = entry / "output.mcap"
+    if damage == "truncate-output":
+        output.write_bytes(output.read_bytes()[:100])
+    elif damage == "garbage-entry":
+        (entry / "entry.json").write_text("{not json")
+    elif damage == "remove-entry-json":
+        (entry / "entry.json").unlink()
+    else:
+        blob = bytearray(output.read_bytes())
+        blob[len(blob) // 2] ^= 0x01
+        output.write_bytes(bytes(blob))
+    (tmp_path / "out.mcap").unlink()
+    again = run(tmp_path, source)
+    assert again.status is RunStatus.RAN and CALLS["process"] > 0
+    assert again.reason.startswith("corrupt cache entry removed")
+    assert run(tmp_path, source).status is RunStatus.UP_TO_DATE
+    assert json.loads((entry / "entry.json").read_text())["key"] == first.key
+
+
+def test_cache_keys_are_pinned():
+    """An accidental change of the key recipe (fields, order, encoding) fails here."""
+    parts = KeyParts(stage="shift", version=1, params={"dx_m": 1.0}, inputs=("ab" * 32,))
+    assert canonical_json(parts.as_json()) == (
+        '{"inputs":["' + "ab" * 32 + '"],"params":{"dx_m":1.0},"stage":"shift","version":1}'
+    )
+    assert parts.key == "79b08cfac6d0eef7ae8221d7f87c3d8b127509ae1c9ef22b2e080a5f0c3a739b"
+    trim = KeyParts.of(TRIM, TrimParams(end_s=5.0), ["00" * 32])
+    assert trim.key == "1f3a69a08aba863eb8ade583c14ecfb33d89af69fbdb348280f46af58a454021"
+
+
+def test_missing_required_topic_is_a_clean_error_and_leaves_no_output(tmp_path):
+    from ppacap.artifact import RecordingWriter
+    from ppacap.messages.foxglove import Time
+
+    source = tmp_path / "logs.mcap"
+    with RecordingWriter(source) as writer:
+        writer.write("/log", Log(timestamp=Time.from_ns(1)))
+    with pytest.raises(ArtifactError, match="no messages on /actor/observation"):
+        run(tmp_path, source)
+    assert not (tmp_path / "out.mcap").exists()
+    assert not list(tmp_path.glob(".*partial"))
+
+
+def test_a_failing_run_leaves_neither_output_nor_cache_entry(tmp_path, small_recording):
+    source, _ = small_recording
+
+    class Boom(ShiftProcessor):
+        def process(self, envelope):
+            raise RuntimeError("boom")
+
+    stage = Stage(name="boom", version=1, summary="", params_model=ShiftParams, factory=Boom, input_topics=("/actor/observation",))
+    with pytest.raises(RuntimeError):
+        run_stage(stage, ShiftParams(), [source], tmp_path / "out.mcap", cache=CacheStore(tmp_path / "cache"))
+    assert not (tmp_path / "out.mcap").exists() and not list(tmp_path.glob(".*partial"))
+    assert not list((tmp_path / "cache").glob("entries/*/*"))
+
+
+def test_undeclared_output_topic_is_refused(tmp_path, small_recording):
+    source, _ = small_recording
+    stage = Stage(
+        name="shift", version=1, summary="", params_model=ShiftParams, factory=ShiftProcessor,
+        input_topics=("/actor/observation",), output_topics={"/other": ActorObservation.schema_name},
+    )  # fmt: skip
+    with pytest.raises(RuntimeError, match="undeclared topic /shifted"):
+        run_stage(stage, ShiftParams(), [source], tmp_path / "out.mcap", cache=CacheStore(tmp_path / "cache"))
+
+
+def test_params_must_describe_every_field():
+    with pytest.raises(TypeError, match="needs a description"):
+
+        class Undescribed(Params):
+            x: int = 1
+
+
+@pytest.mark.parametrize("stage", list(STAGES.values()), ids=list(STAGES))
+def test_registered_stages_have_described_params_and_defaults(stage):
+    assert all(info.description for info in stage.params_model.model_fields.values())
+    stage.processor()  # default params are valid
+
+
+def test_live_feeding_matches_the_offline_run(tmp_path):
+    """One implementation: the processor fed in process gives exactly the offline file's messages."""
+    params = DronePathParams(rate_hz=1.0, spacing_m=0.2)
+    offline = run_stage(DRONE_PATH, params, [EXAMPLE], tmp_path / "trail.mcap", cache=CacheStore(tmp_path / "c"))
+    assert offline.messages_out > 0
+    processor = DRONE_PATH.processor(params)
+    live = []
+    for message in ArtifactReader(EXAMPLE).messages([topics.DRONE_STATE]):
+        live.extend(processor.process(Envelope.of(message.topic, message.decode())))
+    live.extend(processor.finish())
+    from_file = [(m.topic, m.log_time_ns, m.decode()) for m in ArtifactReader(tmp_path / "trail.mcap")]
+    assert [(e.topic, e.stamp_ns, e.message) for e in live] == from_file
+
+
+def test_trim_keeps_window_and_topics(tmp_path):
+    run_stage(TRIM, TrimParams(start_s=1.0, end_s=2.0, topics=[topics.DRONE_STATE]), [EXAMPLE], tmp_path / "t.mcap")
+    messages = list(ArtifactReader(tmp_path / "t.mcap"))
+    assert {m.topic for m in messages} == {topics.DRONE_STATE}
+    assert [m.log_time_ns for m in messages] == [int(t * 1e8) for t in range(10, 21)]
+    with pytest.raises(ValueError, match="before start_s"):
+        TrimParams(start_s=2.0, end_s=1.0)
