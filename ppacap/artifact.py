@@ -1,9 +1,8 @@
 """Reading and writing ppacap artifacts: MCAP files of JSON messages with flat JSON Schemas.
 
-The writer (over ``mcap.writer.Writer``) closes a chunk at least once per second of log time
-and repeats schema and channel records in every chunk that uses them, so each chunk decodes on
-its own: a recorder killed at any moment loses at most about one second, and a damaged chunk
-takes no other chunk with it.
+The writer closes a chunk at least once per second of log time and repeats schema and channel
+records in every chunk that uses them, so each chunk decodes on its own: a recorder killed at
+any moment loses at most about one second, and a damaged chunk takes no other chunk with it.
 
 The reader walks the file linearly and trusts nothing: a record whose length runs past the end
 of the file ends the read as a truncation, a chunk that fails to decompress or whose CRC does not
@@ -27,11 +26,24 @@ from typing import Any, BinaryIO
 
 import lz4.frame
 import zstandard
-from mcap.data_stream import ReadDataStream
+from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Message as McapMessage, Schema
-from mcap.writer import CompressionType, IndexType, Writer
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.records import Message as McapMessage
 from pydantic import ValidationError
 
 from ppacap import __version__
@@ -54,16 +66,15 @@ class ArtifactError(PpacapError):
 
 
 class Compression(str, Enum):
+    """Chunk compression (measured by benchmarks/artifact_io.py on 640x480 RGB-D frames)."""
+
     ZSTD = "zstd"
+    """zstd level 1, the default: RGB-D files about 1.5x smaller, about 12% of a core at 15 Hz."""
     LZ4 = "lz4"
+    """Cheaper than zstd, but compresses image payloads by only a few percent."""
     NONE = "none"
-
-
-_MCAP_COMPRESSION = {
-    Compression.ZSTD: CompressionType.ZSTD,
-    Compression.LZ4: CompressionType.LZ4,
-    Compression.NONE: CompressionType.NONE,
-}
+    """No compression: the cheapest for live RGB-D recording (about 7% of a core at 15 Hz);
+    ``ppacap trim`` recompresses a recording with zstd afterwards."""
 
 
 def message_stamp_ns(message: Message) -> int | None:
@@ -79,7 +90,12 @@ class RecordingWriter:
     """Chunked, compressed MCAP writer for ppacap messages; use as a context manager.
 
     ``write`` takes the log time from the message itself, so MCAP log_time and the message stamp
-    are always the same number of nanoseconds.
+    are always the same number of nanoseconds. Records are serialized by the mcap library's
+    record classes; chunking is done here because ppacap needs what ``mcap.writer.Writer`` does
+    not offer: a time-based chunk limit, schemas and channels repeated in every chunk, and a
+    choice of zstd level (level 1 is about 2.6x cheaper than mcap's fixed level 3 on RGB-D data).
+    The file gets the full summary section (chunk and message indexes, statistics), so seeking
+    readers and Foxglove open it directly.
     """
 
     def __init__(
@@ -87,33 +103,35 @@ class RecordingWriter:
         path: str | os.PathLike[str] | BinaryIO,
         *,
         compression: Compression = Compression.ZSTD,
+        zstd_level: int = 1,
         chunk_size_bytes: int = 4 << 20,
         flush_interval_ns: int = 1_000_000_000,
         metadata: dict[str, str] | None = None,
     ) -> None:
         self._owns_stream = not hasattr(path, "write")
         self._stream: BinaryIO = open(path, "wb") if self._owns_stream else path  # type: ignore[arg-type, assignment]
-        # mcap's own size-triggered chunking is disabled: chunks are closed here, so that schema
-        # and channel records can be repeated at the start of every chunk.
-        self._mcap = Writer(
-            self._stream,
-            chunk_size=1 << 62,
-            compression=_MCAP_COMPRESSION[Compression(compression)],
-            index_types=IndexType.ALL,
-        )
-        self._chunk_builder = self._mcap._Writer__chunk_builder  # type: ignore[attr-defined]
-        self._mcap.start(profile=PROFILE, library=f"ppacap {__version__}")
-        if metadata:
-            self._mcap.add_metadata("ppacap", metadata)
+        self._compression = Compression(compression)
+        self._zstd = zstandard.ZstdCompressor(level=zstd_level)
         self._chunk_size_bytes = chunk_size_bytes
         self._flush_interval_ns = flush_interval_ns
         self._schemas: dict[str, Schema] = {}
         self._channels: dict[str, Channel] = {}
-        self._in_chunk: set[str] = set()
-        self._chunk_start_ns: int | None = None
-        self._chunk_bytes = 0
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._message_counts: dict[int, int] = {}
+        self._start_ns: int | None = None
+        self._end_ns = 0
+        self._new_chunk()
         self.message_count = 0
         self._closed = False
+        self._stream.write(MAGIC)
+        self._emit(Header(profile=PROFILE, library=f"ppacap {__version__}"))
+        if metadata:
+            offset = self._stream.tell()
+            record = Metadata(name=PROFILE, metadata=dict(metadata))
+            self._emit(record)
+            self._metadata_indexes.append(MetadataIndex(offset=offset, length=self._stream.tell() - offset, name=PROFILE))
+        self._stream.flush()
 
     def __enter__(self) -> RecordingWriter:
         return self
@@ -121,29 +139,38 @@ class RecordingWriter:
     def __exit__(self, *exc_info: object) -> None:
         self.close()
 
+    def _emit(self, *records: Any) -> None:
+        builder = RecordBuilder()
+        for record in records:
+            record.write(builder)
+        self._stream.write(builder.end())
+
+    def _new_chunk(self) -> None:
+        self._chunk = RecordBuilder()
+        self._chunk_indexes_by_channel: dict[int, MessageIndex] = {}
+        self._in_chunk: set[tuple[str, str]] = set()
+        self._chunk_start_ns: int | None = None
+        self._chunk_end_ns = 0
+
     def _channel(self, topic: str, schema_name: str, schema_data: bytes) -> Channel:
+        schema = self._schemas.get(schema_name)
+        if schema is None:
+            schema = Schema(id=len(self._schemas) + 1, name=schema_name, encoding=SCHEMA_ENCODING, data=schema_data)
+            self._schemas[schema_name] = schema
         channel = self._channels.get(topic)
         if channel is None:
-            schema = self._schemas.get(schema_name)
-            if schema is None:
-                schema_id = self._mcap.register_schema(schema_name, SCHEMA_ENCODING, schema_data)
-                schema = Schema(id=schema_id, name=schema_name, encoding=SCHEMA_ENCODING, data=schema_data)
-                self._schemas[schema_name] = schema
-                self._in_chunk.add("schema:" + schema_name)
-            channel_id = self._mcap.register_channel(topic, MESSAGE_ENCODING, schema.id)
-            channel = Channel(id=channel_id, topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=schema.id, metadata={})
+            channel = Channel(
+                id=len(self._channels) + 1, topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=schema.id, metadata={}
+            )
             self._channels[topic] = channel
-            self._in_chunk.add("channel:" + topic)
-        else:
-            schema = self._schemas[schema_name]
-            if schema.id != channel.schema_id:
-                raise ValueError(f"topic {topic!r} already carries another schema than {schema_name}")
-        if "schema:" + schema_name not in self._in_chunk:
-            self._chunk_builder.add_schema(schema)
-            self._in_chunk.add("schema:" + schema_name)
-        if "channel:" + topic not in self._in_chunk:
-            self._chunk_builder.add_channel(channel)
-            self._in_chunk.add("channel:" + topic)
+        elif channel.schema_id != schema.id:
+            raise ValueError(f"topic {topic!r} already carries another schema than {schema_name}")
+        if ("schema", schema_name) not in self._in_chunk:
+            schema.write(self._chunk)
+            self._in_chunk.add(("schema", schema_name))
+        if ("channel", topic) not in self._in_chunk:
+            channel.write(self._chunk)
+            self._in_chunk.add(("channel", topic))
         return channel
 
     def write(self, topic: str, message: Message, *, stamp_ns: int | None = None) -> None:
@@ -153,13 +180,12 @@ class RecordingWriter:
             raise ValueError(f"{message.schema_name} carries no time: pass stamp_ns")
         if own is not None and stamp_ns is not None and own != stamp_ns:
             raise ValueError(f"stamp_ns {stamp_ns} differs from the message's own time {own}")
-        log_time_ns = own if own is not None else stamp_ns
         self.write_raw(
             topic,
             schema_name=message.schema_name,
             schema_data=schema_bytes(type(message)),
             data=message.to_json_bytes(),
-            log_time_ns=log_time_ns,  # type: ignore[arg-type]
+            log_time_ns=own if own is not None else stamp_ns,  # type: ignore[arg-type]
         )
 
     def write_raw(self, topic: str, *, schema_name: str, schema_data: bytes, data: bytes, log_time_ns: int) -> None:
@@ -171,27 +197,113 @@ class RecordingWriter:
         if self._chunk_start_ns is not None and log_time_ns - self._chunk_start_ns >= self._flush_interval_ns:
             self.flush()
         channel = self._channel(topic, schema_name, schema_data)
-        self._mcap.add_message(channel.id, log_time=log_time_ns, data=data, publish_time=log_time_ns)
+        index = self._chunk_indexes_by_channel.setdefault(channel.id, MessageIndex(channel_id=channel.id, records=[]))
+        index.records.append((log_time_ns, self._chunk.count))
+        McapMessage(channel_id=channel.id, sequence=0, log_time=log_time_ns, publish_time=log_time_ns, data=data).write(
+            self._chunk
+        )
         self.message_count += 1
+        self._message_counts[channel.id] = self._message_counts.get(channel.id, 0) + 1
+        self._start_ns = log_time_ns if self._start_ns is None else min(self._start_ns, log_time_ns)
+        self._end_ns = max(self._end_ns, log_time_ns)
         if self._chunk_start_ns is None:
             self._chunk_start_ns = log_time_ns
-        self._chunk_bytes += len(data)
-        if self._chunk_bytes >= self._chunk_size_bytes:
+        self._chunk_start_ns = min(self._chunk_start_ns, log_time_ns)
+        self._chunk_end_ns = max(self._chunk_end_ns, log_time_ns)
+        if self._chunk.count >= self._chunk_size_bytes:
             self.flush()
 
     def flush(self) -> None:
-        """Close the open chunk and hand it to the OS (it survives a killed process)."""
-        self._mcap.flush()
-        self._in_chunk.clear()
-        self._chunk_start_ns = None
-        self._chunk_bytes = 0
+        """Close the open chunk and hand it to the OS, where it survives a killed process."""
+        if self._chunk_start_ns is not None:
+            data = self._chunk.end()
+            if self._compression is Compression.ZSTD:
+                compressed, name = self._zstd.compress(data), "zstd"
+            elif self._compression is Compression.LZ4:
+                compressed, name = lz4.frame.compress(data), "lz4"
+            else:
+                compressed, name = data, ""
+            chunk = Chunk(
+                compression=name,
+                data=compressed,
+                message_start_time=self._chunk_start_ns,
+                message_end_time=self._chunk_end_ns,
+                uncompressed_crc=zlib.crc32(data),
+                uncompressed_size=len(data),
+            )
+            chunk_offset = self._stream.tell()
+            self._emit(chunk)
+            indexes_offset = self._stream.tell()
+            offsets = {}
+            builder = RecordBuilder()
+            for channel_id, index in self._chunk_indexes_by_channel.items():
+                offsets[channel_id] = indexes_offset + builder.count
+                index.write(builder)
+            self._stream.write(builder.end())
+            self._chunk_indexes.append(
+                ChunkIndex(
+                    message_start_time=chunk.message_start_time,
+                    message_end_time=chunk.message_end_time,
+                    chunk_start_offset=chunk_offset,
+                    chunk_length=indexes_offset - chunk_offset,
+                    message_index_offsets=offsets,
+                    message_index_length=self._stream.tell() - indexes_offset,
+                    compression=name,
+                    compressed_size=len(compressed),
+                    uncompressed_size=len(data),
+                )
+            )
+            self._new_chunk()
+        self._stream.flush()
 
     def close(self) -> None:
-        """Write the summary and footer. Safe to call twice."""
+        """Write the last chunk, the summary section and the footer. Safe to call twice."""
         if self._closed:
             return
+        self.flush()
         self._closed = True
-        self._mcap.finish()
+        self._emit(DataEnd(data_section_crc=0))
+        summary_start = self._stream.tell()
+        builder = RecordBuilder()
+        offsets = []
+        statistics = Statistics(
+            attachment_count=0,
+            channel_count=len(self._channels),
+            channel_message_counts=dict(self._message_counts),
+            chunk_count=len(self._chunk_indexes),
+            message_count=self.message_count,
+            metadata_count=len(self._metadata_indexes),
+            message_start_time=self._start_ns or 0,
+            message_end_time=self._end_ns,
+            schema_count=len(self._schemas),
+        )
+        groups = (
+            (Opcode.SCHEMA, list(self._schemas.values())),
+            (Opcode.CHANNEL, list(self._channels.values())),
+            (Opcode.STATISTICS, [statistics]),
+            (Opcode.CHUNK_INDEX, self._chunk_indexes),
+            (Opcode.METADATA_INDEX, self._metadata_indexes),
+        )
+        for opcode, records in groups:
+            if records:
+                start = builder.count
+                for record in records:
+                    record.write(builder)
+                offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start, group_length=builder.count - start))
+        summary_offset_start = summary_start + builder.count
+        for offset in offsets:
+            offset.write(builder)
+        summary = builder.end()
+        footer_head = struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start)
+        self._stream.write(summary)
+        self._emit(
+            Footer(
+                summary_start=summary_start,
+                summary_offset_start=summary_offset_start,
+                summary_crc=zlib.crc32(footer_head, zlib.crc32(summary)),
+            )
+        )
+        self._stream.write(MAGIC)
         self._stream.flush()
         if self._owns_stream:
             self._stream.close()

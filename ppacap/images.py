@@ -49,12 +49,13 @@ def depth_message(
     depth_m = np.asarray(depth_m)
     if depth_m.ndim != 2:
         raise ValueError(f"expected an (H, W) depth image, got shape {depth_m.shape}")
-    valid = np.isfinite(depth_m) & (depth_m > 0)
     if encoding is DepthEncoding.MM_16UC1:
-        valid &= depth_m <= MAX_DEPTH_16UC1_M
-        pixels = np.rint(np.where(valid, depth_m, 0.0) * 1000).astype("<u2")
+        millimetres = np.multiply(depth_m, 1000.0, dtype=np.float32)
+        millimetres[~((millimetres > 0) & (millimetres <= MAX_DEPTH_16UC1_M * 1000))] = 0  # NaN compares false
+        pixels = np.rint(millimetres, out=millimetres).astype("<u2")
     else:
-        pixels = np.where(valid, depth_m, np.nan).astype("<f4")
+        pixels = np.asarray(depth_m, dtype="<f4").copy()
+        pixels[~(pixels > 0)] = np.nan
     height, width = pixels.shape
     return RawImage(
         timestamp=Time.from_ns(stamp_ns),

@@ -7,12 +7,13 @@ no ``anyOf`` with null) because Foxglove's JSON-schema parser rejects those cons
 
 from __future__ import annotations
 
-import base64
 import binascii
 import copy
+import functools
 import json
 from typing import Annotated, Any, ClassVar
 
+import pybase64
 from pydantic import BaseModel, BeforeValidator, ConfigDict, PlainSerializer, WithJsonSchema
 
 
@@ -20,7 +21,7 @@ def _decode_base64(value: Any) -> Any:
     """Accept raw bytes (in Python) or standard-alphabet base64 text (from JSON)."""
     if isinstance(value, str):
         try:
-            return base64.b64decode(value, validate=True)
+            return pybase64.b64decode(value, validate=True)
         except binascii.Error as exc:
             raise ValueError(f"invalid base64 data: {exc}") from None
     if isinstance(value, (bytearray, memoryview)):
@@ -29,7 +30,7 @@ def _decode_base64(value: Any) -> Any:
 
 
 def _encode_base64(value: bytes) -> str:
-    return base64.b64encode(value).decode("ascii")
+    return pybase64.b64encode(value).decode("ascii")
 
 
 Base64Bytes = Annotated[
@@ -65,8 +66,26 @@ class Message(Struct):
             MESSAGE_TYPES[name] = cls
 
     def to_json_bytes(self) -> bytes:
-        """The message as written into an MCAP file (absent optional fields are omitted)."""
-        return self.__pydantic_serializer__.to_json(self, exclude_none=True)
+        """The message as written into an MCAP file (absent optional fields are omitted).
+
+        Top-level bytes fields (image and point data, often megabytes) are base64-encoded
+        straight into the output instead of through pydantic's string handling, which would
+        scan the whole payload for characters to escape: base64 text never has any.
+        """
+        blobs = type(self)._blob_fields()
+        if not blobs:
+            return self.__pydantic_serializer__.to_json(self, exclude_none=True)
+        head = self.__pydantic_serializer__.to_json(self, exclude_none=True, exclude=blobs)
+        parts = [head[:-1]]
+        for name in blobs:
+            parts.append(b'"%s":"%s"' % (name.encode(), pybase64.b64encode(getattr(self, name))))
+        separator = b"," if len(head) > 2 else b""
+        return parts[0] + separator + b",".join(parts[1:]) + b"}"
+
+    @classmethod
+    @functools.cache
+    def _blob_fields(cls) -> frozenset[str]:
+        return frozenset(name for name, info in cls.model_fields.items() if info.annotation is bytes)
 
     @classmethod
     def from_json_bytes(cls, data: bytes) -> Message:
@@ -106,6 +125,7 @@ def flat_json_schema(model: type[Message]) -> dict[str, Any]:
     return flat
 
 
+@functools.cache
 def schema_bytes(model: type[Message]) -> bytes:
     """The flat schema as compact, key-sorted JSON, exactly as stored in MCAP files."""
     return json.dumps(flat_json_schema(model), sort_keys=True, separators=(",", ":")).encode()
