@@ -1,0 +1,143 @@
+"""The command line: help for every command, stage commands with caching, pipelines, clean errors."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from conftest import EXAMPLE, REPO, write_small
+from ppacap.artifact import RecordingWriter
+from ppacap.cli import app
+
+COMMANDS = ["fly", "detect", "heading", "track", "plan", "run", "reconstruct", "eval", "info", "train-heading", "trim", "drone-path"]
+
+
+def ppacap(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """Run the real command in a child process, as a user would."""
+    return subprocess.run([sys.executable, "-m", "ppacap", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def invoke(*args: str):
+    return CliRunner().invoke(app, list(args))
+
+
+def assert_clean_error(result: subprocess.CompletedProcess, fragment: str) -> None:
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and fragment in lines[0], result.stderr
+    assert "Traceback" not in result.stderr + result.stdout
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_command_has_help(command):
+    result = invoke(command, "--help")
+    assert result.exit_code == 0, result.output
+    assert "Usage" in result.output and len(result.output.splitlines()) > 4
+
+
+def test_top_level_help_lists_every_command():
+    result = invoke()
+    assert result.exit_code == 0
+    for command in COMMANDS:
+        assert command in result.output
+
+
+def test_stage_help_comes_from_the_params_model():
+    output = invoke("drone-path", "--help").output
+    assert "--rate-hz" in output and "Publish the trail at most this often" in output
+
+
+def test_stage_command_caches_and_explains(tmp_path):
+    out = tmp_path / "trail.mcap"
+    first = invoke("drone-path", str(EXAMPLE), "-o", str(out), "--rate-hz", "1")
+    assert first.exit_code == 0 and "ran: no previous run" in first.output
+    second = invoke("drone-path", str(EXAMPLE), "-o", str(out), "--rate-hz", "1")
+    assert "didn't change, skipping" in second.output
+    changed = invoke("drone-path", str(EXAMPLE), "-o", str(out), "--rate-hz", "2")
+    assert "param rate_hz changed (1.0 -> 2.0)" in changed.output
+    forced = invoke("drone-path", str(EXAMPLE), "-o", str(out), "--rate-hz", "2", "--force")
+    assert "ran: forced" in forced.output
+
+
+def test_not_mcap_missing_and_bad_option_are_one_line_errors(tmp_path):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"this is not an mcap file at all")
+    assert_clean_error(ppacap("info", str(junk)), f"{junk}: not an MCAP file")
+    assert_clean_error(ppacap("info", str(tmp_path / "missing.mcap")), "no such file")
+    assert_clean_error(ppacap("info", "--bogus"), "No such option")
+    assert_clean_error(ppacap("trim", str(EXAMPLE), "-o", str(tmp_path / "t.mcap"), "--end-s", "-1"), "--end-s")
+    assert_clean_error(ppacap("detect", str(EXAMPLE)), "not available in this version")
+
+
+def test_info_reports_a_recovered_truncated_file(tmp_path):
+    path = tmp_path / "rec.mcap"
+    write_small(path, seconds=5.0)
+    blob = path.read_bytes()
+    path.write_bytes(blob[: len(blob) * 2 // 3])
+    result = ppacap("info", str(path))
+    assert result.returncode == 0, result.stderr
+    assert "recovered from truncation" in result.stdout
+
+
+def test_nan_in_an_input_is_a_clean_error_and_the_input_is_untouched(tmp_path):
+    source = tmp_path / "nan.mcap"
+    state = b'{"stamp_ns": 1, "pose": {"position": {"x": NaN, "y": 0, "z": 1}, "orientation": {"w": 1}}}'
+    with RecordingWriter(source) as writer:
+        writer.write_raw("/drone/state", schema_name="ppacap.DroneState", schema_data=b"{}", data=state, log_time_ns=1)
+    before = source.read_bytes()
+    result = ppacap("drone-path", str(source), "-o", str(tmp_path / "out.mcap"))
+    assert_clean_error(result, "not a valid ppacap.DroneState")
+    assert source.read_bytes() == before
+    assert not (tmp_path / "out.mcap").exists()
+
+
+def test_missing_topic_is_a_clean_error(tmp_path):
+    source = tmp_path / "rec.mcap"
+    write_small(source)
+    assert_clean_error(ppacap("drone-path", str(source), "-o", str(tmp_path / "o.mcap")), "no messages on /drone/state")
+
+
+def example_layout(tmp_path: Path) -> Path:
+    """A copy of the repository's example pipeline and data, so runs do not touch the checkout."""
+    (tmp_path / "stages").mkdir()
+    (tmp_path / "examples" / "data").mkdir(parents=True)
+    shutil.copy(REPO / "stages" / "example.toml", tmp_path / "stages")
+    shutil.copy(EXAMPLE, tmp_path / "examples" / "data")
+    return tmp_path / "stages" / "example.toml"
+
+
+def test_example_pipeline_runs_then_skips_then_reruns_what_changed(tmp_path):
+    pipeline = example_layout(tmp_path)
+    first = ppacap("run", str(pipeline))
+    assert first.returncode == 0, first.stderr
+    assert first.stdout.count(" ran: ") == 2
+    second = ppacap("run", str(pipeline))
+    assert second.stdout.count("didn't change, skipping") == 2
+    pipeline.write_text(pipeline.read_text().replace("end_s = 5.0", "end_s = 3.0"))
+    third = ppacap("run", str(pipeline)).stdout.splitlines()
+    assert "ran: param end_s changed (5.0 -> 3.0)" in third[0]
+    assert "ran: input" in third[1] and "modified" in third[1]
+    assert (tmp_path / "build" / "example" / "drone_trail.mcap").exists()
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        ("[stages.a]\nstage = 'nope'\ninputs = ['x.mcap']\noutput = 'y.mcap'\n", "unknown stage 'nope'"),
+        ("[stages.a]\nstage = 'trim'\ninputs = ['b.mcap']\noutput = 'a.mcap'\n"
+         "[stages.b]\nstage = 'trim'\ninputs = ['a.mcap']\noutput = 'b.mcap'\n", "cycle"),
+        ("[stages.a]\nstage = 'trim'\ninputs = ['missing.mcap']\noutput = 'a.mcap'\n", "does not exist"),
+        ("[stages.a]\nstage = 'trim'\ninputs = ['x.mcap']\noutput = 'a.mcap'\nparams = { end_s = 'soon' }\n", "end_s"),
+        ("[stages.a]\nstage = 'trim'\ninputs = ['x.mcap']\noutput = 'a.mcap'\nparams = { speed = 1 }\n", "speed"),
+        ("[stages.a\n", "not valid TOML"),
+    ],
+)  # fmt: skip
+def test_pipeline_mistakes_are_one_line_errors(tmp_path, text, fragment):
+    (tmp_path / "x.mcap").write_bytes(EXAMPLE.read_bytes())
+    (tmp_path / "p.toml").write_text(text)
+    assert_clean_error(ppacap("run", str(tmp_path / "p.toml")), fragment)

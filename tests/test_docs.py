@@ -1,0 +1,85 @@
+"""The README, the conventions page and the example files cannot drift from the code."""
+
+from __future__ import annotations
+
+import doctest
+import json
+import re
+import shlex
+
+import numpy as np
+from typer.testing import CliRunner
+
+from conftest import EXAMPLE, REPO
+from ppacap import topics
+from ppacap.artifact import ArtifactReader
+from ppacap.cli import app
+from ppacap.examples import write_example
+from ppacap.images import decode_color
+from ppacap.messages import MESSAGE_TYPES
+
+
+def quick_start() -> list[str]:
+    text = (REPO / "README.md").read_text()
+    block = re.search(r"## Quick start\s+```bash\n(.*?)```", text, re.S)
+    assert block, "README has a Quick start with one bash block"
+    return [line for line in block.group(1).splitlines() if line.strip()]
+
+
+def test_quick_start_has_install_run_and_test_commands():
+    install, main, test = quick_start()
+    assert install.startswith("pip install ")
+    assert main.startswith("ppacap ")
+    assert test.startswith("pytest")
+
+
+def test_ci_runs_the_readme_install_and_test_commands():
+    install, _, test = quick_start()
+    ci_lines = [line.strip() for line in (REPO / ".ci" / "run").read_text().splitlines()]
+    assert install in ci_lines and test in ci_lines
+    assert ci_lines.index(install) < ci_lines.index(test)
+
+
+def test_quick_start_main_command_runs(monkeypatch):
+    _, main, _ = quick_start()
+    monkeypatch.chdir(REPO)
+    result = CliRunner().invoke(app, shlex.split(main)[1:])
+    assert result.exit_code == 0, result.output
+    assert "/camera/depth" in result.output and "complete" in result.output
+
+
+def test_conventions_examples_hold():
+    failures, tried = doctest.testfile(str(REPO / "docs" / "conventions.md"), module_relative=False)
+    assert tried > 5 and failures == 0
+
+
+def test_conventions_topic_table_matches_the_code():
+    text = (REPO / "docs" / "conventions.md").read_text()
+    rows = dict(re.findall(r"^\| `(/[^`]+)` \| (\S+) \|", text, re.M))
+    declared = {getattr(topics, name): name for name in dir(topics) if name.isupper()}
+    assert set(rows) == set(declared)
+    assert all(schema in MESSAGE_TYPES for schema in rows.values())
+
+
+def test_example_recording_regenerates_from_its_seed(tmp_path):
+    """Same messages from the same seed; images compared decoded (JPEG bytes vary by encoder build)."""
+    fresh = list(ArtifactReader(write_example(tmp_path / "walk.mcap")))
+    committed = list(ArtifactReader(EXAMPLE))
+    assert [(m.topic, m.log_time_ns) for m in fresh] == [(m.topic, m.log_time_ns) for m in committed]
+    for new, old in zip(fresh, committed):
+        if new.topic == topics.COLOR:
+            difference = decode_color(new.decode()).astype(int) - decode_color(old.decode())
+            assert np.abs(difference).mean() < 1.0
+        else:
+            assert new.decode() == old.decode()
+
+
+def test_info_of_the_example_matches_the_golden_file(monkeypatch):
+    monkeypatch.chdir(REPO)
+    result = CliRunner().invoke(app, ["info", "--format", "json", "examples/data/walk.mcap"])
+    assert result.exit_code == 0, result.output
+    golden = json.loads((REPO / "tests" / "golden" / "walk_info.json").read_text())
+    (summary,) = json.loads(result.output)
+    (expected,) = golden
+    assert summary.pop("size_bytes") > 0 and expected.pop("size_bytes") > 0  # varies with zstd/JPEG builds
+    assert summary == expected
