@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -50,11 +51,13 @@ class FileSummary:
         return data
 
 
-def summarize(path: str | os.PathLike[str]) -> FileSummary:
-    """Read one file linearly (damage tolerated) and summarize it."""
+def summarize(path: str | os.PathLike[str], *, on_progress: Callable[[int, int], None] | None = None) -> FileSummary:
+    """Read one file linearly (damage tolerated) and summarize it; progress is (bytes, total)."""
     reader = ArtifactReader(path)
     by_topic: dict[str, TopicSummary] = {}
-    for message in reader:
+    for count, message in enumerate(reader):
+        if on_progress is not None and count % 256 == 0:
+            on_progress(reader.position, reader.report.size_bytes)
         summary = by_topic.get(message.topic)
         if summary is None:
             summary = by_topic[message.topic] = TopicSummary(

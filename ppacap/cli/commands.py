@@ -117,7 +117,10 @@ def info(
     Reads each file linearly, so a recording whose writer was killed is summarized up to its
     last complete chunk; damaged chunks are reported and skipped.
     """
-    summaries = [summarize(path) for path in files]
+    summaries = []
+    for path in files:
+        with _progress(str(path)) as on_progress:
+            summaries.append(summarize(path, on_progress=on_progress))
     if format is InfoFormat.JSON:
         typer.echo(json.dumps([s.as_json() for s in summaries], indent=2))
         return
