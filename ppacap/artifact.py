@@ -206,9 +206,7 @@ class RecordingWriter:
         self._message_counts[channel.id] = self._message_counts.get(channel.id, 0) + 1
         self._start_ns = log_time_ns if self._start_ns is None else min(self._start_ns, log_time_ns)
         self._end_ns = max(self._end_ns, log_time_ns)
-        if self._chunk_start_ns is None:
-            self._chunk_start_ns = log_time_ns
-        self._chunk_start_ns = min(self._chunk_start_ns, log_time_ns)
+        self._chunk_start_ns = log_time_ns if self._chunk_start_ns is None else min(self._chunk_start_ns, log_time_ns)
         self._chunk_end_ns = max(self._chunk_end_ns, log_time_ns)
         if self._chunk.count >= self._chunk_size_bytes:
             self.flush()
@@ -403,7 +401,7 @@ class ArtifactReader:
             raise ArtifactError(f"{self.path}: is a directory, not an MCAP file") from None
         except OSError as exc:
             raise ArtifactError(f"{self.path}: cannot read: {exc.strerror}") from None
-        if not MAGIC.startswith(head) or (len(head) < len(MAGIC) and size > len(head)):
+        if not MAGIC.startswith(head):
             raise ArtifactError(f"{self.path}: not an MCAP file (bad magic bytes)")
         self.report = ReadReport(path=str(self.path), size_bytes=size)
         self.position = 0
@@ -446,8 +444,6 @@ class ArtifactReader:
                     report.chunks += 1
                     try:
                         chunk = _parse(Chunk, content)
-                        if chunk.uncompressed_size > MAX_CHUNK_BYTES:
-                            raise _Corrupt(f"declared size {chunk.uncompressed_size} exceeds {MAX_CHUNK_BYTES}")
                         data = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
                         if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
                             raise _Corrupt("CRC mismatch")

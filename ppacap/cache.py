@@ -68,6 +68,14 @@ def default_cache_dir() -> Path:
     return Path(override) if override else Path(platformdirs.user_cache_dir("ppacap"))
 
 
+@dataclass(frozen=True)
+class CachedOutput:
+    """A verified cache entry's output file and its sha256."""
+
+    path: Path
+    sha256: str
+
+
 class CacheStore:
     """Content-verified stage outputs under ``root/entries/<key[:2]>/<key>/``."""
 
@@ -77,8 +85,8 @@ class CacheStore:
     def _entry_dir(self, key: str) -> Path:
         return self.root / "entries" / key[:2] / key
 
-    def lookup(self, key: str) -> tuple[Path | None, str | None]:
-        """(output path, None) on a verified hit; (None, why) when a damaged entry was removed."""
+    def lookup(self, key: str) -> tuple[CachedOutput | None, str | None]:
+        """(output, None) on a verified hit; (None, why) when a damaged entry was removed."""
         entry = self._entry_dir(key)
         if not entry.exists():
             return None, None
@@ -95,7 +103,7 @@ class CacheStore:
         except (OSError, ValueError, KeyError, TypeError) as exc:
             problem = f"unreadable entry ({type(exc).__name__})"
         if problem is None:
-            return entry / OUTPUT_NAME, None
+            return CachedOutput(entry / OUTPUT_NAME, meta["output_sha256"]), None
         shutil.rmtree(entry, ignore_errors=True)
         return None, f"corrupt cache entry removed: {problem}"
 

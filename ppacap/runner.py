@@ -94,11 +94,11 @@ def run_stage(
         cached, note = cache.lookup(key)
         if cached is not None:
             cache.record_run(output, parts, path_names)
-            if output.exists() and file_digest(output) == file_digest(cached):
+            if output.exists() and file_digest(output) == cached.sha256:
                 return RunOutcome(stage.name, output, RunStatus.UP_TO_DATE, "up to date", key)
             why = "output missing" if not output.exists() else f"{change}; matching result was cached"
             output.parent.mkdir(parents=True, exist_ok=True)
-            _replace_from(cached, output)
+            _replace_from(cached.path, output)
             return RunOutcome(stage.name, output, RunStatus.RESTORED, why, key)
         reason = f"{note}; {change}" if note else change
     else:
@@ -125,10 +125,10 @@ def run_stage(
                         log_time_ns=envelope.stamp_ns,
                     )
 
-            for raw in merged(readers, stage.input_topics or None):
+            for count, raw in enumerate(merged(readers, stage.input_topics or None)):
                 seen[raw.topic] += 1
                 emit(processor.process(Envelope.from_raw(raw)))
-                if on_progress is not None and sum(seen.values()) % 64 == 0:
+                if on_progress is not None and count % 64 == 0:
                     on_progress(sum(r.position for r in readers), total_bytes)
             emit(processor.finish())
             outcome.messages_out = writer.message_count
@@ -144,8 +144,7 @@ def run_stage(
                     f"{report.path}: truncated at byte {report.truncated_at}; used the {report.messages} messages before it"
                 )
             outcome.warnings.extend(f"{report.path}: skipped {chunk}" for chunk in report.skipped_chunks)
-        cached = cache.store(parts, partial)
-        _replace_from(cached, output)
+        _replace_from(cache.store(parts, partial), output)
         cache.record_run(output, parts, path_names)
     finally:
         partial.unlink(missing_ok=True)

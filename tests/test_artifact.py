@@ -73,7 +73,7 @@ def test_every_chunk_decodes_on_its_own(tmp_path):
     path = tmp_path / "rec.mcap"
     written = write_small(path, seconds=4.0)
     offset, _, payload = chunk_spans(path)[0]
-    first_chunk_messages = len(list(ArtifactReader(path)._chunk_records(_chunk_data(path, offset), {}, {}, None)))
+    first_chunk_messages = messages_in_chunk(path, offset)
     data = bytearray(path.read_bytes())
     data[payload + 5] ^= 0xFF
     path.write_bytes(bytes(data))
@@ -84,13 +84,13 @@ def test_every_chunk_decodes_on_its_own(tmp_path):
     assert not reader.report.problems
 
 
-def _chunk_data(path: Path, offset: int) -> bytes:
-    from ppacap.artifact import Chunk, _decompress, _parse
-
-    data = path.read_bytes()
-    (length,) = struct.unpack_from("<Q", data, offset + 1)
-    chunk = _parse(Chunk, data[offset + 9 : offset + 9 + length])
-    return _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
+def messages_in_chunk(path: Path, offset: int) -> int:
+    """How many messages the chunk at ``offset`` holds, per the file's summary (official reader)."""
+    with open(path, "rb") as handle:
+        reader = make_reader(handle)
+        (index,) = [c for c in reader.get_summary().chunk_indexes if c.chunk_start_offset == offset]
+        times = [message.log_time for _, _, message in reader.iter_messages()]
+    return sum(index.message_start_time <= t <= index.message_end_time for t in times)
 
 
 def test_truncation_at_every_byte_offset_returns_a_prefix(tmp_path):
@@ -160,7 +160,7 @@ def test_a_flipped_byte_in_a_chunk_is_reported_and_skipped(tmp_path_factory, rec
     reader = ArtifactReader(damaged)
     got = topic_times(reader)
     assert len(reader.report.skipped_chunks) == 1 and f"byte {offset}" in reader.report.skipped_chunks[0]
-    lost = len(list(ArtifactReader(path)._chunk_records(_chunk_data(path, offset), {}, {}, None)))
+    lost = messages_in_chunk(path, offset)
     assert len(got) == len(full) - lost
     assert set(got) <= set(full)
 

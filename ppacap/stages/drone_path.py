@@ -20,6 +20,11 @@ class DronePathParams(Params):
     max_poses: int = Field(5000, ge=2, description="Keep at most this many poses (oldest dropped first)")
 
 
+def _distance_m(a: Pose, b: Pose) -> float:
+    pa, pb = a.position, b.position
+    return float(np.linalg.norm([pa.x - pb.x, pa.y - pb.y, pa.z - pb.z]))
+
+
 class DronePathProcessor:
     def __init__(self, params: DronePathParams) -> None:
         self._period_ns = ns_from_seconds(1.0 / params.rate_hz)
@@ -43,11 +48,7 @@ class DronePathProcessor:
             return ()
         self._frame_id = state.frame_id
         self._last_stamp_ns = envelope.stamp_ns
-        position = state.pose.position
-        if self._poses:
-            last = self._poses[-1].position
-            moved = np.hypot(np.hypot(position.x - last.x, position.y - last.y), position.z - last.z)
-        if not self._poses or moved >= self._spacing_m:
+        if not self._poses or _distance_m(state.pose, self._poses[-1]) >= self._spacing_m:
             self._poses.append(state.pose)
             del self._poses[: -self._max_poses]
             self._dirty = True
