@@ -23,6 +23,7 @@ from ppacap.messages.ppacap import (
     Detection,
     DroneState,
     Keypoint2D,
+    NamedValue,
     TrackStatus,
     ViewPlan,
 )
@@ -86,7 +87,14 @@ def populated_examples() -> dict[str, fg.Message]:
         ),
         ViewPlan(stamp_ns=5, planner="greedy", target_pose=POSE, active_constraints=[Constraint.SAFETY, Constraint.STEP]),
         DroneState(stamp_ns=5, pose=POSE, velocity_mps=fg.Vector3(x=1.0)),
-        ActorTruth(stamp_ns=5, model="anny", shape={"height": 0.5}, world_from_actor=POSE, gait_phase=0.25, pose_params=[0.1]),
+        ActorTruth(
+            stamp_ns=5,
+            model="anny",
+            shape=[NamedValue(name="height", value=0.5)],
+            world_from_actor=POSE,
+            gait_phase=0.25,
+            pose_params=[0.1],
+        ),
     ]
     return {type(m).schema_name: m for m in messages}
 
@@ -101,6 +109,53 @@ def test_schemas_are_flat(name):
     for construct in ('"$ref"', '"$defs"', '"anyOf"', '"oneOf"', '"allOf"', '"format": "binary"'):
         assert construct not in text, f"{name} schema contains {construct}"
     jsonschema.Draft202012Validator.check_schema(flat_json_schema(MESSAGE_TYPES[name]))
+
+
+def foxglove_parse(schema: dict, path: str = "") -> None:
+    """The rules of Foxglove's JSON-schema parser (mcap-support parseJsonSchema): raise where it would.
+
+    Objects need ``properties``; a field is boolean, number, integer, string (plain or base64),
+    an object, an array of those (no base64 items, no nested arrays), or a oneOf of number consts.
+    """
+    if schema.get("type") != "object" or not isinstance(schema.get("properties"), dict):
+        raise ValueError(f"{path or 'root'}: Foxglove needs type object with properties")
+    for name, field in schema["properties"].items():
+        where = f"{path}.{name}".strip(".")
+        if "oneOf" in field:
+            if not all(isinstance(alt.get("const"), (int, float)) for alt in field["oneOf"]):
+                raise ValueError(f"{where}: oneOf alternatives must be number consts")
+            continue
+        kind = field.get("type")
+        if kind == "string":
+            if field.get("contentEncoding") not in (None, "base64"):
+                raise ValueError(f"{where}: contentEncoding {field['contentEncoding']}")
+        elif kind == "object":
+            foxglove_parse(field, where)
+        elif kind == "array":
+            item = field.get("items", {})
+            if item.get("type") == "object":
+                foxglove_parse(item, where + "[]")
+            elif item.get("type") not in ("boolean", "number", "integer", "string") or "contentEncoding" in item:
+                raise ValueError(f"{where}: unsupported array item {item}")
+        elif kind not in ("boolean", "number", "integer"):
+            raise ValueError(f"{where}: unsupported type {kind!r}")
+
+
+@pytest.mark.parametrize("name", sorted(MESSAGE_TYPES))
+def test_foxglove_can_parse_every_schema(name):
+    foxglove_parse(flat_json_schema(MESSAGE_TYPES[name]))
+
+
+@pytest.mark.parametrize("path", sorted(FOXGLOVE_SCHEMAS.glob("*.json")), ids=lambda p: p.stem)
+def test_foxglove_parse_rules_accept_foxglove_own_schemas(path):
+    foxglove_parse(json.loads(path.read_text()))
+
+
+def test_foxglove_parse_rules_reject_what_foxglove_rejects():
+    with pytest.raises(ValueError, match="properties"):
+        foxglove_parse({"type": "object", "properties": {"m": {"type": "object", "additionalProperties": {}}}})
+    with pytest.raises(ValueError, match="unsupported type"):
+        foxglove_parse({"type": "object", "properties": {"o": {"anyOf": [{"type": "number"}, {"type": "null"}]}}})
 
 
 def test_bytes_are_standard_base64_strings_in_schema_and_data():

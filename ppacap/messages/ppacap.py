@@ -143,6 +143,13 @@ class DroneState(Message):
     mode: str = Field("", description="Autopilot mode, when known")
 
 
+class NamedValue(Struct):
+    """One named number (a map entry; Foxglove's schema parser has no maps)."""
+
+    name: str
+    value: float
+
+
 class ActorTruth(Message):
     """Simulation ground truth: everything needed to regenerate the actor's exact mesh."""
 
@@ -151,7 +158,7 @@ class ActorTruth(Message):
     frame_id: str = Field("world", description="Frame of world_from_actor")
     model: str = Field(description="Body model name, e.g. anny")
     model_version: str = Field("", description="Body model package version")
-    shape: dict[str, float] = Field(default_factory=dict, description="Body-shape parameters by name")
+    shape: list[NamedValue] = Field(default_factory=list, description="Body-shape parameters")
     world_from_actor: Pose = Field(description="Root pose of the actor")
     speed_mps: float = Field(0.0, ge=0.0, description="Walking speed")
     gait_phase: float = Field(0.0, ge=0.0, lt=1.0, description="Gait cycle phase in [0, 1)")
