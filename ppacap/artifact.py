@@ -69,11 +69,11 @@ class Compression(str, Enum):
     """Chunk compression (measured by benchmarks/artifact_io.py on 640x480 RGB-D frames)."""
 
     ZSTD = "zstd"
-    """zstd level 1, the default: RGB-D files about 1.5x smaller, about 12% of a core at 15 Hz."""
+    """zstd level 1, the default: RGB-D files about 1.5x smaller, about 11% of a core at 15 Hz."""
     LZ4 = "lz4"
     """Cheaper than zstd, but compresses image payloads by only a few percent."""
     NONE = "none"
-    """No compression: the cheapest for live RGB-D recording (about 7% of a core at 15 Hz);
+    """No compression: the cheapest for live RGB-D recording (about 6% of a core at 15 Hz);
     ``ppacap trim`` recompresses a recording with zstd afterwards."""
 
 
