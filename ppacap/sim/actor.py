@@ -1,0 +1,96 @@
+"""The walking actor: path + gait + body, posed in batches, with its exact ground truth.
+
+``ActorTruth`` carries the body shape, the root pose (including the gait's vertical bob) and the
+rotation vectors of the driven bones, so ``regenerate`` rebuilds the rendered mesh exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ppacap.messages.ppacap import ActorTruth
+from ppacap.sim.body import BodyModel, BodyShape, anny_version
+from ppacap.sim.gait import gait_pose
+from ppacap.sim.path import ActorPath, ActorState, SegmentKind, stride_length_m
+from ppacap.transforms import make_transform, matrix_from_quat, pose_from_transform, quat_from_yaw, transform_from_pose
+
+
+@dataclass
+class ActorFrame:
+    """The actor at one instant, in the world frame."""
+
+    stamp_ns: int
+    state: ActorState
+    world_from_actor: np.ndarray
+    rotvecs: np.ndarray
+    vertices_m: np.ndarray
+    keypoints_m: np.ndarray
+    """The 17 COCO keypoints (17, 3)."""
+
+    def truth(self, shape: BodyShape) -> ActorTruth:
+        return ActorTruth(
+            stamp_ns=self.stamp_ns,
+            model="anny",
+            model_version=anny_version(),
+            shape=shape.as_named_values(),
+            world_from_actor=pose_from_transform(self.world_from_actor),
+            speed_mps=self.state.speed_mps,
+            gait_phase=self.state.gait_phase,
+            pose_params=self.rotvecs.ravel().tolist(),
+        )
+
+
+def _to_world(world_from_actor: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ world_from_actor[:3, :3].T + world_from_actor[:3, 3]
+
+
+class Actor:
+    """Poses the body along the path; ``frames`` batches the model for speed."""
+
+    def __init__(self, path: ActorPath, body: BodyModel) -> None:
+        self.path = path
+        self.body = body
+
+    def frames(self, stamps_ns: list[int]) -> list[ActorFrame]:
+        states = [self.path.state(stamp / 1e9) for stamp in stamps_ns]
+        poses = []
+        for state in states:
+            walking = state.kind is SegmentKind.WALK
+            stride = stride_length_m(state.speed_mps, self.body.leg_length_m) if walking else 0.0
+            poses.append(
+                gait_pose(
+                    state.gait_phase,
+                    stride_m=stride,
+                    leg_m=self.body.leg_length_m,
+                    stepping=state.kind is SegmentKind.TURN,
+                )
+            )
+        vertices, keypoints = self.body.pose(np.stack([p.rotvecs for p in poses]))
+        frames = []
+        for i, (stamp, state, pose) in enumerate(zip(stamps_ns, states, poses)):
+            world_from_actor = make_transform(
+                matrix_from_quat(quat_from_yaw(state.yaw_rad)), [state.xy_m[0], state.xy_m[1], pose.hip_drop_m]
+            )
+            frames.append(
+                ActorFrame(
+                    stamp_ns=stamp,
+                    state=state,
+                    world_from_actor=world_from_actor,
+                    rotvecs=pose.rotvecs,
+                    vertices_m=_to_world(world_from_actor, vertices[i]),
+                    keypoints_m=_to_world(world_from_actor, keypoints[i]),
+                )
+            )
+        return frames
+
+
+def regenerate(truth: ActorTruth, body: BodyModel | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame vertices (V, 3) and triangles (F, 3) of the mesh an ActorTruth describes."""
+    shape = BodyShape.from_named_values(truth.shape)
+    if body is None or body.shape != shape:
+        body = BodyModel(shape)
+    rotvecs = np.asarray(truth.pose_params).reshape(1, -1, 3)
+    vertices, _ = body.pose(rotvecs)
+    return _to_world(transform_from_pose(truth.world_from_actor), vertices[0]), body.triangles

@@ -1,0 +1,160 @@
+"""The simulated actor's body: the anny parametric human model, posed by the gait, in the actor frame.
+
+anny (NAVER LABS, Apache-2.0) ships its mesh (13,718 vertices, 27,420 triangles), a 104-bone rig
+and a COCO keypoint regressor. Its first use on a machine builds a cache (minutes); after that
+the model loads in seconds. ppacap loads it once per process (``anny_model``).
+
+Frames: anny's rest frame has x to the actor's left, y backwards, z up, origin at the pelvis.
+The actor frame (docs/conventions.md) has x forward, y left, z up, origin on the ground below the
+pelvis: ``actor_from_anny`` is a yaw of +90 degrees plus the rest pelvis height.
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ppacap.messages.ppacap import COCO_KEYPOINTS, NamedValue
+from ppacap.sim.gait import DRIVEN_BONES
+
+PHENOTYPES = ("gender", "age", "muscle", "weight", "height", "proportions")
+ACTOR_FROM_ANNY_ROTATION = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+@functools.cache
+def anny_model():
+    """The anny model (float64, local-ref pose parameters), loaded once per process."""
+    import torch
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import anny
+
+        model = anny.Anny()
+    model.requires_grad_(False)
+    torch.set_grad_enabled(False)
+    return model
+
+
+def anny_version() -> str:
+    import importlib.metadata
+
+    return importlib.metadata.version("anny")
+
+
+@dataclass(frozen=True)
+class BodyShape:
+    """anny phenotype parameters, each in [0, 1] (0.5 is the model's average)."""
+
+    gender: float = 0.5
+    age: float = 0.5
+    muscle: float = 0.5
+    weight: float = 0.5
+    height: float = 0.5
+    proportions: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in PHENOTYPES:
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"body shape {name}={value} is outside [0, 1]")
+
+    def as_named_values(self) -> list[NamedValue]:
+        return [NamedValue(name=name, value=getattr(self, name)) for name in PHENOTYPES]
+
+    @classmethod
+    def from_named_values(cls, values: list[NamedValue]) -> BodyShape:
+        return cls(**{v.name: v.value for v in values})
+
+
+# Garment of each bone's skin (by bone-name prefix), for vertex colors.
+_SKIN, _SHIRT, _TROUSERS, _SHOES, _HAIR = (225, 180, 150), (40, 90, 170), (55, 55, 65), (30, 25, 20), (60, 40, 25)
+_GARMENTS = (
+    (("toe", "foot"), _SHOES),
+    (("pelvis", "upperleg", "lowerleg"), _TROUSERS),
+    (("spine", "clavicle", "shoulder", "upperarm", "breast", "root"), _SHIRT),
+    (("head", "eye", "neck", "lowerarm", "wrist", "finger", "metacarpal"), _SKIN),
+)
+
+
+@dataclass
+class BodyModel:
+    """anny for one body shape: posed meshes, keypoints and vertex colors in the actor frame."""
+
+    shape: BodyShape = field(default_factory=BodyShape)
+    color_seed: int = 0
+
+    def __post_init__(self) -> None:
+        import torch
+
+        model = anny_model()
+        self._model = model
+        self._torch = torch
+        self._bone_index = [model.bone_labels.index(name) for name in DRIVEN_BONES]
+        self._phenotypes = {name: torch.tensor([getattr(self.shape, name)], dtype=model.dtype) for name in PHENOTYPES}
+        self.triangles = model.get_triangular_faces().numpy().astype(np.int64)
+        import anny
+
+        self._keypoints = anny.KeypointsRegressor.coco(model, labels=list(COCO_KEYPOINTS))
+        rest = model(phenotype_kwargs=self._phenotypes)
+        rest_vertices = rest["vertices"][0].numpy()
+        heads = rest["bone_poses"][0, :, :3, 3].numpy()
+        labels = model.bone_labels
+        self.ground_offset_m = float(-rest_vertices[:, 2].min())
+        """Height of anny's origin (the pelvis) above the ground when standing."""
+        hip, ankle = heads[labels.index("upperleg01.L")], heads[labels.index("foot.L")]
+        self.leg_length_m = float(np.hypot(hip[1] - ankle[1], hip[2] - ankle[2]))
+        """Hip-to-ankle distance in the sagittal plane, the gait's pendulum length."""
+        self.height_m = float(rest_vertices[:, 2].max() + self.ground_offset_m)
+        self.vertex_colors = self._colors(rest_vertices)
+
+    def _colors(self, rest_vertices: np.ndarray) -> np.ndarray:
+        """(V, 3) uint8: garment by dominant bone, with stripes and seeded noise as texture."""
+        model = self._model
+        dominant = model.vertex_bone_indices.numpy()[np.arange(len(rest_vertices)), model.vertex_bone_weights.numpy().argmax(1)]
+        labels = model.bone_labels
+        palette = np.array([_SKIN] * len(labels), dtype=np.float64)
+        for index, label in enumerate(labels):
+            for prefixes, color in _GARMENTS:
+                if label.startswith(prefixes):
+                    palette[index] = color
+                    break
+        colors = palette[dominant]
+        z = rest_vertices[:, 2]
+        shirt = np.all(colors == _SHIRT, axis=1)
+        colors[shirt] = np.where((np.floor(z[shirt] / 0.05) % 2)[:, None] > 0, colors[shirt], [220, 220, 225])
+        top = z > rest_vertices[:, 2].max() - 0.09
+        back_of_head = top & (rest_vertices[:, 1] > -0.05)
+        colors[back_of_head] = _HAIR
+        rng = np.random.default_rng(self.color_seed)
+        colors += rng.normal(0.0, 10.0, colors.shape)
+        return np.clip(colors, 0, 255).astype(np.uint8)
+
+    def _anny_vertices(self, rotvecs: np.ndarray) -> tuple:
+        torch = self._torch
+        model = self._model
+        rotvecs = np.asarray(rotvecs, dtype=np.float64).reshape(-1, len(DRIVEN_BONES), 3)
+        batch = len(rotvecs)
+        import roma
+
+        transforms = torch.eye(4, dtype=model.dtype).repeat(batch, model.bone_count, 1, 1)
+        transforms[:, self._bone_index, :3, :3] = roma.rotvec_to_rotmat(torch.from_numpy(rotvecs))
+        phenotypes = {k: v.expand(batch) for k, v in self._phenotypes.items()}
+        output = model(pose_parameters=transforms, phenotype_kwargs=phenotypes)
+        return output["vertices"].numpy(), self._keypoints(output).numpy()
+
+    def pose(self, rotvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Actor-frame vertices (B, V, 3) and COCO keypoints (B, 17, 3) for rotation vectors (B, J, 3)."""
+        vertices, keypoints = self._anny_vertices(rotvecs)
+        offset = np.array([0.0, 0.0, self.ground_offset_m])
+        return vertices @ ACTOR_FROM_ANNY_ROTATION.T + offset, keypoints @ ACTOR_FROM_ANNY_ROTATION.T + offset
+
+
+def triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Unit outward normals (F, 3) of a mesh's triangles (counter-clockwise winding)."""
+    a, b, c = (vertices[triangles[:, i]] for i in range(3))
+    normals = np.cross(b - a, c - a)
+    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-15)

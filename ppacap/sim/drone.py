@@ -1,0 +1,129 @@
+"""A kinematic multirotor with a pitch gimbal, behind the drone interface every backend implements.
+
+Setpoints in (a position and a point for the camera to look at), state out. The simulated drone
+tracks the position with velocity and acceleration limits, yaws towards the look-at point at a
+limited rate, and points its gimbal at it; the reported pose can carry localization noise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from ppacap.messages.foxglove import Vector3
+from ppacap.messages.ppacap import DroneSource, DroneState
+from ppacap.transforms import make_transform, matrix_from_quat, pose_from_transform, quat_from_yaw, wrap_angle
+
+CAMERA_OFFSET_M = np.array([0.10, 0.0, -0.05])
+"""Gimbal position in the drone body frame (FLU)."""
+GIMBAL_PITCH_LIMITS_RAD = (math.radians(-30.0), math.radians(90.0))
+"""Camera pitch below the horizon: from 30 degrees up to straight down."""
+
+# Optical frame (x right, y down, z forward) of a level camera looking along body +x.
+_BODY_FROM_LEVEL_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """Where the drone should be and what its camera should look at, world frame."""
+
+    position_m: np.ndarray
+    look_at_m: np.ndarray
+
+
+class DroneInterface(Protocol):
+    """What the flight loop needs from any drone: the simulator here, MAVLink for real vehicles."""
+
+    def send_setpoint(self, setpoint: Setpoint) -> None: ...
+
+    def state(self, stamp_ns: int) -> DroneState: ...
+
+
+def drone_from_camera(gimbal_pitch_rad: float) -> np.ndarray:
+    """4x4 transform of the optical camera frame in the body frame for a gimbal pitch (down > 0)."""
+    c, s = math.cos(gimbal_pitch_rad), math.sin(gimbal_pitch_rad)
+    pitch_down = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # about body +y
+    return make_transform(pitch_down @ _BODY_FROM_LEVEL_OPTICAL, CAMERA_OFFSET_M)
+
+
+@dataclass(frozen=True)
+class DroneLimits:
+    max_speed_mps: float = 3.0
+    max_accel_mps2: float = 2.5
+    max_yaw_rate_radps: float = math.radians(90.0)
+    position_gain_per_s: float = 1.2
+
+
+@dataclass
+class SimDrone:
+    """The built-in kinematic drone. ``advance(dt)`` integrates it towards the last setpoint."""
+
+    position_m: np.ndarray
+    yaw_rad: float = 0.0
+    limits: DroneLimits = field(default_factory=DroneLimits)
+    localization_sigma_m: float = 0.0
+    seed: int = 0
+    velocity_mps: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    gimbal_pitch_rad: float = 0.0
+    _setpoint: Setpoint | None = None
+
+    def __post_init__(self) -> None:
+        self.position_m = np.asarray(self.position_m, dtype=float)
+        self._rng = np.random.default_rng(self.seed)
+
+    def send_setpoint(self, setpoint: Setpoint) -> None:
+        self._setpoint = setpoint
+
+    def advance(self, dt_s: float) -> None:
+        if self._setpoint is None or dt_s <= 0:
+            return
+        limits = self.limits
+        desired = limits.position_gain_per_s * (self._setpoint.position_m - self.position_m)
+        speed = np.linalg.norm(desired)
+        if speed > limits.max_speed_mps:
+            desired *= limits.max_speed_mps / speed
+        change = desired - self.velocity_mps
+        max_change = limits.max_accel_mps2 * dt_s
+        if np.linalg.norm(change) > max_change:
+            change *= max_change / np.linalg.norm(change)
+        previous = self.velocity_mps
+        self.velocity_mps = previous + change
+        self.position_m = self.position_m + 0.5 * (previous + self.velocity_mps) * dt_s
+        view = self._setpoint.look_at_m - self.position_m
+        if np.hypot(view[0], view[1]) > 1e-6:
+            yaw_error = float(wrap_angle(math.atan2(view[1], view[0]) - self.yaw_rad))
+            max_turn = limits.max_yaw_rate_radps * dt_s
+            self.yaw_rad = float(wrap_angle(self.yaw_rad + max(-max_turn, min(max_turn, yaw_error))))
+        self.gimbal_pitch_rad = self.pitch_towards(self._setpoint.look_at_m)
+
+    def pitch_towards(self, target_m: np.ndarray) -> float:
+        """The gimbal pitch that aims the camera's optical axis at a target (limits applied)."""
+        camera_m = self.world_from_drone()[:3, :3] @ CAMERA_OFFSET_M + self.position_m
+        view = np.asarray(target_m) - camera_m
+        pitch = math.atan2(-view[2], math.hypot(view[0], view[1]))
+        return min(max(pitch, GIMBAL_PITCH_LIMITS_RAD[0]), GIMBAL_PITCH_LIMITS_RAD[1])
+
+    def world_from_drone(self) -> np.ndarray:
+        """The true pose (4x4); the simulator renders from it."""
+        return make_transform(matrix_from_quat(quat_from_yaw(self.yaw_rad)), self.position_m)
+
+    def world_from_camera(self) -> np.ndarray:
+        return self.world_from_drone() @ drone_from_camera(self.gimbal_pitch_rad)
+
+    def state(self, stamp_ns: int) -> DroneState:
+        """The reported state: the true pose plus localization noise, if configured."""
+        reported = self.world_from_drone()
+        if self.localization_sigma_m > 0:
+            reported[:3, 3] += self._rng.normal(0.0, self.localization_sigma_m, 3)
+        vx, vy, vz = (float(v) for v in self.velocity_mps)
+        return DroneState(
+            stamp_ns=stamp_ns,
+            pose=pose_from_transform(reported),
+            velocity_mps=Vector3(x=vx, y=vy, z=vz),
+            gimbal_pitch_rad=self.gimbal_pitch_rad,
+            source=DroneSource.SIM,
+            mode="sim",
+        )
