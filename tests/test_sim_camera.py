@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from ppacap.sim.camera import CameraPreset, CameraSpec, StereoDepthNoise, render
+from ppacap.sim.camera import CameraPreset, CameraSpec, NoiseSampler, StereoDepthNoise, render
 from ppacap.transforms import look_at_rotation, make_transform
 
 SPEC = CameraPreset.D435.spec()
@@ -62,7 +62,7 @@ def test_stereo_noise_grows_with_the_square_of_range():
     rng = np.random.default_rng(0)
     sigmas = []
     for depth in (1.0, 2.0, 4.0):
-        samples = noise.apply(np.full(20000, depth), SPEC.focal_px, rng)
+        samples = noise.sample(np.full(20000, depth), SPEC.focal_px, rng)
         sigmas.append(samples.std())
     assert sigmas[1] / sigmas[0] == pytest.approx(4.0, rel=0.05)
     assert sigmas[2] / sigmas[1] == pytest.approx(4.0, rel=0.05)
@@ -72,9 +72,21 @@ def test_stereo_noise_grows_with_the_square_of_range():
 def test_stereo_noise_drops_out_of_range_and_random_pixels():
     noise = StereoDepthNoise(dropout=0.1)
     depth = np.concatenate([np.full(10000, 3.0), np.full(100, 0.1), np.full(100, 12.0)])
-    noisy = noise.apply(depth, SPEC.focal_px, np.random.default_rng(1))
+    noisy = noise.sample(depth, SPEC.focal_px, np.random.default_rng(1))
     assert np.all(noisy[10000:] == 0)
     assert (noisy[:10000] == 0).mean() == pytest.approx(0.1, abs=0.02)
+
+
+def test_pooled_noise_has_the_per_pixel_distribution_of_fresh_noise():
+    noise = StereoDepthNoise(dropout=0.05)
+    sampler = NoiseSampler(noise, (120, 160), seed=3)
+    depth = np.full((120, 160), 3.0, dtype=np.float32)
+    frames = np.stack([sampler.apply(depth, SPEC.focal_px) for _ in range(20)])
+    kept = frames[frames > 0] - 3.0
+    assert (frames == 0).mean() == pytest.approx(0.05, abs=0.01)
+    assert kept.std() == pytest.approx(float(noise.sigma_m(np.float32(3.0), SPEC.focal_px)), rel=0.03)
+    assert abs(kept.mean()) < 0.002
+    assert not np.array_equal(frames[0], frames[1])
 
 
 def test_rendering_is_aligned_and_shows_sky_and_ground():

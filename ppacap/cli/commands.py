@@ -160,7 +160,6 @@ def _later(name: str, issue: str, summary: str) -> None:
     app.command(name, context_settings={"ignore_unknown_options": True, "allow_extra_args": True})(command)
 
 
-_later("fly", "the simulator and live-loop issues", "Fly the drone (built-in simulator by default, MAVLink for real vehicles) and record flight.mcap.")
 _later("detect", "the perception issue", "Detect the actor (box and 17 COCO keypoints) in every color frame.")
 _later("heading", "the perception issue", "Estimate the actor's heading from 2D keypoints with the MLP.")
 _later("track", "the perception issue", "Track the actor's ground-plane pose with a Kalman filter.")
@@ -171,3 +170,57 @@ _later("train-heading", "the perception issue", "Train the heading MLP on simula
 
 for _stage in STAGES.values():
     _add_stage_command(_stage)
+
+
+_FLY_NAMES = {"duration_s": "--duration"}
+
+
+def fly(**values: Any) -> None:
+    from ppacap.sim.flight import FlightParams, simulate_flight
+
+    params = build_params(FlightParams, values, names=_FLY_NAMES)
+    out: Path = values["out"]
+    stderr.print("loading the anny body model (its first use on a machine builds a cache: a few minutes)")
+    with Progress(
+        TextColumn("flying"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"), TimeRemainingColumn(),
+        console=stderr, transient=True, disable=not stderr.is_terminal,
+    ) as progress:  # fmt: skip
+        task = progress.add_task("fly", total=None)
+        summary = simulate_flight(
+            params,
+            out,
+            realtime=values["realtime"],
+            on_progress=lambda done, total: progress.update(task, completed=done, total=total),
+        )
+    typer.echo(
+        f"wrote {summary.path}: {summary.frames} frames, {summary.sim_duration_s:.1f} s simulated in "
+        f"{summary.wall_s:.1f} s ({summary.realtime_factor:.1f}x real time); actor in view in "
+        f"{summary.actor_in_view:.0%} of frames, closest approach {summary.min_distance_m:.2f} m"
+    )
+
+
+def _fly_parameters() -> list[inspect.Parameter]:
+    from ppacap.sim.flight import FlightParams
+
+    out = inspect.Parameter(
+        "out",
+        inspect.Parameter.KEYWORD_ONLY,
+        annotation=Annotated[Path, typer.Option("--out", "-o", help="Recording to write.")],
+        default=Path("flight.mcap"),
+    )
+    realtime = inspect.Parameter(
+        "realtime",
+        inspect.Parameter.KEYWORD_ONLY,
+        annotation=Annotated[bool, typer.Option("--realtime", help="Pace the simulation to the wall clock.")],
+        default=False,
+    )
+    return [out, *params_signature(FlightParams, names=_FLY_NAMES), realtime]
+
+
+fly.__doc__ = """Fly the drone around a walking actor and record flight.mcap.
+
+The built-in simulator is the default: an anny body walking a scenario path, a kinematic drone
+following it at a fixed distance while circling slowly, and a ray-cast RGB-D camera. Every frame
+is written with the foundation's topics (color, depth, mask, calibration, transforms, drone
+state, actor ground truth, a mesh preview) and opens in Foxglove."""
+app.command("fly")(with_signature(fly, _fly_parameters()))

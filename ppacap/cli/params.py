@@ -30,12 +30,17 @@ def option_name(field: str) -> str:
     return "--" + field.replace("_", "-")
 
 
-def params_signature(model: type[Params]) -> list[inspect.Parameter]:
-    """Keyword-only typer options, one per field, with the field's description as help."""
+def params_signature(model: type[Params], *, names: dict[str, str] | None = None) -> list[inspect.Parameter]:
+    """Keyword-only typer options, one per field, with the field's description as help.
+
+    ``names`` overrides the option of a field (``{"duration_s": "--duration"}``).
+    """
     parameters = []
+    names = names or {}
     for name, info in model.model_fields.items():
         default = info.get_default(call_default_factory=True)
-        option = typer.Option(option_name(name), help=info.description, show_default=default not in (None, []))
+        flag = names.get(name, option_name(name))
+        option = typer.Option(flag, help=info.description, show_default=default not in (None, []))
         parameters.append(
             inspect.Parameter(
                 name,
@@ -47,13 +52,15 @@ def params_signature(model: type[Params]) -> list[inspect.Parameter]:
     return parameters
 
 
-def build_params(model: type[Params], values: dict[str, Any]) -> Params:
+def build_params(model: type[Params], values: dict[str, Any], *, names: dict[str, str] | None = None) -> Params:
     """Validate CLI values into the model; a bad value is a user error naming its option."""
+    names = names or {}
     try:
         return model.model_validate({name: values[name] for name in model.model_fields})
     except ValidationError as exc:
         problems = "; ".join(
-            f"{option_name(str(err['loc'][0])) if err['loc'] else 'params'}: {err['msg']}" for err in exc.errors()
+            f"{names.get(str(err['loc'][0]), option_name(str(err['loc'][0]))) if err['loc'] else 'params'}: {err['msg']}"
+            for err in exc.errors()
         )
         raise PpacapError(problems) from None
 

@@ -10,10 +10,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ppacap.messages.foxglove import Pose
 from ppacap.messages.ppacap import ActorTruth
 from ppacap.sim.body import BodyModel, BodyShape, anny_version
 from ppacap.sim.gait import gait_pose
-from ppacap.sim.path import ActorPath, ActorState, SegmentKind, stride_length_m
+from ppacap.sim.path import ActorPath, ActorState, SegmentKind
 from ppacap.transforms import make_transform, matrix_from_quat, pose_from_transform, quat_from_yaw, transform_from_pose
 
 
@@ -23,6 +24,8 @@ class ActorFrame:
 
     stamp_ns: int
     state: ActorState
+    root: Pose
+    """world_from_actor as recorded; ``world_from_actor`` is derived from it."""
     world_from_actor: np.ndarray
     rotvecs: np.ndarray
     vertices_m: np.ndarray
@@ -35,7 +38,7 @@ class ActorFrame:
             model="anny",
             model_version=anny_version(),
             shape=shape.as_named_values(),
-            world_from_actor=pose_from_transform(self.world_from_actor),
+            world_from_actor=self.root,
             speed_mps=self.state.speed_mps,
             gait_phase=self.state.gait_phase,
             pose_params=self.rotvecs.ravel().tolist(),
@@ -57,12 +60,10 @@ class Actor:
         states = [self.path.state(stamp / 1e9) for stamp in stamps_ns]
         poses = []
         for state in states:
-            walking = state.kind is SegmentKind.WALK
-            stride = stride_length_m(state.speed_mps, self.body.leg_length_m) if walking else 0.0
             poses.append(
                 gait_pose(
                     state.gait_phase,
-                    stride_m=stride,
+                    stride_m=state.stride_m,
                     leg_m=self.body.leg_length_m,
                     stepping=state.kind is SegmentKind.TURN,
                 )
@@ -70,13 +71,16 @@ class Actor:
         vertices, keypoints = self.body.pose(np.stack([p.rotvecs for p in poses]))
         frames = []
         for i, (stamp, state, pose) in enumerate(zip(stamps_ns, states, poses)):
-            world_from_actor = make_transform(
-                matrix_from_quat(quat_from_yaw(state.yaw_rad)), [state.xy_m[0], state.xy_m[1], pose.hip_drop_m]
+            # Through the message representation, so that regenerate() reproduces it bit for bit.
+            root = pose_from_transform(
+                make_transform(matrix_from_quat(quat_from_yaw(state.yaw_rad)), [state.xy_m[0], state.xy_m[1], pose.hip_drop_m])
             )
+            world_from_actor = transform_from_pose(root)
             frames.append(
                 ActorFrame(
                     stamp_ns=stamp,
                     state=state,
+                    root=root,
                     world_from_actor=world_from_actor,
                     rotvecs=pose.rotvecs,
                     vertices_m=_to_world(world_from_actor, vertices[i]),

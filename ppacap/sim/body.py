@@ -22,6 +22,8 @@ from ppacap.sim.gait import DRIVEN_BONES
 
 PHENOTYPES = ("gender", "age", "muscle", "weight", "height", "proportions")
 ACTOR_FROM_ANNY_ROTATION = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+POSE_BATCH = 8
+"""Poses per model evaluation: batching makes anny about 4x cheaper per pose than one at a time."""
 
 
 @functools.cache
@@ -39,6 +41,7 @@ def anny_model():
     return model
 
 
+@functools.cache
 def anny_version() -> str:
     import importlib.metadata
 
@@ -110,6 +113,23 @@ class BodyModel:
         """Hip-to-ankle distance in the sagittal plane, the gait's pendulum length."""
         self.height_m = float(rest_vertices[:, 2].max() + self.ground_offset_m)
         self.vertex_colors = self._colors(rest_vertices)
+        self.preview_vertex_index, self.preview_triangles = self._preview(rest_vertices)
+
+    def _preview(self, rest_vertices: np.ndarray, triangles: int = 3000) -> tuple[np.ndarray, np.ndarray]:
+        """A decimated copy of the mesh for viewing, as indices into the full mesh's vertices.
+
+        Decimating once at rest and reusing the topology makes a posed preview a plain gather.
+        """
+        from ppacap.o3d import open3d
+
+        o3d = open3d()
+        mesh = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(rest_vertices), o3d.utility.Vector3iVector(self.triangles.astype(np.int32))
+        )
+        small = mesh.simplify_quadric_decimation(triangles)
+        tree = o3d.geometry.KDTreeFlann(mesh)
+        nearest = np.array([tree.search_knn_vector_3d(point, 1)[1][0] for point in np.asarray(small.vertices)])
+        return nearest.astype(np.int64), np.asarray(small.triangles).astype(np.int64)
 
     def _colors(self, rest_vertices: np.ndarray) -> np.ndarray:
         """(V, 3) uint8: garment by dominant bone, with stripes and seeded noise as texture."""
@@ -136,7 +156,6 @@ class BodyModel:
     def _anny_vertices(self, rotvecs: np.ndarray) -> tuple:
         torch = self._torch
         model = self._model
-        rotvecs = np.asarray(rotvecs, dtype=np.float64).reshape(-1, len(DRIVEN_BONES), 3)
         batch = len(rotvecs)
         import roma
 
@@ -147,8 +166,21 @@ class BodyModel:
         return output["vertices"].numpy(), self._keypoints(output).numpy()
 
     def pose(self, rotvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Actor-frame vertices (B, V, 3) and COCO keypoints (B, 17, 3) for rotation vectors (B, J, 3)."""
-        vertices, keypoints = self._anny_vertices(rotvecs)
+        """Actor-frame vertices (B, V, 3) and COCO keypoints (B, 17, 3) for rotation vectors (B, J, 3).
+
+        The model always runs on batches of exactly POSE_BATCH poses (padded), because its
+        results change in the last bits with the batch size; this way a pose gives the same
+        mesh bit for bit whether it was posed alone (``regenerate``) or with others.
+        """
+        rotvecs = np.asarray(rotvecs, dtype=np.float64).reshape(-1, len(DRIVEN_BONES), 3)
+        parts = []
+        for start in range(0, len(rotvecs), POSE_BATCH):
+            batch = rotvecs[start : start + POSE_BATCH]
+            padded = np.concatenate([batch, np.repeat(batch[-1:], POSE_BATCH - len(batch), axis=0)])
+            vertices, keypoints = self._anny_vertices(padded)
+            parts.append((vertices[: len(batch)], keypoints[: len(batch)]))
+        vertices = np.concatenate([p[0] for p in parts])
+        keypoints = np.concatenate([p[1] for p in parts])
         offset = np.array([0.0, 0.0, self.ground_offset_m])
         return vertices @ ACTOR_FROM_ANNY_ROTATION.T + offset, keypoints @ ACTOR_FROM_ANNY_ROTATION.T + offset
 

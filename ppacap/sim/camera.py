@@ -37,13 +37,43 @@ class StereoDepthNoise:
     dropout: float = 0.01
 
     def sigma_m(self, depth_m: np.ndarray, focal_px: float) -> np.ndarray:
-        return depth_m**2 * self.subpixel / (focal_px * self.baseline_m)
+        return depth_m * depth_m * np.float32(self.subpixel / (focal_px * self.baseline_m))
 
-    def apply(self, depth_m: np.ndarray, focal_px: float, rng: np.random.Generator) -> np.ndarray:
-        """Noisy depth; dropped readings are 0."""
-        noisy = depth_m + rng.standard_normal(depth_m.shape) * self.sigma_m(depth_m, focal_px)
-        keep = (depth_m >= self.min_range_m) & (depth_m <= self.max_range_m) & (rng.random(depth_m.shape) >= self.dropout)
-        return np.where(keep & (depth_m > 0), noisy, 0.0)
+    def apply(self, depth_m: np.ndarray, focal_px: float, normal: np.ndarray, uniform: np.ndarray) -> np.ndarray:
+        """Noisy depth (float32, 0 = dropped) from standard-normal and uniform samples shaped like it."""
+        depth = np.asarray(depth_m, dtype=np.float32)
+        keep = (depth >= self.min_range_m) & (depth <= self.max_range_m) & (uniform >= self.dropout)
+        return np.where(keep, depth + normal * self.sigma_m(depth, focal_px), np.float32(0.0))
+
+    def sample(self, depth_m: np.ndarray, focal_px: float, rng: np.random.Generator) -> np.ndarray:
+        """Noisy depth with fresh samples from ``rng``."""
+        shape = np.shape(depth_m)
+        return self.apply(depth_m, focal_px, rng.standard_normal(shape, dtype=np.float32), rng.random(shape, dtype=np.float32))
+
+
+class NoiseSampler:
+    """Stereo depth noise for a stream of frames, drawn from a seeded pool.
+
+    Drawing 300k normal and uniform samples per frame costs about 5 ms here, a sixth of a
+    simulated frame. The pool holds ``frames`` frames' worth of independent samples; each frame
+    reads a window at a random offset. Every pixel's noise is N(0, sigma(z)^2) and neighbouring
+    pixels are independent; successive frames reuse pool values at other pixels, which no
+    consumer of a single frame can tell apart from fresh draws.
+    """
+
+    def __init__(self, noise: StereoDepthNoise, shape: tuple[int, int], seed: int, *, frames: int = 8) -> None:
+        self.noise = noise
+        self._shape = shape
+        self._size = shape[0] * shape[1]
+        self._rng = np.random.default_rng(seed)
+        self._normal = self._rng.standard_normal(self._size * (frames + 1), dtype=np.float32)
+        self._uniform = self._rng.random(self._size * (frames + 1), dtype=np.float32)
+
+    def apply(self, depth_m: np.ndarray, focal_px: float) -> np.ndarray:
+        start = int(self._rng.integers(0, len(self._normal) - self._size))
+        window = slice(start, start + self._size)
+        normal = self._normal[window].reshape(self._shape)
+        return self.noise.apply(depth_m, focal_px, normal, self._uniform[window].reshape(self._shape))
 
 
 @dataclass(frozen=True)
@@ -83,22 +113,31 @@ class CameraSpec:
         )
 
     def rays_camera(self) -> np.ndarray:
-        """Unit ray directions (H, W, 3) in the optical frame through every pixel centre."""
+        """Unit ray directions (3, H, W), float32, in the optical frame through every pixel centre.
+
+        Component-major, so each of x, y, z is one contiguous image for vectorized arithmetic.
+        """
         u, v = np.meshgrid(np.arange(self.width_px) + 0.5, np.arange(self.height_px) + 0.5)
         k = self.intrinsics
-        rays = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], -1)
-        return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+        rays = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)])
+        return np.ascontiguousarray(rays / np.linalg.norm(rays, axis=0), dtype=np.float32)
 
 
 class CameraPreset(str, Enum):
     D435 = "d435"
+    """RealSense D435 at 640x480, 15 Hz (the paper's onboard setting), stereo depth noise."""
+    D435_424 = "d435-424x240"
+    """The D435's 424x240 mode: same optics and noise, a quarter of the pixels."""
     PAPER = "paper"
+    """The paper's simulator: 1920x1080, 90 degree field of view, exact depth."""
 
     def spec(self) -> CameraSpec:
+        # 69.4 degrees is the D435 color sensor's horizontal field of view; at 4:3 with square
+        # pixels the vertical one is about 54.5 degrees (42.5 is the 16:9 modes').
         if self is CameraPreset.D435:
-            # 69.4 degrees is the D435 color sensor's horizontal field of view; at 640x480 with
-            # square pixels the vertical one is about 54.5 degrees (42.5 is the 16:9 modes').
             return CameraSpec(640, 480, math.radians(69.4), 15.0, noise=StereoDepthNoise())
+        if self is CameraPreset.D435_424:
+            return CameraSpec(424, 240, math.radians(69.4), 15.0, noise=StereoDepthNoise())
         return CameraSpec(1920, 1080, math.radians(90.0), 15.0, noise=None)
 
 
@@ -121,29 +160,144 @@ _PALETTE = np.array([[76, 99, 72], [87, 110, 83], [135, 135, 126], [146, 146, 13
 _SKY_INDEX = 4
 
 
+_GRID_OFFSET = np.float32(4 * 4096)
+"""Shifts quarter-metre cells positive so truncation floors them (valid within 4 km of the origin)."""
+
+
 def ground_index(x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
     """Palette index of the ground at world (x, y): 1 m checkers with a finer 0.25 m grid."""
-    cx = np.floor(x_m * 4).astype(np.int32)
-    cy = np.floor(y_m * 4).astype(np.int32)
+    cx = (x_m * np.float32(4) + _GRID_OFFSET).astype(np.int32)
+    cy = (y_m * np.float32(4) + _GRID_OFFSET).astype(np.int32)
     return ((((cx >> 2) + (cy >> 2)) & 1) << 1 | ((cx + cy) & 1)).astype(np.uint8)
 
 
 def _actor_roi(spec: CameraSpec, camera_from_world: np.ndarray, vertices_world: np.ndarray) -> tuple[slice, slice]:
     """Pixel rows and columns that can see the actor: its bounding box's projection, or all."""
-    full = (slice(0, spec.height_px), slice(0, spec.width_px))
     if len(vertices_world) == 0:
         return slice(0, 0), slice(0, 0)
     low, high = vertices_world.min(0), vertices_world.max(0)
-    corners = np.array([[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])])
+    corners = np.array(np.meshgrid(*zip(low, high), indexing="ij")).reshape(3, -1).T
     camera = corners @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
-    if np.any(camera[:, 2] < 0.05):
-        return full
+    if camera[:, 2].min() < 0.05:
+        return slice(0, spec.height_px), slice(0, spec.width_px)
     k = spec.intrinsics
     u = k[0, 0] * camera[:, 0] / camera[:, 2] + k[0, 2]
     v = k[1, 1] * camera[:, 1] / camera[:, 2] + k[1, 2]
-    cols = slice(int(np.clip(np.floor(u.min()) - 1, 0, spec.width_px)), int(np.clip(np.ceil(u.max()) + 1, 0, spec.width_px)))
-    rows = slice(int(np.clip(np.floor(v.min()) - 1, 0, spec.height_px)), int(np.clip(np.ceil(v.max()) + 1, 0, spec.height_px)))
-    return rows, cols
+
+    def span(low: float, high: float, size: int) -> slice:
+        return slice(min(max(math.floor(low) - 1, 0), size), min(max(math.ceil(high) + 1, 0), size))
+
+    return span(v.min(), v.max(), spec.height_px), span(u.min(), u.max(), spec.width_px)
+
+
+def _world_directions(rays_camera: np.ndarray, world_from_camera: np.ndarray, rows=slice(None), cols=slice(None)) -> tuple:
+    """World-frame ray directions (dx, dy, dz), each (h, w), of a window of the image."""
+    rotation = world_from_camera[:3, :3].astype(np.float32)
+    rx, ry, rz = (r[rows, cols] for r in rays_camera)
+    return tuple(rotation[i, 0] * rx + rotation[i, 1] * ry + rotation[i, 2] * rz for i in range(3))
+
+
+def _ground_t(eye: np.ndarray, dz: np.ndarray) -> np.ndarray:
+    """Ray parameter of the ground z = 0 (inf where the ray does not go down to it)."""
+    down = (dz < -1e-6) & (eye[2] > 0)
+    with np.errstate(divide="ignore"):
+        return np.where(down, np.float32(-eye[2]) / dz, np.float32(np.inf))
+
+
+@dataclass
+class ActorLayer:
+    """The actor's pixels in one view: a window of the image and what the actor covers in it."""
+
+    rows: slice
+    cols: slice
+    seen: np.ndarray
+    """(h, w) True where the actor is the first hit."""
+    t: np.ndarray
+    """(h, w) ray parameter of the actor hit (valid where seen)."""
+    color: np.ndarray
+    """(h, w, 3) uint8 shaded actor color (valid where seen)."""
+    triangle_id: np.ndarray
+    """(h, w) actor triangle index (valid where seen)."""
+
+    @property
+    def pixels(self) -> int:
+        return int(self.seen.sum())
+
+
+def render_actor(
+    spec: CameraSpec,
+    world_from_camera: np.ndarray,
+    vertices_world: np.ndarray,
+    triangles: np.ndarray,
+    vertex_colors: np.ndarray,
+    *,
+    rays_camera: np.ndarray,
+) -> ActorLayer:
+    """Ray-cast the actor (open3d) in the window its bounding box projects to, in front of the ground.
+
+    No ray outside that window can hit the actor, and back faces of a closed mesh are never the
+    first hit, so only front-facing triangles enter the BVH (half the build cost). The mesh must
+    be closed with counter-clockwise (outward) winding, as anny's is.
+    """
+    rows, cols = _actor_roi(spec, invert_transform(world_from_camera), vertices_world)
+    h, w = max(rows.stop - rows.start, 0), max(cols.stop - cols.start, 0)
+    empty = ActorLayer(rows, cols, np.zeros((h, w), bool), np.zeros((h, w), np.float32), np.zeros((h, w, 3), np.uint8), np.full((h, w), -1))
+    if h == 0 or w == 0:
+        return empty
+    eye = world_from_camera[:3, 3]
+    vertices32 = np.ascontiguousarray(vertices_world, dtype=np.float32)
+    a, b, c = (vertices32[triangles[:, i]] for i in range(3))
+    facing = np.einsum("ij,ij->i", np.cross(b - a, c - a), a - eye.astype(np.float32)) < 0
+    front = np.flatnonzero(facing)
+    o3d = open3d()
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices32), o3d.core.Tensor(triangles[front].astype(np.uint32)))
+    dx, dy, dz = _world_directions(rays_camera, world_from_camera, rows, cols)
+    directions = np.stack([dx.ravel(), dy.ravel(), dz.ravel()], axis=1)
+    rays = np.empty((len(directions), 6), dtype=np.float32)
+    rays[:, :3] = eye
+    rays[:, 3:] = directions
+    hits = scene.cast_rays(o3d.core.Tensor(rays))
+    t_actor = hits["t_hit"].numpy()
+    seen = np.isfinite(t_actor) & (t_actor < _ground_t(eye, dz).ravel())
+    if not seen.any():
+        return empty
+    primitive = front[hits["primitive_ids"].numpy().astype(np.int64)[seen]]
+    uv = hits["primitive_uvs"].numpy()[seen]
+    weights = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
+    albedo = np.einsum("nk,nkc->nc", weights, vertex_colors[triangles[primitive]].astype(np.float32))
+    ray = directions[seen]
+    normals = hits["primitive_normals"].numpy()[seen]
+    normals *= np.where((normals * ray).sum(1, keepdims=True) > 0, -1.0, 1.0).astype(np.float32)
+    light = np.array([0.0, 0.0, 1.5], dtype=np.float32) - ray  # from above, behind the camera
+    light /= np.linalg.norm(light, axis=1, keepdims=True)
+    shade = 0.35 + 0.65 * np.clip((normals * light).sum(1, keepdims=True), 0.0, 1.0)
+    color = np.zeros((h * w, 3), np.uint8)
+    color[seen] = np.clip(albedo * shade, 0, 255).astype(np.uint8)
+    triangle_id = np.full(h * w, -1, dtype=np.int64)
+    triangle_id[seen] = primitive
+    return ActorLayer(rows, cols, seen.reshape(h, w), t_actor.reshape(h, w), color.reshape(h, w, 3), triangle_id.reshape(h, w))
+
+
+def compose(spec: CameraSpec, world_from_camera: np.ndarray, actor: ActorLayer, *, rays_camera: np.ndarray) -> RenderOutput:
+    """The full view: ground (intersected analytically for every pixel) and sky, with the actor on top."""
+    height, width = rays_camera.shape[1:]
+    eye = world_from_camera[:3, 3]
+    dx, dy, dz = _world_directions(rays_camera, world_from_camera)
+    t_hit = _ground_t(eye, dz)
+    down = np.isfinite(t_hit)
+    t_plane = np.where(down, t_hit, np.float32(0))
+    index = ground_index(np.float32(eye[0]) + t_plane * dx, np.float32(eye[1]) + t_plane * dy)
+    color = np.take(_PALETTE, np.where(down, index, np.uint8(_SKY_INDEX)), axis=0)
+    mask = np.zeros((height, width), dtype=bool)
+    triangle_id = np.full((height, width), -1, dtype=np.int64)
+    window = (actor.rows, actor.cols)
+    mask[window] = actor.seen
+    color[window][actor.seen] = actor.color[actor.seen]
+    t_hit[window][actor.seen] = actor.t[actor.seen]
+    triangle_id[window][actor.seen] = actor.triangle_id[actor.seen]
+    depth = np.where(down | mask, t_hit * rays_camera[2], np.float32(0.0))
+    return RenderOutput(color=color, depth_m=depth, mask=mask, triangle_id=triangle_id)
 
 
 def render(
@@ -155,71 +309,7 @@ def render(
     *,
     rays_camera: np.ndarray | None = None,
 ) -> RenderOutput:
-    """Render the actor mesh (V, 3) / (F, 3) with vertex colors (V, 3) uint8 over the ground z = 0.
-
-    The ground is intersected analytically for every pixel; the actor is ray cast (open3d) only
-    for the pixels inside its bounding box's projection, since no other ray can hit it.
-    """
+    """Render the actor mesh (V, 3) / (F, 3) with vertex colors (V, 3) uint8 over the ground z = 0."""
     rays_camera = spec.rays_camera() if rays_camera is None else rays_camera
-    height, width = rays_camera.shape[:2]
-    rotation = world_from_camera[:3, :3].astype(np.float32)
-    eye = world_from_camera[:3, 3]
-    directions = rays_camera.astype(np.float32) @ rotation.T  # (H, W, 3)
-    depth_per_t = rays_camera[..., 2]
-
-    down = (directions[..., 2] < -1e-6) & (eye[2] > 0)
-    with np.errstate(divide="ignore"):
-        t_ground = np.where(down, np.float32(-eye[2]) / directions[..., 2], np.float32(np.inf))
-    t_plane = np.where(down, t_ground, np.float32(0))
-    index = ground_index(eye[0] + t_plane * directions[..., 0], eye[1] + t_plane * directions[..., 1])
-    color = np.take(_PALETTE, np.where(down, index, np.uint8(_SKY_INDEX)), axis=0)
-    t_hit = t_ground.copy()
-    mask = np.zeros((height, width), dtype=bool)
-    triangle_id = np.full((height, width), -1, dtype=np.int64)
-
-    rows, cols = _actor_roi(spec, invert_transform(world_from_camera), vertices_world)
-    if rows.stop > rows.start and cols.stop > cols.start:
-        o3d = open3d()
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(
-            o3d.core.Tensor(np.ascontiguousarray(vertices_world, dtype=np.float32)),
-            o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)),
-        )
-        roi_dirs = directions[rows, cols].reshape(-1, 3)
-        rays = np.empty((len(roi_dirs), 6), dtype=np.float32)
-        rays[:, :3] = eye
-        rays[:, 3:] = roi_dirs
-        hits = scene.cast_rays(o3d.core.Tensor(rays))
-        t_actor = hits["t_hit"].numpy()
-        roi_ground = t_ground[rows, cols].reshape(-1)
-        seen = np.isfinite(t_actor) & (t_actor < roi_ground)
-        if seen.any():
-            primitive = hits["primitive_ids"].numpy().astype(np.int64)[seen]
-            uv = hits["primitive_uvs"].numpy()[seen]
-            weights = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
-            albedo = np.einsum("nk,nkc->nc", weights, vertex_colors[triangles[primitive]].astype(np.float32))
-            ray = roi_dirs[seen]
-            normals = hits["primitive_normals"].numpy()[seen]
-            normals *= np.where((normals * ray).sum(1, keepdims=True) > 0, -1.0, 1.0).astype(np.float32)
-            light = np.array([0.0, 0.0, 1.5], dtype=np.float32) - ray  # from above, behind the camera
-            light /= np.linalg.norm(light, axis=1, keepdims=True)
-            shade = 0.35 + 0.65 * np.clip((normals * light).sum(1, keepdims=True), 0.0, 1.0)
-            roi_color = color[rows, cols].reshape(-1, 3)
-            roi_color[seen] = np.clip(albedo * shade, 0, 255).astype(np.uint8)
-            color[rows, cols] = roi_color.reshape(rows.stop - rows.start, cols.stop - cols.start, 3)
-            roi_t = roi_ground.copy()
-            roi_t[seen] = t_actor[seen]
-            t_hit[rows, cols] = roi_t.reshape(rows.stop - rows.start, -1)
-            roi_mask = np.zeros(len(seen), dtype=bool)
-            roi_mask[seen] = True
-            mask[rows, cols] = roi_mask.reshape(rows.stop - rows.start, -1)
-            roi_ids = np.full(len(seen), -1, dtype=np.int64)
-            roi_ids[seen] = primitive
-            triangle_id[rows, cols] = roi_ids.reshape(rows.stop - rows.start, -1)
-    depth = np.where(np.isfinite(t_hit), t_hit * depth_per_t, 0.0)
-    return RenderOutput(
-        color=color,
-        depth_m=depth,
-        mask=mask,
-        triangle_id=triangle_id,
-    )
+    layer = render_actor(spec, world_from_camera, vertices_world, triangles, vertex_colors, rays_camera=rays_camera)
+    return compose(spec, world_from_camera, layer, rays_camera=rays_camera)

@@ -73,6 +73,8 @@ class ActorState:
     yaw_rate_radps: float
     gait_phase: float
     kind: SegmentKind
+    stride_m: float = 0.0
+    """Stride length of the walk (speed / cadence); 0 unless walking."""
 
 
 class Scenario(str, Enum):
@@ -105,7 +107,9 @@ class ActorPath:
             return ActorState(xy, yaw, 0.0, 0.0, phase, SegmentKind.STAND)
         xy, yaw = segment.at(time_s)
         phase = (segment.start_phase + segment.cadence_hz * (time_s - segment.start_s)) % 1.0
-        return ActorState(xy, yaw, segment.speed_mps, segment.yaw_rate_radps, phase, segment.kind)
+        walking = segment.kind is SegmentKind.WALK
+        stride = segment.speed_mps / segment.cadence_hz if walking else 0.0
+        return ActorState(xy, yaw, segment.speed_mps, segment.yaw_rate_radps, phase, segment.kind, stride)
 
     @classmethod
     def build(
