@@ -5,7 +5,7 @@ Format (paths relative to ``workdir``, itself relative to the pipeline file)::
     workdir = ".."
     [stages.trimmed]
     stage = "trim"                               # a name from ppacap.stages.STAGES
-    inputs = ["examples/data/walk.mcap"]
+    inputs = ["examples/data/flight.mcap"]
     output = "build/example/trimmed.mcap"
     params = { end_s = 5.0 }
 

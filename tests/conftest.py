@@ -15,7 +15,7 @@ settings.register_profile("ppacap", deadline=None, derandomize=True, max_example
 settings.load_profile("ppacap")
 
 REPO = Path(__file__).resolve().parents[1]
-EXAMPLE = REPO / "examples" / "data" / "walk.mcap"
+EXAMPLE = REPO / "examples" / "data" / "flight.mcap"
 
 
 def observation(stamp_ns: int, x_m: float = 0.0) -> ActorObservation:
@@ -46,3 +46,23 @@ def _isolated_cache(tmp_path_factory, monkeypatch):
 def small_recording(tmp_path) -> tuple[Path, list[tuple[str, int]]]:
     path = tmp_path / "small.mcap"
     return path, write_small(path)
+
+
+@pytest.fixture(scope="session")
+def body():
+    """The default anny body, loaded once: its first use on a machine builds anny's cache."""
+    from ppacap.sim.body import BodyModel
+
+    return BodyModel()
+
+
+@pytest.fixture(scope="session")
+def short_flight(tmp_path_factory, body):
+    """A 1.5 s simulated flight at 424x240 (the fastest preset) and its parameters."""
+    from ppacap.sim.camera import CameraPreset
+    from ppacap.sim.flight import FlightParams, simulate_flight
+
+    params = FlightParams(duration_s=1.5, camera_preset=CameraPreset.D435_424, scenario="circle", seed=4)
+    path = tmp_path_factory.mktemp("flight") / "flight.mcap"
+    summary = simulate_flight(params, path)
+    return path, params, summary

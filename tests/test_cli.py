@@ -118,9 +118,9 @@ def test_example_pipeline_runs_then_skips_then_reruns_what_changed(tmp_path):
     assert first.stdout.count(" ran: ") == 2
     second = ppacap("run", str(pipeline))
     assert second.stdout.count("didn't change, skipping") == 2
-    pipeline.write_text(pipeline.read_text().replace("end_s = 5.0", "end_s = 3.0"))
+    pipeline.write_text(pipeline.read_text().replace("end_s = 1.0", "end_s = 0.5"))
     third = ppacap("run", str(pipeline)).stdout.splitlines()
-    assert "ran: param end_s changed (5.0 -> 3.0)" in third[0]
+    assert "ran: param end_s changed (1.0 -> 0.5)" in third[0]
     assert "ran: input" in third[1] and "modified" in third[1]
     assert (tmp_path / "build" / "example" / "drone_trail.mcap").exists()
 

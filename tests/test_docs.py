@@ -14,8 +14,8 @@ from conftest import EXAMPLE, REPO
 from ppacap import topics
 from ppacap.artifact import ArtifactReader
 from ppacap.cli import app
-from ppacap.examples import write_example
 from ppacap.images import decode_color
+from ppacap.info import summarize
 from ppacap.messages import MESSAGE_TYPES
 
 
@@ -40,12 +40,13 @@ def test_ci_runs_the_readme_install_and_test_commands():
     assert ci_lines.index(install) < ci_lines.index(test)
 
 
-def test_quick_start_main_command_runs(monkeypatch):
+def test_quick_start_main_command_runs(monkeypatch, tmp_path, body):
     _, main, _ = quick_start()
-    monkeypatch.chdir(REPO)
+    monkeypatch.chdir(tmp_path)
     result = CliRunner().invoke(app, shlex.split(main)[1:])
     assert result.exit_code == 0, result.output
-    assert "/camera/depth" in result.output and "complete" in result.output
+    assert "wrote flight.mcap" in result.output
+    assert {t.topic for t in summarize(tmp_path / "flight.mcap").topics} >= {topics.COLOR, topics.DEPTH, topics.ACTOR_TRUTH}
 
 
 def test_conventions_examples_hold():
@@ -61,25 +62,32 @@ def test_conventions_topic_table_matches_the_code():
     assert all(schema in MESSAGE_TYPES for schema in rows.values())
 
 
-def test_example_recording_regenerates_from_its_seed(tmp_path):
-    """Same messages from the same seed; images compared decoded (JPEG bytes vary by encoder build)."""
-    fresh = list(ArtifactReader(write_example(tmp_path / "walk.mcap")))
-    committed = list(ArtifactReader(EXAMPLE))
+def test_example_recording_is_what_its_readme_command_makes(tmp_path, body):
+    """Same messages from the same command; images compared decoded (JPEG bytes vary by encoder build)."""
+    text = (REPO / "examples" / "data" / "README.md").read_text()
+    command = shlex.split(re.search(r"```bash\n(ppacap fly .*?)\n```", text).group(1))
+    out = tmp_path / "flight.mcap"
+    arguments = command[1:command.index("--out")] + ["--out", str(out)]
+    result = CliRunner().invoke(app, arguments)
+    assert result.exit_code == 0, result.output
+    fresh, committed = list(ArtifactReader(out)), list(ArtifactReader(EXAMPLE))
     assert [(m.topic, m.log_time_ns) for m in fresh] == [(m.topic, m.log_time_ns) for m in committed]
     for new, old in zip(fresh, committed):
-        if new.topic == topics.COLOR:
+        if new.topic in (topics.COLOR, topics.MASK):
             difference = decode_color(new.decode()).astype(int) - decode_color(old.decode())
             assert np.abs(difference).mean() < 1.0
+        elif new.topic == topics.LOG:
+            assert new.decode().message == old.decode().message
         else:
             assert new.decode() == old.decode()
 
 
 def test_info_of_the_example_matches_the_golden_file(monkeypatch):
     monkeypatch.chdir(REPO)
-    result = CliRunner().invoke(app, ["info", "--format", "json", "examples/data/walk.mcap"])
+    result = CliRunner().invoke(app, ["info", "--format", "json", "examples/data/flight.mcap"])
     assert result.exit_code == 0, result.output
-    golden = json.loads((REPO / "tests" / "golden" / "walk_info.json").read_text())
-    (summary,) = json.loads(result.output)
+    golden = json.loads((REPO / "tests" / "golden" / "flight_info.json").read_text())
+    (summary,) = json.loads(result.output)  # info of a zstd file: sizes vary with library builds
     (expected,) = golden
     assert summary.pop("size_bytes") > 0 and expected.pop("size_bytes") > 0  # varies with zstd/JPEG builds
     assert summary == expected

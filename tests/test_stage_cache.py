@@ -218,9 +218,9 @@ def test_live_feeding_matches_the_offline_run(tmp_path):
 
 
 def test_trim_keeps_window_and_topics(tmp_path):
-    run_stage(TRIM, TrimParams(start_s=1.0, end_s=2.0, topics=[topics.DRONE_STATE]), [EXAMPLE], tmp_path / "t.mcap")
+    run_stage(TRIM, TrimParams(start_s=1.0, end_s=1.5, topics=[topics.DRONE_STATE]), [EXAMPLE], tmp_path / "t.mcap")
     messages = list(ArtifactReader(tmp_path / "t.mcap"))
     assert {m.topic for m in messages} == {topics.DRONE_STATE}
-    assert [m.log_time_ns for m in messages] == [int(t * 1e8) for t in range(10, 21)]
+    assert [m.log_time_ns for m in messages] == [round(i * 1e9 / 15) for i in range(15, 23)]
     with pytest.raises(ValueError, match="before start_s"):
         TrimParams(start_s=2.0, end_s=1.0)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -34,6 +34,7 @@ class Setpoint:
     look_at_m: np.ndarray
 
 
+@runtime_checkable
 class DroneInterface(Protocol):
     """What the flight loop needs from any drone: the simulator here, MAVLink for real vehicles."""
 

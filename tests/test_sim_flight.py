@@ -1,0 +1,93 @@
+"""Simulated flights end to end: topics, rates, Foxglove validity, determinism, the fly command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from ppacap import topics
+from ppacap.artifact import ArtifactReader
+from ppacap.cli import app
+from ppacap.images import decode_color, decode_depth
+from ppacap.info import summarize
+from ppacap.sim.actor import regenerate
+from ppacap.sim.camera import render
+from ppacap.sim.flight import simulate_flight
+from ppacap.transforms import Transform
+
+FOXGLOVE = Path(__file__).parent / "data" / "foxglove"
+
+
+def test_a_flight_records_every_topic_at_its_rate(short_flight):
+    path, params, summary = short_flight
+    info = {t.topic: t for t in summarize(path).topics}
+    frames = summary.frames
+    assert frames == int(1.5 * 15) + 1
+    for topic in (topics.COLOR, topics.DEPTH, topics.MASK, topics.TF, topics.DRONE_STATE, topics.ACTOR_TRUTH):
+        assert info[topic].messages == frames and info[topic].rate_hz == pytest.approx(15.0, rel=1e-6)
+    assert info[topics.CALIBRATION].messages == 2 and info[topics.ACTOR_MESH].messages == 2
+    assert summary.actor_in_view == 1.0 and summary.min_distance_m > 3.5
+
+
+def test_flight_messages_validate_against_foxglove_schemas(short_flight):
+    path, _, _ = short_flight
+    seen = set()
+    for message in ArtifactReader(path):
+        if message.schema_name.startswith("foxglove.") and message.topic not in seen:
+            seen.add(message.topic)
+            schema = json.loads((FOXGLOVE / f"{message.schema_name}.json").read_text())
+            jsonschema.validate(json.loads(message.data), schema)
+    assert {topics.COLOR, topics.DEPTH, topics.MASK, topics.CALIBRATION, topics.TF, topics.ACTOR_MESH} <= seen
+
+
+def test_recorded_frames_rerender_from_the_recorded_truth(short_flight, body):
+    """ActorTruth and /tf in the file are enough to regenerate the rendered view."""
+    path, params, _ = short_flight
+    spec = params.camera_preset.spec()
+    by_stamp: dict[int, dict] = {}
+    for message in ArtifactReader(path).messages([topics.TF, topics.ACTOR_TRUTH, topics.MASK, topics.DEPTH, topics.COLOR]):
+        by_stamp.setdefault(message.log_time_ns, {})[message.topic] = message.decode()
+    stamp = sorted(by_stamp)[10]
+    record = by_stamp[stamp]
+    frames = {(t.parent_frame_id, t.child_frame_id): Transform.from_message(t) for t in record[topics.TF].transforms}
+    world_from_camera = (frames[("world", "drone")] @ frames[("drone", "camera")]).matrix
+    vertices, triangles = regenerate(record[topics.ACTOR_TRUTH], body)
+    view = render(spec, world_from_camera, vertices, triangles, body.vertex_colors)
+    mask = decode_color(record[topics.MASK])[..., 0] > 127
+    overlap = (mask & view.mask).sum() / (mask | view.mask).sum()
+    assert overlap > 0.995
+    depth = decode_depth(record[topics.DEPTH])
+    both = view.mask & mask & np.isfinite(depth)
+    normalized = (depth[both] - view.depth_m[both]) / spec.noise.sigma_m(view.depth_m[both], spec.focal_px)
+    assert normalized.std() == pytest.approx(1.0, rel=0.1), "recorded depth = rendered depth + the stereo noise model"
+    assert abs(np.median(normalized)) < 0.1
+
+
+def test_the_same_seed_gives_the_same_file(tmp_path, short_flight):
+    path, params, _ = short_flight
+    again = simulate_flight(params, tmp_path / "again.mcap").path
+    assert again.read_bytes() == path.read_bytes()
+    other = simulate_flight(params.model_copy(update={"seed": 5}), tmp_path / "other.mcap").path
+    assert other.read_bytes() != path.read_bytes()
+
+
+def test_fly_command_writes_a_flight_and_refuses_bad_options(tmp_path, body):
+    out = tmp_path / "cli.mcap"
+    result = CliRunner().invoke(app, ["fly", "--duration", "0.5", "--camera-preset", "d435-424x240", "--scenario", "stop-and-turn", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "wrote" in result.output and "actor in view in 100% of frames" in result.output
+    assert summarize(out).messages > 0
+    bad = CliRunner().invoke(app, ["fly", "--duration", "-1", "-o", str(out)])
+    assert bad.exit_code == 2 and "--duration" in bad.output
+
+
+def test_realtime_paces_the_flight_to_the_wall_clock(tmp_path, short_flight):
+    _, params, fast = short_flight
+    paced = simulate_flight(params.model_copy(update={"duration_s": 0.5}), tmp_path / "paced.mcap", realtime=True)
+    assert paced.wall_s >= 0.5 and paced.realtime_factor <= 1.02
+    assert fast.realtime_factor > 1.0
