@@ -89,5 +89,5 @@ def test_fly_command_writes_a_flight_and_refuses_bad_options(tmp_path, body):
 def test_realtime_paces_the_flight_to_the_wall_clock(tmp_path, short_flight):
     _, params, fast = short_flight
     paced = simulate_flight(params.model_copy(update={"duration_s": 0.5}), tmp_path / "paced.mcap", realtime=True)
-    assert paced.wall_s >= 0.5 and paced.realtime_factor <= 1.02
+    assert paced.wall_s >= paced.sim_duration_s and paced.realtime_factor <= 1.02
     assert fast.realtime_factor > 1.0
