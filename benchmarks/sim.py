@@ -1,8 +1,9 @@
 """Simulator speed: a d435 flight at 15 Hz, rendering + encoding + writing included.
 
 Prints one JSON object per figure: {"bench": NAME, "value": V, "unit": U}. The realtime factor
-is simulated seconds per wall second, median over --repeats flights; the one-time model load is
-excluded (reported on its own). The baseline in the same run is the rendering alone.
+is simulated seconds per wall second, median over --repeats flights, of the flight loop and
+also with the per-flight setup (body model for the shape, path); the once-per-process model
+load is reported on its own. The baseline in the same run is the rendering alone.
 
     python benchmarks/sim.py [--duration 30] [--repeats 3]
 """
@@ -48,14 +49,17 @@ def main() -> None:
     start = time.perf_counter()
     anny_model()
     load_s = time.perf_counter() - start
-    factors, frame_ms = [], []
+    factors, with_setup, frame_ms = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for repeat in range(args.repeats):
+            start = time.perf_counter()
             summary = simulate_flight(FlightParams(duration_s=args.duration, seed=repeat), Path(tmp) / "flight.mcap")
+            with_setup.append(summary.sim_duration_s / (time.perf_counter() - start))
             factors.append(summary.realtime_factor)
             frame_ms.append(summary.wall_s / summary.frames * 1000)
     figures = [
         ("sim.d435_realtime_factor", statistics.median(factors), "x real time"),
+        ("sim.d435_realtime_factor_with_setup", statistics.median(with_setup), "x real time"),
         ("sim.d435_wall_per_frame", statistics.median(frame_ms), "ms"),
         ("sim.baseline_render_only_per_frame", render_only_ms(), "ms"),
         ("sim.model_load", load_s, "s"),

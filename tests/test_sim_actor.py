@@ -40,6 +40,16 @@ def test_the_mesh_regenerated_from_actor_truth_is_the_rendered_one(body):
         assert np.array_equal(triangles, body.triangles)
 
 
+def test_frames_carry_outward_normals(body):
+    """Unit normals pointing out: the divergence theorem with them gives the body's positive volume."""
+    frame = walk(body, Scenario.LINE, seconds=0.2)[0]
+    corners = frame.vertices_m[frame.triangles]
+    areas = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1) / 2
+    assert np.allclose(np.linalg.norm(frame.normals, axis=1), 1.0)
+    volume_m3 = (areas * (frame.normals * corners.mean(1)).sum(1)).sum() / 3
+    assert 0.04 < volume_m3 < 0.12
+
+
 def test_regeneration_builds_the_body_shape_it_is_told(body):
     tall = BodyModel(BodyShape(height=0.9))
     frame = Actor(ActorPath.build(Scenario.LINE, duration_s=1.0, leg_length_m=tall.leg_length_m), tall).frames([0])[0]

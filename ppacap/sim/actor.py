@@ -6,13 +6,14 @@ rotation vectors of the driven bones, so ``regenerate`` rebuilds the rendered me
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 
 from ppacap.messages.foxglove import Pose
 from ppacap.messages.ppacap import ActorTruth
-from ppacap.sim.body import BodyModel, BodyShape, anny_version
+from ppacap.sim.body import BodyModel, BodyShape, anny_version, triangle_normals
 from ppacap.sim.gait import gait_pose
 from ppacap.sim.path import ActorPath, ActorState, SegmentKind
 from ppacap.transforms import make_transform, matrix_from_quat, pose_from_transform, quat_from_yaw, transform_from_pose
@@ -29,8 +30,15 @@ class ActorFrame:
     world_from_actor: np.ndarray
     rotvecs: np.ndarray
     vertices_m: np.ndarray
+    triangles: np.ndarray
+    """(F, 3) vertex indices, shared by every frame of a body."""
     keypoints_m: np.ndarray
     """The 17 COCO keypoints (17, 3)."""
+
+    @functools.cached_property
+    def normals(self) -> np.ndarray:
+        """Unit outward triangle normals (F, 3), world frame."""
+        return triangle_normals(self.vertices_m, self.triangles)
 
     def truth(self, shape: BodyShape) -> ActorTruth:
         return ActorTruth(
@@ -84,6 +92,7 @@ class Actor:
                     world_from_actor=world_from_actor,
                     rotvecs=pose.rotvecs,
                     vertices_m=_to_world(world_from_actor, vertices[i]),
+                    triangles=self.body.triangles,
                     keypoints_m=_to_world(world_from_actor, keypoints[i]),
                 )
             )

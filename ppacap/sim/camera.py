@@ -133,7 +133,7 @@ class CameraPreset(str, Enum):
 
     def spec(self) -> CameraSpec:
         # 69.4 degrees is the D435 color sensor's horizontal field of view; at 4:3 with square
-        # pixels the vertical one is about 54.5 degrees (42.5 is the 16:9 modes').
+        # pixels the vertical one is about 54.9 degrees (42.5 is the 16:9 modes').
         if self is CameraPreset.D435:
             return CameraSpec(640, 480, math.radians(69.4), 15.0, noise=StereoDepthNoise())
         if self is CameraPreset.D435_424:
