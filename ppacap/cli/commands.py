@@ -176,11 +176,13 @@ _FLY_NAMES = {"duration_s": "--duration"}
 
 
 def fly(**values: Any) -> None:
+    from ppacap.sim.body import anny_cache_ready
     from ppacap.sim.flight import FlightParams, simulate_flight
 
     params = build_params(FlightParams, values, names=_FLY_NAMES)
     out: Path = values["out"]
-    stderr.print("loading the anny body model (its first use on a machine builds a cache: a few minutes)")
+    if not anny_cache_ready():
+        stderr.print("first use of the anny body model on this machine: building its cache (a few minutes)")
     with Progress(
         TextColumn("flying"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"), TimeRemainingColumn(),
         console=stderr, transient=True, disable=not stderr.is_terminal,

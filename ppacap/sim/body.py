@@ -27,18 +27,35 @@ POSE_BATCH = 8
 
 
 @functools.cache
+def _anny():
+    """The anny package, imported with its skinning library (warp) told to keep quiet."""
+    import warp
+
+    warp.config.log_level = warp.LOG_ERROR
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import anny
+    return anny
+
+
+@functools.cache
 def anny_model():
     """The anny model (float64, local-ref pose parameters), loaded once per process."""
     import torch
 
+    anny = _anny()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        import anny
-
         model = anny.Anny()
     model.requires_grad_(False)
     torch.set_grad_enabled(False)
     return model
+
+
+def anny_cache_ready() -> bool:
+    """Whether anny's cache exists on this machine (without it, the first load takes minutes)."""
+    root = _anny().paths.get_anny_cache_path()
+    return root.is_dir() and any(path.is_file() for path in root.rglob("*"))
 
 
 @functools.cache
@@ -99,9 +116,7 @@ class BodyModel:
         self._bone_index = [model.bone_labels.index(name) for name in DRIVEN_BONES]
         self._phenotypes = {name: torch.tensor([getattr(self.shape, name)], dtype=model.dtype) for name in PHENOTYPES}
         self.triangles = model.get_triangular_faces().numpy().astype(np.int64)
-        import anny
-
-        self._keypoints = anny.KeypointsRegressor.coco(model, labels=list(COCO_KEYPOINTS))
+        self._keypoints = _anny().KeypointsRegressor.coco(model, labels=list(COCO_KEYPOINTS))
         rest = model(phenotype_kwargs=self._phenotypes)
         rest_vertices = rest["vertices"][0].numpy()
         heads = rest["bone_poses"][0, :, :3, 3].numpy()

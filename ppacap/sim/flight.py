@@ -7,7 +7,6 @@ actor from the drone's true pose, and the frame is written with the foundation's
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections import deque
@@ -34,9 +33,9 @@ from ppacap.messages.foxglove import (
     Time,
     TriangleListPrimitive,
 )
+from ppacap.messages import Message
 from ppacap.sim.actor import Actor, ActorFrame
 from ppacap.sim.body import POSE_BATCH, BodyModel, BodyShape
-from ppacap.messages import Message
 from ppacap.sim.camera import ActorLayer, CameraPreset, CameraSpec, NoiseSampler, compose, render_actor
 from ppacap.sim.drone import Setpoint, SimDrone, drone_from_camera
 from ppacap.sim.path import ActorPath, Scenario
@@ -200,11 +199,11 @@ def simulate_flight(
     drone.advance(1e-3)  # settle yaw and gimbal on the actor before the first frame
     rays = spec.rays_camera()
     mesh_period = round(spec.rate_hz / params.mesh_rate_hz) if params.mesh_rate_hz > 0 else 0
-    metadata = {"generator": "ppacap fly (simulator)", "params": params.model_dump_json()}
+    config = params.model_dump_json()
+    metadata = {"generator": "ppacap fly (simulator)", "params": config}
     in_view, min_distance = 0, math.inf
     wall_start = time.perf_counter()
     with RecordingWriter(out, compression=params.compression, metadata=metadata) as writer, _Recorder() as recorder:
-        config = json.dumps(params.model_dump(mode="json"))
         recorder.submit(writer.write, topics.LOG, Log(message=f"simulated flight: {config}", name="ppacap.sim"))
         for batch_start in range(0, count, POSE_BATCH):
             frames = actor.frames(stamps[batch_start : batch_start + POSE_BATCH])
