@@ -31,6 +31,14 @@ def test_respects_speed_and_acceleration_limits_and_arrives():
     assert np.linalg.norm(positions[-1] - target) < 0.05
 
 
+def test_the_drone_stays_inside_its_position_limits():
+    limits = DroneLimits(min_position_m=(-5.0, -5.0, 1.0), max_position_m=(5.0, 5.0, 4.0))
+    drone = SimDrone(position_m=[0.0, 0.0, 2.0], limits=limits)
+    _, positions = fly(drone, Setpoint(np.array([30.0, -30.0, -3.0]), np.zeros(3)), 20.0)
+    assert np.all(positions >= np.array([-5.0, -5.0, 1.0]) - 1e-9) and np.all(positions <= np.array([5.0, 5.0, 4.0]) + 1e-9)
+    assert positions[-1] == pytest.approx([5.0, -5.0, 1.0], abs=0.05)
+
+
 def test_yaw_rate_is_limited_and_the_gimbal_aims_at_the_target():
     drone = SimDrone(position_m=[0.0, 0.0, 3.0], limits=DroneLimits(max_yaw_rate_radps=math.radians(45)))
     look_at = np.array([-6.0, 0.01, 1.0])  # behind the drone: a half turn

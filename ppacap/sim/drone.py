@@ -52,10 +52,16 @@ def drone_from_camera(gimbal_pitch_rad: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class DroneLimits:
+    """Flight envelope of the simulated drone; positions are world-frame, metres."""
+
     max_speed_mps: float = 3.0
     max_accel_mps2: float = 2.5
     max_yaw_rate_radps: float = math.radians(90.0)
     position_gain_per_s: float = 1.2
+    min_position_m: tuple[float, float, float] = (-500.0, -500.0, 0.3)
+    """Lower corner of the box the drone stays in (z: the minimum altitude)."""
+    max_position_m: tuple[float, float, float] = (500.0, 500.0, 60.0)
+    """Upper corner of that box (z: the maximum altitude)."""
 
 
 @dataclass
@@ -82,7 +88,8 @@ class SimDrone:
         if self._setpoint is None or dt_s <= 0:
             return
         limits = self.limits
-        desired = limits.position_gain_per_s * (self._setpoint.position_m - self.position_m)
+        target = np.clip(self._setpoint.position_m, limits.min_position_m, limits.max_position_m)
+        desired = limits.position_gain_per_s * (target - self.position_m)
         speed = np.linalg.norm(desired)
         if speed > limits.max_speed_mps:
             desired *= limits.max_speed_mps / speed
@@ -92,7 +99,8 @@ class SimDrone:
             change *= max_change / np.linalg.norm(change)
         previous = self.velocity_mps
         self.velocity_mps = previous + change
-        self.position_m = self.position_m + 0.5 * (previous + self.velocity_mps) * dt_s
+        moved = self.position_m + 0.5 * (previous + self.velocity_mps) * dt_s
+        self.position_m = np.clip(moved, limits.min_position_m, limits.max_position_m)
         view = self._setpoint.look_at_m - self.position_m
         if np.hypot(view[0], view[1]) > 1e-6:
             yaw_error = float(wrap_angle(math.atan2(view[1], view[0]) - self.yaw_rad))
