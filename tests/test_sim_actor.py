@@ -94,7 +94,7 @@ def test_gait_swings_legs_and_arms_in_counter_phase(body):
     assert np.ptp(knee) > 0.4, "the left foot swings fore and aft"
     assert np.corrcoef(knee, wrist)[0, 1] > 0.7, "the right arm swings with the left leg"
     heights = np.array([f.vertices_m[:, 2].min() for f in frames])
-    assert heights.max() < 0.02 and heights.min() > -0.06, "feet stay on the ground"
+    assert heights.max() < 0.01 and heights.min() > -0.01, "a foot is always on the ground, none sinks into it"
 
 
 def test_standing_and_turning_in_place(body):

@@ -3,8 +3,9 @@
 Sagittal-plane model with straight-leg stance: during stance (the first DUTY of the cycle) the
 ankle moves backwards under the hip at exactly the walking speed, so the stance foot does not
 slide; in swing the knee flexes to clear the ground and the leg swings forward. The hip height
-follows the stance leg (the vertical bob). Arms counter-swing with the opposite leg; the pelvis
-twists with the swinging leg. Stepping in place (turning) is the same cycle with zero stride.
+follows the stance leg (the vertical bob), the more upright one in double support. Arms
+counter-swing with the opposite leg; the pelvis twists with the swinging leg. Stepping in place
+(turning) is the same cycle with zero stride.
 
 Rotation axes are anny's ``local-ref`` axes, which are world aligned in anny's rest frame
 (x: the actor's left, y: backwards, z: up): a forward (flexion) rotation of the thigh is a
@@ -88,8 +89,10 @@ def gait_pose(phase: float, *, stride_m: float, leg_m: float, stepping: bool) ->
     lift = 1.0 if stride_m > 0 else 0.6
     left = _leg(phase % 1.0, stride_m, leg_m, lift)
     right = _leg((phase + 0.5) % 1.0, stride_m, leg_m, lift)
+    # In double support the hip rides on the more upright leg; the other, more inclined, foot
+    # lifts its heel slightly (toe-off / heel-strike) instead of sinking into the ground.
     carried = [leg[3] for leg in (left, right) if leg[3] > 0]
-    hip_drop = (min(carried) if carried else leg_m) - leg_m
+    hip_drop = (max(carried) if carried else leg_m) - leg_m
     swing_scale = min(stride_m / 1.4, 1.2)
     arm_left = 0.9 * right[0] * (1 if stride_m > 0 else 0)
     arm_right = 0.9 * left[0] * (1 if stride_m > 0 else 0)
