@@ -34,6 +34,11 @@ DRIVEN_BONES: tuple[str, ...] = (
 
 ARM_DOWN_RAD = math.radians(36.0)
 """Brings anny's A-pose arms down along the body."""
+ARM_SWING = 0.6
+"""Shoulder swing per radian of the opposite hip's flexion."""
+ELBOW_RAD = math.radians(-25.0)
+"""Elbow flexion relative to anny's rest pose, whose forearms already point forward (negative:
+straighter); the forward-swinging arm bends further."""
 
 
 @dataclass(frozen=True)
@@ -94,8 +99,8 @@ def gait_pose(phase: float, *, stride_m: float, leg_m: float, stepping: bool) ->
     carried = [leg[3] for leg in (left, right) if leg[3] > 0]
     hip_drop = (max(carried) if carried else leg_m) - leg_m
     swing_scale = min(stride_m / 1.4, 1.2)
-    arm_left = 0.9 * right[0] * (1 if stride_m > 0 else 0)
-    arm_right = 0.9 * left[0] * (1 if stride_m > 0 else 0)
+    arm_left = ARM_SWING * right[0] * (1 if stride_m > 0 else 0)
+    arm_right = ARM_SWING * left[0] * (1 if stride_m > 0 else 0)
     twist = math.radians(5.0) * swing_scale * math.sin(2 * math.pi * phase)
     rotvecs = np.stack(
         [
@@ -103,8 +108,8 @@ def gait_pose(phase: float, *, stride_m: float, leg_m: float, stepping: bool) ->
             _rx(-left[0]), _rx(left[1]), _rx(left[2]),
             _rx(-right[0]), _rx(right[1]), _rx(right[2]),
             np.array([0.0, 0.0, -twist]),
-            _compose_xy(-arm_left, ARM_DOWN_RAD), _rx(-math.radians(20.0) - 0.5 * max(arm_left, 0.0)),
-            _compose_xy(-arm_right, -ARM_DOWN_RAD), _rx(-math.radians(20.0) - 0.5 * max(arm_right, 0.0)),
+            _compose_xy(-arm_left, ARM_DOWN_RAD), _rx(-ELBOW_RAD - 0.5 * max(arm_left, 0.0)),
+            _compose_xy(-arm_right, -ARM_DOWN_RAD), _rx(-ELBOW_RAD - 0.5 * max(arm_right, 0.0)),
         ]
     )  # fmt: skip
     return GaitPose(rotvecs=rotvecs, hip_drop_m=hip_drop)
@@ -115,6 +120,6 @@ def standing_pose() -> GaitPose:
     rotvecs = np.zeros((len(DRIVEN_BONES), 3))
     rotvecs[DRIVEN_BONES.index("upperarm01.L")] = _compose_xy(0.0, ARM_DOWN_RAD)
     rotvecs[DRIVEN_BONES.index("upperarm01.R")] = _compose_xy(0.0, -ARM_DOWN_RAD)
-    rotvecs[DRIVEN_BONES.index("lowerarm01.L")] = _rx(-math.radians(20.0))
-    rotvecs[DRIVEN_BONES.index("lowerarm01.R")] = _rx(-math.radians(20.0))
+    rotvecs[DRIVEN_BONES.index("lowerarm01.L")] = _rx(-ELBOW_RAD)
+    rotvecs[DRIVEN_BONES.index("lowerarm01.R")] = _rx(-ELBOW_RAD)
     return GaitPose(rotvecs=rotvecs, hip_drop_m=0.0)
