@@ -1,10 +1,11 @@
-"""Pinhole RGB-D camera presets and ray-cast rendering of the actor and a textured ground.
+"""Pinhole RGB-D camera presets, the stereo depth noise model, and ray-cast rendering.
 
-Rendering uses open3d's RaycastingScene on the CPU: one ray through each pixel centre
-(docs/conventions.md: pixel centres at integer + 0.5). Outputs are aligned by construction:
-depth is the optical z of the first hit, color is the actor's interpolated vertex colors (or the
-ground texture) with simple Lambertian shading, the mask marks actor pixels and ``triangle_id``
-holds the actor triangle hit by each pixel (-1 elsewhere): ground-truth visibility.
+One ray through each pixel centre (docs/conventions.md: pixel centres at integer + 0.5): the
+ground plane is intersected analytically, the actor with open3d's RaycastingScene on the CPU.
+Outputs are aligned by construction: depth is the optical z of the first hit, color is the
+actor's interpolated vertex colors with Lambertian shading (or the ground texture), the mask
+marks actor pixels and ``triangle_id`` holds the actor triangle hit by each pixel (-1
+elsewhere): ground-truth visibility.
 """
 
 from __future__ import annotations

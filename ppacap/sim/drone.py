@@ -75,7 +75,7 @@ class SimDrone:
     seed: int = 0
     velocity_mps: np.ndarray = field(default_factory=lambda: np.zeros(3))
     gimbal_pitch_rad: float = 0.0
-    _setpoint: Setpoint | None = None
+    _setpoint: Setpoint | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.position_m = np.asarray(self.position_m, dtype=float)
