@@ -109,7 +109,10 @@ class RecordingWriter:
         metadata: dict[str, str] | None = None,
     ) -> None:
         self._owns_stream = not hasattr(path, "write")
-        self._stream: BinaryIO = open(path, "wb") if self._owns_stream else path  # type: ignore[arg-type, assignment]
+        try:
+            self._stream: BinaryIO = open(path, "wb") if self._owns_stream else path  # type: ignore[arg-type, assignment]
+        except OSError as exc:
+            raise ArtifactError(f"{path}: cannot write: {exc.strerror}") from None
         self._compression = Compression(compression)
         self._zstd = zstandard.ZstdCompressor(level=zstd_level)
         self._chunk_size_bytes = chunk_size_bytes

@@ -85,6 +85,8 @@ def run_stage(
     readers = open_readers(input_paths)
     if any(output.resolve() == p.resolve() for p in input_paths):
         raise PpacapError(f"{output}: the output would overwrite an input")
+    if output.is_dir():
+        raise PpacapError(f"{output}: is a directory, not an output file")
     parts = KeyParts.of(stage, params, [file_digest(p) for p in input_paths])
     key = parts.key
     path_names = [str(p) for p in input_paths]

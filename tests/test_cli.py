@@ -74,6 +74,11 @@ def test_not_mcap_missing_and_bad_option_are_one_line_errors(tmp_path):
     assert_clean_error(ppacap("detect", str(EXAMPLE)), "not available in this version")
 
 
+def test_unwritable_outputs_are_one_line_errors(tmp_path):
+    assert_clean_error(ppacap("trim", str(EXAMPLE), "-o", str(tmp_path)), f"{tmp_path}: is a directory")
+    assert_clean_error(ppacap("fly", "--duration", "0.1", "--out", str(tmp_path)), f"{tmp_path}: cannot write")
+
+
 def test_info_reports_a_recovered_truncated_file(tmp_path):
     path = tmp_path / "rec.mcap"
     write_small(path, seconds=5.0)

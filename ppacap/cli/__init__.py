@@ -28,6 +28,10 @@ class _Group(typer.core.TyperGroup):
         except PpacapError as exc:
             typer.echo(f"error: {exc}", err=True)
             sys.exit(2)
+        except OSError as exc:
+            where = f"{exc.filename}: " if exc.filename else ""
+            typer.echo(f"error: {where}{exc.strerror or exc}", err=True)
+            sys.exit(2)
         except ClickException as exc:
             typer.echo(f"error: {exc.format_message()}", err=True)
             sys.exit(exc.exit_code)

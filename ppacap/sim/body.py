@@ -11,7 +11,11 @@ pelvis: ``actor_from_anny`` is a yaw of +90 degrees plus the rest pelvis height.
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import io
+import os
+import sys
 import warnings
 from dataclasses import dataclass, field
 
@@ -26,13 +30,33 @@ POSE_BATCH = 8
 """Poses per model evaluation: batching makes anny about 4x cheaper per pose than one at a time."""
 
 
+@contextlib.contextmanager
+def _native_stderr_silenced():
+    """Discard what native code writes to file descriptor 2 (Python exceptions still propagate)."""
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, io.UnsupportedOperation):
+        yield
+        return
+    saved, devnull = os.dup(fd), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
+
+
 @functools.cache
 def _anny():
-    """The anny package, imported with its skinning library (warp) told to keep quiet."""
+    """The anny package, imported quietly: its skinning library (warp) initializes on import and
+    prints a banner (and, on machines without a GPU, a CUDA-driver notice from native code when
+    the model is built)."""
     import warp
 
     warp.config.log_level = warp.LOG_ERROR
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _native_stderr_silenced():
         warnings.simplefilter("ignore")
         import anny
     return anny
@@ -44,7 +68,7 @@ def anny_model():
     import torch
 
     anny = _anny()
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _native_stderr_silenced():  # warp probes for CUDA here
         warnings.simplefilter("ignore")
         model = anny.Anny()
     model.requires_grad_(False)

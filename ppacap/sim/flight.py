@@ -144,10 +144,14 @@ class _Recorder:
         while len(self._pending) > self._max_pending:
             self._pending.popleft().result()
 
+    def drain(self) -> None:
+        """Wait for every submitted frame to be written (re-raising a worker's error)."""
+        while self._pending:
+            self._pending.popleft().result()
+
     def __exit__(self, *exc_info: object) -> None:
         try:
-            while self._pending:
-                self._pending.popleft().result()
+            self.drain()
         finally:
             self._pool.shutdown(wait=True, cancel_futures=True)
 
@@ -179,9 +183,28 @@ def simulate_flight(
     realtime: bool = False,
     on_progress: Callable[[int, int], None] | None = None,
 ) -> FlightSummary:
-    """Fly, render and record ``params.duration_s`` of simulated flight into ``out``."""
+    """Fly, render and record ``params.duration_s`` of simulated flight into ``out``.
+
+    The recording is opened first, so an unwritable ``out`` fails before the model loads.
+    """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    config = params.model_dump_json()
+    metadata = {"generator": "ppacap fly (simulator)", "params": config}
+    with RecordingWriter(out, compression=params.compression, metadata=metadata) as writer, _Recorder() as recorder:
+        return _fly(params, out, writer, recorder, config, realtime=realtime, on_progress=on_progress)
+
+
+def _fly(
+    params: FlightParams,
+    out: Path,
+    writer: RecordingWriter,
+    recorder: _Recorder,
+    config: str,
+    *,
+    realtime: bool,
+    on_progress: Callable[[int, int], None] | None,
+) -> FlightSummary:
     spec = params.camera_preset.spec()
     noise = None if spec.noise is None else NoiseSampler(spec.noise, (spec.height_px, spec.width_px), params.seed)
     shape = params.body_shape()
@@ -199,46 +222,44 @@ def simulate_flight(
     drone.advance(1e-3)  # settle yaw and gimbal on the actor before the first frame
     rays = spec.rays_camera()
     mesh_period = round(spec.rate_hz / params.mesh_rate_hz) if params.mesh_rate_hz > 0 else 0
-    config = params.model_dump_json()
-    metadata = {"generator": "ppacap fly (simulator)", "params": config}
     in_view, min_distance = 0, math.inf
     wall_start = time.perf_counter()
-    with RecordingWriter(out, compression=params.compression, metadata=metadata) as writer, _Recorder() as recorder:
-        recorder.submit(writer.write, topics.LOG, Log(message=f"simulated flight: {config}", name="ppacap.sim"))
-        for batch_start in range(0, count, POSE_BATCH):
-            frames = actor.frames(stamps[batch_start : batch_start + POSE_BATCH])
-            for index, frame in enumerate(frames, start=batch_start):
-                stamp_ns = frame.stamp_ns
-                time_s = stamp_ns / 1e9
-                if index > 0:
-                    drone.send_setpoint(follow_setpoint(frame, time_s, params))
-                    drone.advance(1.0 / spec.rate_hz)
-                world_from_camera = drone.world_from_camera()
-                layer = render_actor(spec, world_from_camera, frame.vertices_m, body.triangles, body.vertex_colors, rays_camera=rays)
-                messages: list[tuple[str, Message]] = []
-                if index % int(spec.rate_hz) == 0:
-                    messages.append((topics.CALIBRATION, spec.calibration(stamp_ns)))
-                transforms = [
-                    Transform(drone.world_from_drone(), dst="world", src="drone").to_message(stamp_ns),
-                    Transform(drone_from_camera(drone.gimbal_pitch_rad), dst="drone", src="camera").to_message(stamp_ns),
-                    Transform(frame.world_from_actor, dst="world", src="actor").to_message(stamp_ns),
-                ]
-                messages += [
-                    (topics.TF, FrameTransforms(transforms=transforms)),
-                    (topics.DRONE_STATE, drone.state(stamp_ns)),
-                    (topics.ACTOR_TRUTH, frame.truth(shape)),
-                ]
-                if mesh_period and index % mesh_period == 0:
-                    messages.append((topics.ACTOR_MESH, _mesh_message(frame, body)))
-                recorder.submit(_record_frame, writer, spec, noise, stamp_ns, world_from_camera, layer, rays, messages)
-                in_view += layer.pixels >= 0.01 * spec.width_px * spec.height_px
-                min_distance = min(min_distance, float(np.hypot(*(drone.position_m[:2] - frame.state.xy_m))))
-                if realtime:
-                    delay = wall_start + time_s - time.perf_counter()
-                    if delay > 0:
-                        time.sleep(delay)
-                if on_progress is not None:
-                    on_progress(index + 1, count)
+    recorder.submit(writer.write, topics.LOG, Log(message=f"simulated flight: {config}", name="ppacap.sim"))
+    for batch_start in range(0, count, POSE_BATCH):
+        frames = actor.frames(stamps[batch_start : batch_start + POSE_BATCH])
+        for index, frame in enumerate(frames, start=batch_start):
+            stamp_ns = frame.stamp_ns
+            time_s = stamp_ns / 1e9
+            if index > 0:
+                drone.send_setpoint(follow_setpoint(frame, time_s, params))
+                drone.advance(1.0 / spec.rate_hz)
+            world_from_camera = drone.world_from_camera()
+            layer = render_actor(spec, world_from_camera, frame.vertices_m, body.triangles, body.vertex_colors, rays_camera=rays)
+            messages: list[tuple[str, Message]] = []
+            if index % int(spec.rate_hz) == 0:
+                messages.append((topics.CALIBRATION, spec.calibration(stamp_ns)))
+            transforms = [
+                Transform(drone.world_from_drone(), dst="world", src="drone").to_message(stamp_ns),
+                Transform(drone_from_camera(drone.gimbal_pitch_rad), dst="drone", src="camera").to_message(stamp_ns),
+                Transform(frame.world_from_actor, dst="world", src="actor").to_message(stamp_ns),
+            ]
+            messages += [
+                (topics.TF, FrameTransforms(transforms=transforms)),
+                (topics.DRONE_STATE, drone.state(stamp_ns)),
+                (topics.ACTOR_TRUTH, frame.truth(shape)),
+            ]
+            if mesh_period and index % mesh_period == 0:
+                messages.append((topics.ACTOR_MESH, _mesh_message(frame, body)))
+            recorder.submit(_record_frame, writer, spec, noise, stamp_ns, world_from_camera, layer, rays, messages)
+            in_view += layer.pixels >= 0.01 * spec.width_px * spec.height_px
+            min_distance = min(min_distance, float(np.hypot(*(drone.position_m[:2] - frame.state.xy_m))))
+            if realtime:
+                delay = wall_start + time_s - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+            if on_progress is not None:
+                on_progress(index + 1, count)
+    recorder.drain()
     return FlightSummary(
         path=out,
         frames=count,
