@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import jsonschema
@@ -91,3 +95,23 @@ def test_realtime_paces_the_flight_to_the_wall_clock(tmp_path, short_flight):
     paced = simulate_flight(params.model_copy(update={"duration_s": 0.5}), tmp_path / "paced.mcap", realtime=True)
     assert paced.wall_s >= paced.sim_duration_s and paced.realtime_factor <= 1.02
     assert fast.realtime_factor > 1.0
+
+
+def test_ctrl_c_closes_the_recording_with_its_summary(tmp_path, body):
+    out = tmp_path / "interrupted.mcap"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "ppacap", "fly", "--duration", "60", "--camera-preset", "d435-424x240", "-o", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    deadline = time.monotonic() + 60
+    while (not out.exists() or out.stat().st_size < 2_000_000) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130
+    assert stderr.strip() == "error: interrupted"
+    summary = summarize(out)
+    assert summary.complete and summary.messages > 0

@@ -38,6 +38,8 @@ class _Group(typer.core.TyperGroup):
         except (typer.Abort, KeyboardInterrupt):
             typer.echo("error: interrupted", err=True)
             sys.exit(130)
+        if code == 130:  # typer turns Ctrl-C into exit code 130; outputs were closed on the way out
+            typer.echo("error: interrupted", err=True)
         sys.exit(code if isinstance(code, int) else 0)
 
 
