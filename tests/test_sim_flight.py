@@ -47,6 +47,10 @@ def test_flight_messages_validate_against_foxglove_schemas(short_flight):
             schema = json.loads((FOXGLOVE / f"{message.schema_name}.json").read_text())
             jsonschema.validate(json.loads(message.data), schema)
     assert {topics.COLOR, topics.DEPTH, topics.MASK, topics.CALIBRATION, topics.TF, topics.ACTOR_MESH} <= seen
+    (mesh,) = [m.decode() for m in ArtifactReader(path).messages([topics.ACTOR_MESH])][:1]
+    (triangles,) = mesh.entities[0].triangles
+    assert len(triangles.points) == len(triangles.colors) > 1000
+    assert len(triangles.indices) % 3 == 0 and max(triangles.indices) < len(triangles.points)
 
 
 def test_recorded_frames_rerender_from_the_recorded_truth(short_flight, body):
