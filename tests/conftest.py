@@ -51,9 +51,9 @@ def small_recording(tmp_path) -> tuple[Path, list[tuple[str, int]]]:
 @pytest.fixture(scope="session")
 def body():
     """The default anny body, loaded once: its first use on a machine builds anny's cache."""
-    from ppacap.sim.body import BodyModel
+    from ppacap.sim.body import body_model
 
-    return BodyModel()
+    return body_model()
 
 
 @pytest.fixture(scope="session")

@@ -13,7 +13,7 @@ import numpy as np
 
 from ppacap.messages.foxglove import Pose
 from ppacap.messages.ppacap import ActorTruth
-from ppacap.sim.body import BodyModel, BodyShape, anny_version, triangle_normals
+from ppacap.sim.body import BodyModel, BodyShape, anny_version, body_model, triangle_normals
 from ppacap.sim.gait import gait_pose
 from ppacap.sim.path import ActorPath, ActorState, SegmentKind
 from ppacap.transforms import make_transform, matrix_from_quat, pose_from_transform, quat_from_yaw, transform_from_pose
@@ -103,7 +103,7 @@ def regenerate(truth: ActorTruth, body: BodyModel | None = None) -> tuple[np.nda
     """World-frame vertices (V, 3) and triangles (F, 3) of the mesh an ActorTruth describes."""
     shape = BodyShape.from_named_values(truth.shape)
     if body is None or body.shape != shape:
-        body = BodyModel(shape)
+        body = body_model(shape)
     rotvecs = np.asarray(truth.pose_params).reshape(1, -1, 3)
     vertices, _ = body.pose(rotvecs)
     return _to_world(transform_from_pose(truth.world_from_actor), vertices[0]), body.triangles

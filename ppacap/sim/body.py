@@ -224,6 +224,12 @@ class BodyModel:
         return vertices @ ACTOR_FROM_ANNY_ROTATION.T + offset, keypoints @ ACTOR_FROM_ANNY_ROTATION.T + offset
 
 
+@functools.lru_cache(maxsize=8)
+def body_model(shape: BodyShape = BodyShape(), color_seed: int = 0) -> BodyModel:
+    """A shared BodyModel per (shape, color seed): building one takes about a second."""
+    return BodyModel(shape, color_seed=color_seed)
+
+
 def triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Unit outward normals (F, 3) of a mesh's triangles (counter-clockwise winding)."""
     a, b, c = (vertices[triangles[:, i]] for i in range(3))

@@ -35,7 +35,7 @@ from ppacap.messages.foxglove import (
 )
 from ppacap.messages import Message
 from ppacap.sim.actor import Actor, ActorFrame
-from ppacap.sim.body import POSE_BATCH, BodyModel, BodyShape
+from ppacap.sim.body import POSE_BATCH, BodyModel, BodyShape, body_model
 from ppacap.sim.camera import ActorLayer, CameraPreset, CameraSpec, NoiseSampler, compose, render_actor
 from ppacap.sim.drone import Setpoint, SimDrone, drone_from_camera
 from ppacap.sim.path import ActorPath, Scenario
@@ -208,7 +208,7 @@ def _fly(
     spec = params.camera_preset.spec()
     noise = None if spec.noise is None else NoiseSampler(spec.noise, (spec.height_px, spec.width_px), params.seed)
     shape = params.body_shape()
-    body = BodyModel(shape, color_seed=params.seed)
+    body = body_model(shape, color_seed=params.seed)
     path = ActorPath.build(
         params.scenario, duration_s=params.duration_s, speed_mps=params.speed_mps, seed=params.seed, leg_length_m=body.leg_length_m
     )
