@@ -32,9 +32,10 @@ def test_a_flight_records_every_topic_at_its_rate(short_flight):
     info = {t.topic: t for t in summarize(path).topics}
     frames = summary.frames
     assert frames == int(1.5 * 15) + 1
-    for topic in (topics.COLOR, topics.DEPTH, topics.MASK, topics.TF, topics.DRONE_STATE, topics.ACTOR_TRUTH):
+    per_frame = (topics.COLOR, topics.DEPTH, topics.MASK, topics.CALIBRATION, topics.TF, topics.DRONE_STATE, topics.ACTOR_TRUTH)
+    for topic in per_frame:
         assert info[topic].messages == frames and info[topic].rate_hz == pytest.approx(15.0, rel=1e-6)
-    assert info[topics.CALIBRATION].messages == 2 and info[topics.ACTOR_MESH].messages == 2
+    assert info[topics.ACTOR_MESH].messages == 2
     assert summary.actor_in_view == 1.0 and summary.min_distance_m > 3.5
 
 

@@ -235,9 +235,7 @@ def _fly(
                 drone.advance(1.0 / spec.rate_hz)
             world_from_camera = drone.world_from_camera()
             layer = render_actor(spec, world_from_camera, frame.vertices_m, body.triangles, body.vertex_colors, rays_camera=rays)
-            messages: list[tuple[str, Message]] = []
-            if index % int(spec.rate_hz) == 0:
-                messages.append((topics.CALIBRATION, spec.calibration(stamp_ns)))
+            messages: list[tuple[str, Message]] = [(topics.CALIBRATION, spec.calibration(stamp_ns))]
             transforms = [
                 Transform(drone.world_from_drone(), dst="world", src="drone").to_message(stamp_ns),
                 Transform(drone_from_camera(drone.gimbal_pitch_rad), dst="drone", src="camera").to_message(stamp_ns),
