@@ -384,6 +384,36 @@ def _parse(record_type: type, content: bytes, *extra: int) -> Any:
     return record_type.read(ReadDataStream(io.BytesIO(content)), *extra)
 
 
+_FOOTER = struct.Struct("<BQQQI")
+"""Footer record: opcode, length (20), summary start, summary offset start, summary CRC."""
+
+
+def _indexed_chunk_offsets(handle: BinaryIO, size: int) -> list[int]:
+    """Chunk offsets from the summary's chunk indexes, or [] when the file has no intact footer."""
+    tail = _FOOTER.size + len(MAGIC)
+    if size < len(MAGIC) + tail:
+        return []
+    handle.seek(size - tail)
+    data = handle.read(tail)
+    opcode, length, summary_start, _, _ = _FOOTER.unpack(data[: _FOOTER.size])
+    if data[_FOOTER.size :] != MAGIC or opcode != Opcode.FOOTER or length != 20 or not 0 < summary_start < size - tail:
+        return []
+    handle.seek(summary_start)
+    summary = handle.read(size - tail - summary_start)
+    offsets, pos = [], 0
+    while pos + _RECORD_HEADER.size <= len(summary):
+        opcode, length = _RECORD_HEADER.unpack_from(summary, pos)
+        start, pos = pos + _RECORD_HEADER.size, pos + _RECORD_HEADER.size + length
+        if pos > len(summary):
+            break
+        if opcode == Opcode.CHUNK_INDEX:
+            try:
+                offsets.append(_parse(ChunkIndex, summary[start:pos]).chunk_start_offset)
+            except _PARSE_ERRORS:
+                continue
+    return sorted(offsets)
+
+
 class ArtifactReader:
     """Linear, damage-tolerant reader of one MCAP file.
 
@@ -428,16 +458,25 @@ class ArtifactReader:
                 report.truncated_at = 0
                 return
             pos = len(MAGIC)
+            indexed: list[int] | None = None
             while True:
                 self.position = pos
                 header = handle.read(_RECORD_HEADER.size)
-                if len(header) < _RECORD_HEADER.size:
-                    report.truncated_at = pos
-                    break
-                opcode, length = _RECORD_HEADER.unpack(header)
+                opcode, length = _RECORD_HEADER.unpack(header) if len(header) == _RECORD_HEADER.size else (0, size)
                 if length > size - pos - _RECORD_HEADER.size:
-                    report.truncated_at = pos
-                    break
+                    # A cut file, or a damaged length field: a file whose footer survived says
+                    # where its chunks are, so reading resumes at the next one.
+                    indexed = _indexed_chunk_offsets(handle, size) if indexed is None else indexed
+                    following = [offset for offset in indexed if offset > pos]
+                    if not following:
+                        report.truncated_at = pos
+                        break
+                    report.problems.append(
+                        f"record at byte {pos} has an impossible length; resumed at the indexed chunk at byte {following[0]}"
+                    )
+                    pos = following[0]
+                    handle.seek(pos)
+                    continue
                 content = handle.read(length)
                 record_pos, pos = pos, pos + _RECORD_HEADER.size + length
                 if opcode in (Opcode.DATA_END, Opcode.FOOTER):

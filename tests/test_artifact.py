@@ -166,7 +166,8 @@ def test_a_flipped_byte_in_a_chunk_is_reported_and_skipped(tmp_path_factory, rec
 
 
 def test_a_huge_length_field_is_not_trusted(tmp_path, small_recording):
-    path, _ = small_recording
+    """Without a footer it ends the read; with one, reading resumes at the next indexed chunk."""
+    path, written = small_recording
     offset, _, _ = chunk_spans(path)[1]
     blob = bytearray(path.read_bytes())
     struct.pack_into("<Q", blob, offset + 1, 2**64 - 1)
@@ -174,8 +175,13 @@ def test_a_huge_length_field_is_not_trusted(tmp_path, small_recording):
     damaged.write_bytes(bytes(blob))
     reader = ArtifactReader(damaged)
     messages = list(reader)
-    assert reader.report.truncated_at == offset
-    assert len(messages) > 0
+    assert reader.report.complete and not reader.report.truncated
+    assert "resumed at the indexed chunk" in reader.report.problems[0]
+    assert len(messages) == len(written) - messages_in_chunk(path, offset)
+    cut = tmp_path / "huge_cut.mcap"
+    cut.write_bytes(bytes(blob[: chunk_spans(path)[-1][0]]))
+    reader = ArtifactReader(cut)
+    assert 0 < len(list(reader)) and reader.report.truncated_at == offset
 
 
 def test_a_huge_declared_chunk_size_is_skipped_without_allocating(tmp_path, small_recording):
@@ -278,3 +284,18 @@ def test_decode_reports_invalid_payload_as_artifact_error(tmp_path):
     (message,) = list(ArtifactReader(path))
     with pytest.raises(ArtifactError, match="not a valid ppacap.ActorObservation"):
         message.decode()
+
+
+@given(st.data())
+def test_a_flipped_byte_anywhere_never_raises(tmp_path_factory, recording, data):
+    """Headers, indexes, summary or footer: whatever byte is damaged, the read ends cleanly."""
+    _, blob, full = recording
+    position = data.draw(st.integers(len(MAGIC), len(blob) - 1))
+    flipped = bytearray(blob)
+    flipped[position] ^= data.draw(st.integers(1, 255))
+    damaged = tmp_path_factory.mktemp("anywhere") / "damaged.mcap"
+    damaged.write_bytes(bytes(flipped))
+    reader = ArtifactReader(damaged)
+    got = topic_times(reader)
+    assert reader.report.complete or reader.report.truncated
+    assert set(got) <= set(full)
