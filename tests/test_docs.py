@@ -91,3 +91,19 @@ def test_info_of_the_example_matches_the_golden_file(monkeypatch):
     (expected,) = golden
     assert summary.pop("size_bytes") > 0 and expected.pop("size_bytes") > 0  # varies with zstd/JPEG builds
     assert summary == expected
+
+
+def test_planning_page_commands_run(monkeypatch, tmp_path):
+    """Each `ppacap plan` line of docs/planning.md runs as written (from a copy of examples/)."""
+    text = (REPO / "docs" / "planning.md").read_text()
+    commands = [line for block in re.findall(r"```bash\n(.*?)```", text, re.S) for line in block.splitlines() if line.startswith("ppacap ")]
+    assert commands
+    (tmp_path / "examples" / "data").mkdir(parents=True)
+    (tmp_path / "examples" / "data" / "flight.mcap").write_bytes(EXAMPLE.read_bytes())
+    monkeypatch.chdir(tmp_path)
+    for command in commands:
+        args = shlex.split(command)[1:]
+        result = CliRunner().invoke(app, [*args, "--cache-dir", str(tmp_path / "cache")])
+        assert result.exit_code == 0, (command, result.output)
+        out = tmp_path / args[args.index("-o") + 1]
+        assert sum(1 for _ in ArtifactReader(out).messages([topics.VIEW_PLAN])) > 10

@@ -163,7 +163,6 @@ def _later(name: str, issue: str, summary: str) -> None:
 _later("detect", "the perception issue", "Detect the actor (box and 17 COCO keypoints) in every color frame.")
 _later("heading", "the perception issue", "Estimate the actor's heading from 2D keypoints with the MLP.")
 _later("track", "the perception issue", "Track the actor's ground-plane pose with a Kalman filter.")
-_later("plan", "the view-planning issue", "Plan next views by maximizing Pixels-Per-Area over the actor model.")
 _later("reconstruct", "the reconstruction issue", "Reconstruct the moving actor with colored ICP over short windows of frames.")
 _later("eval", "the evaluation issue", "Evaluate coverage and Chamfer distance; reproduce the paper's experiments.")
 _later("train-heading", "the perception issue", "Train the heading MLP on simulated keypoints.")

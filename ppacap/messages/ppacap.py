@@ -107,6 +107,15 @@ class Constraint(IntEnum):
     GEOFENCE = 3
 
 
+class PlanStatus(IntEnum):
+    PLANNED = 0
+    """The planner chose a view (possibly the current one, when nothing better is in reach)."""
+    HOLD = 1
+    """The planner could not plan (see reason) and keeps the current position."""
+    RECOVERY = 2
+    """The drone started inside the safety radius or below the altitude floor and moves out."""
+
+
 class ViewPlan(Message):
     """The next camera view chosen by a planner."""
 
@@ -122,6 +131,9 @@ class ViewPlan(Message):
         default_factory=list, description="Constraints that bound the step"
     )
     iterations: int = Field(0, ge=0, description="Optimizer sub-steps taken")
+    status: PlanStatus = Field(PlanStatus.PLANNED, description="PLANNED, HOLD or RECOVERY")
+    reason: str = Field("", description="Why the plan holds, recovers or stopped where it did")
+    objective: str = Field("", description="What ppa_before and ppa_after measure (a PPA variant or a metric)")
 
 
 class DroneSource(IntEnum):

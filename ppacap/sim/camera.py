@@ -314,3 +314,17 @@ def render(
     rays_camera = spec.rays_camera() if rays_camera is None else rays_camera
     layer = render_actor(spec, world_from_camera, vertices_world, triangles, vertex_colors, rays_camera=rays_camera)
     return compose(spec, world_from_camera, layer, rays_camera=rays_camera)
+
+
+def actor_points(
+    spec: CameraSpec, world_from_camera: np.ndarray, vertices_world: np.ndarray, triangles: np.ndarray, *, rays_camera: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """What an exact depth camera sees of the actor: world points (N, 3) and their triangle ids (N,)."""
+    colors = np.zeros((len(vertices_world), 3), dtype=np.uint8)
+    layer = render_actor(spec, world_from_camera, vertices_world, triangles, colors, rays_camera=rays_camera)
+    if layer.pixels == 0:
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
+    dx, dy, dz = _world_directions(rays_camera, world_from_camera, layer.rows, layer.cols)
+    t = layer.t[layer.seen].astype(np.float64)
+    directions = np.stack([dx[layer.seen], dy[layer.seen], dz[layer.seen]], axis=1)
+    return world_from_camera[:3, 3] + t[:, None] * directions, layer.triangle_id[layer.seen]

@@ -1,0 +1,333 @@
+"""The planners behind one interface: camera position + actor model -> next view + diagnostics.
+
+Every planner works on the camera position; the orientation follows from the look-at rule
+(the camera aims at the actor's centre). Constraints, for a start that satisfies them:
+displacement <= T (``max_step_m``), distance to the actor's ground point >= R_safe (the safety
+hemisphere) and altitude >= ``min_altitude_m``. A start that violates the safety or altitude
+constraint gets a recovery move instead (outward and up, within T), never a plan inward.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+from functools import cached_property
+
+import numpy as np
+from pydantic import Field
+
+from ppacap.messages.ppacap import Constraint, PlanStatus
+from ppacap.metrics import PrismIndex, chamfer_mm, surface_samples
+from ppacap.planning.models import ActorPose, Patches, cuboid_patches
+from ppacap.planning.ppa import ACTIVE_ALTITUDE, ACTIVE_SAFETY, Objective, StopReason, local_vp_step
+from ppacap.sim.camera import CameraPreset, CameraSpec, actor_points
+from ppacap.stage import Params
+from ppacap.transforms import look_at_rotation, make_transform
+
+_TOLERANCE = 1e-9
+"""Relative slack of the constraint checks (floating-point rounding of the projections)."""
+
+
+class Planner(str, Enum):
+    NONE = "none"
+    """Stay where the drone is."""
+    GREEDY = "greedy"
+    """Move along the line to the actor to the safety sphere, keeping the viewing direction."""
+    PPA_CUBOID = "ppa-cuboid"
+    """Local_VP on the cuboid built from the actor's ground-plane pose (the paper's method)."""
+    PPA_MESH = "ppa-mesh"
+    """Local_VP on the patches triangulated from the current depth view of the actor."""
+    ENUM_COVERAGE = "enum-coverage"
+    """Upper bound: the candidate view in reach with the best coverage of the true mesh."""
+    ENUM_CD = "enum-cd"
+    """Upper bound: the candidate view in reach with the lowest Chamfer distance to the true mesh."""
+
+
+class PlanParams(Params):
+    """Parameters of the planners; the ``plan`` stage's options and cache key."""
+
+    planner: Planner = Field(Planner.PPA_CUBOID, description="none, greedy, ppa-cuboid, ppa-mesh, enum-coverage or enum-cd")
+    objective: Objective = Field(
+        Objective.FRONT_COS,
+        description="PPA term: front-cos (back faces count 0), abs-cos (the paper's released code) or pixel-density (f^2 cos/d^2)",
+    )
+    safe_radius_m: float = Field(4.0, gt=0.0, description="R_safe: radius of the safety hemisphere around the actor's ground point")
+    max_step_m: float = Field(1.0, gt=0.0, description="T: the longest move of one planning step")
+    sub_step_m: float = Field(0.02, gt=0.0, description="Shortest optimizer sub-step; sub-steps adapt upward from it while they improve")
+    min_altitude_m: float = Field(1.0, ge=0.0, description="The camera never plans below this height")
+    max_evaluations: int = Field(64, ge=1, le=10000, description="Objective evaluations allowed per planning step")
+    actor_height_m: float = Field(1.7, gt=0.3, le=2.5, description="Actor height for the cuboid when the input has none")
+    mesh_stride: int = Field(2, ge=1, le=16, description="ppa-mesh: use every n-th depth pixel of the actor")
+    enum_directions: int = Field(32, ge=4, le=1000, description="enum-*: candidate directions on each shell around the drone")
+    enum_shells: int = Field(2, ge=1, le=10, description="enum-*: candidate shells, at radii T, T/2, ... (plus the current view)")
+    cd_samples: int = Field(20000, ge=100, description="enum-cd: points sampled on the true surface for the Chamfer distance")
+    seed: int = Field(0, ge=0, description="Seed of the surface samples")
+    camera_preset: CameraPreset = Field(CameraPreset.D435, description="Camera for enum-* renders and the pixel-density focal length, when the input has none")
+
+
+@dataclass(frozen=True)
+class TruthMesh:
+    """The actor's true surface (simulation): what the enumeration planners score views against."""
+
+    vertices_m: np.ndarray
+    triangles: np.ndarray
+
+    @cached_property
+    def prisms(self) -> PrismIndex:
+        return PrismIndex(self.vertices_m, self.triangles)
+
+    def samples(self, count: int, seed: int) -> np.ndarray:
+        return surface_samples(self.vertices_m, self.triangles, count, seed=seed)
+
+
+@dataclass(frozen=True)
+class ActorModel:
+    """What a planner may know of the actor: its ground pose, and optionally observed or true surfaces."""
+
+    pose: ActorPose
+    observed: Patches | None = None
+    truth: TruthMesh | None = None
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """A planned view (world frame) and why it is what it is."""
+
+    planner: Planner
+    status: PlanStatus
+    reason: str
+    position_m: np.ndarray
+    look_at_m: np.ndarray
+    value_before: float = 0.0
+    value_after: float = 0.0
+    objective: str = ""
+    iterations: int = 0
+    active: tuple[Constraint, ...] = field(default_factory=tuple)
+
+    @property
+    def world_from_camera(self) -> np.ndarray:
+        """4x4 pose of the optical camera at the planned position, aimed at the look-at point."""
+        return camera_pose(self.position_m, self.look_at_m)
+
+
+def camera_pose(eye_m: np.ndarray, target_m: np.ndarray) -> np.ndarray:
+    """world_from_camera aimed from eye at target; straight down, the image's up is world +x."""
+    forward = np.asarray(target_m, dtype=float) - np.asarray(eye_m, dtype=float)
+    norm = np.linalg.norm(forward)
+    if norm == 0:
+        forward, norm = np.array([1.0, 0.0, 0.0]), 1.0
+    vertical = abs(forward[2]) / norm > 1 - 1e-9
+    up = (1.0, 0.0, 0.0) if vertical else (0.0, 0.0, 1.0)
+    return make_transform(look_at_rotation(eye_m, np.asarray(eye_m, dtype=float) + forward, up=up), eye_m)
+
+
+@dataclass(frozen=True)
+class _Bounds:
+    start_m: np.ndarray
+    anchor_m: np.ndarray
+    radius_m: float
+    min_z_m: float
+    max_step_m: float
+
+    def distance_m(self, q: np.ndarray) -> float:
+        return float(np.linalg.norm(q - self.anchor_m))
+
+    def violations(self, q: np.ndarray) -> list[str]:
+        out = []
+        if np.linalg.norm(q - self.start_m) > self.max_step_m * (1 + _TOLERANCE) + 1e-12:
+            out.append("step")
+        if self.distance_m(q) < self.radius_m * (1 - _TOLERANCE):
+            out.append("safety")
+        if q[2] < self.min_z_m - 1e-9:
+            out.append("altitude")
+        return out
+
+    def active(self, q: np.ndarray) -> tuple[Constraint, ...]:
+        found = []
+        if np.linalg.norm(q - self.start_m) >= self.max_step_m * (1 - 1e-6):
+            found.append(Constraint.STEP)
+        if self.distance_m(q) <= self.radius_m * (1 + 1e-6):
+            found.append(Constraint.SAFETY)
+        if q[2] <= self.min_z_m + 1e-6:
+            found.append(Constraint.MIN_ALTITUDE)
+        return tuple(found)
+
+    def clamp(self, q: np.ndarray) -> np.ndarray:
+        """q pulled back into the step ball, then out of the sphere and up to the floor."""
+        q = np.array(q, dtype=float)
+        for _ in range(4):
+            step = q - self.start_m
+            length = np.linalg.norm(step)
+            if length > self.max_step_m:
+                q = self.start_m + step * (self.max_step_m / length)
+            e = q - self.anchor_m
+            distance = np.linalg.norm(e)
+            if 0 < distance < self.radius_m:
+                q = self.anchor_m + e * (self.radius_m / distance)
+            q[2] = max(q[2], self.min_z_m)
+        return q
+
+    def recovery(self) -> np.ndarray:
+        """Out of the sphere (along the ray from the anchor, horizontally where that ray points
+        down), then up to the floor, within T. Neither move brings the drone closer to the
+        anchor: below the anchor's height it climbs along the sphere's tangent.
+        """
+        e = self.start_m - self.anchor_m
+        distance = np.linalg.norm(e)
+        up = np.array([0.0, 0.0, 1.0])
+        radial = e / distance if distance > 0 else up
+        out = radial if radial[2] >= 0 else np.array([radial[0], radial[1], 0.0])  # never out and down
+        out = out / np.linalg.norm(out) if np.linalg.norm(out) > 1e-12 else np.array([1.0, 0.0, 0.0])
+        if distance < self.radius_m:
+            along = e @ out  # the distance grows all the way along `out`, as along >= 0
+            moved = min(-along + math.sqrt(along * along - distance * distance + self.radius_m**2), self.max_step_m) * out
+        else:
+            moved = np.zeros(3)
+        climb = up - min(up @ radial, 0.0) * radial
+        rate = climb[2]
+        if self.start_m[2] + moved[2] >= self.min_z_m or rate <= 1e-12:
+            return self.start_m + moved
+        # The longest climb c with |moved + c * climb| <= T, and the one that reaches the floor.
+        a, b = climb @ climb, moved @ climb
+        reach = (-b + math.sqrt(max(b * b - a * (moved @ moved - self.max_step_m**2), 0.0))) / a
+        needed = (self.min_z_m - self.start_m[2] - moved[2]) / rate
+        return self.start_m + moved + max(min(reach, needed), 0.0) * climb
+
+
+def _hold(planner: Planner, position: np.ndarray, look_at: np.ndarray, reason: str) -> PlanResult:
+    return PlanResult(planner, PlanStatus.HOLD, reason, position.copy(), look_at.copy())
+
+
+def fibonacci_directions(count: int) -> np.ndarray:
+    """``count`` unit vectors (count, 3) spread evenly over the sphere (a Fibonacci lattice)."""
+    i = np.arange(count) + 0.5
+    z = 1 - 2 * i / count
+    azimuth = math.pi * (1 + 5**0.5) * i
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(azimuth), r * np.sin(azimuth), z], axis=1)
+
+
+def plan_view(drone_m: np.ndarray, actor: ActorModel, params: PlanParams, *, camera: CameraSpec | None = None) -> PlanResult:
+    """The next view for a camera at ``drone_m`` (3,), world frame.
+
+    Never raises on bad numbers: non-finite input, no patches or a camera at the actor's centre
+    give a HOLD with the reason.
+    """
+    planner = params.planner
+    start = np.asarray(drone_m, dtype=float).reshape(3)
+    pose = actor.pose
+    if not (np.all(np.isfinite(start)) and pose.is_finite()):
+        fallback = start if np.all(np.isfinite(start)) else np.zeros(3)
+        return _hold(planner, fallback, fallback, "non-finite drone or actor state")
+    look_at = pose.look_at_m
+    if np.linalg.norm(start - look_at) < 1e-6:
+        return _hold(planner, start, look_at, "camera at the actor's centre: no viewing direction")
+    bounds = _Bounds(start, pose.ground_m, params.safe_radius_m, params.min_altitude_m, params.max_step_m)
+    if planner is Planner.NONE:
+        return PlanResult(planner, PlanStatus.PLANNED, "planner none stays", start.copy(), look_at)
+    if bounds.violations(start):
+        q = bounds.recovery()
+        where = "inside the safety radius" if "safety" in bounds.violations(start) else "below the altitude floor"
+        return PlanResult(planner, PlanStatus.RECOVERY, f"{where}: moving out", q, look_at, active=bounds.active(q))
+    camera = camera if camera is not None else params.camera_preset.spec()
+    if planner is Planner.GREEDY:
+        result = _greedy(start, bounds, look_at)
+    elif planner in (Planner.PPA_CUBOID, Planner.PPA_MESH):
+        result = _local_vp(start, actor, params, bounds, camera)
+    else:
+        result = _enumerate(start, actor, params, bounds, camera)
+    problems = bounds.violations(result.position_m) if np.all(np.isfinite(result.position_m)) else ["non-finite"]
+    if problems:
+        return _hold(planner, start, look_at, f"planned view failed the {', '.join(problems)} check")
+    return result
+
+
+def _greedy(start: np.ndarray, bounds: _Bounds, look_at: np.ndarray) -> PlanResult:
+    e = start - bounds.anchor_m
+    distance = np.linalg.norm(e)
+    move = max(min(distance - bounds.radius_m, bounds.max_step_m), 0.0)
+    q = bounds.clamp(start - move * e / distance)
+    reason = "on the safety sphere" if move < bounds.max_step_m else "towards the safety sphere"
+    return PlanResult(Planner.GREEDY, PlanStatus.PLANNED, reason, q, look_at, active=bounds.active(q))
+
+
+def _local_vp(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: _Bounds, camera: CameraSpec) -> PlanResult:
+    planner = params.planner
+    if planner is Planner.PPA_CUBOID:
+        patches = cuboid_patches(actor.pose)
+    else:
+        patches = actor.observed
+        if patches is None or len(patches) == 0:
+            return _hold(planner, start, actor.pose.look_at_m, "no observed actor patches")
+    if not patches.is_finite():
+        return _hold(planner, start, actor.pose.look_at_m, "non-finite actor patches")
+    step = local_vp_step(
+        start,
+        patches,
+        look_at_m=actor.pose.look_at_m,
+        anchor_m=bounds.anchor_m,
+        safe_radius_m=bounds.radius_m,
+        min_altitude_m=bounds.min_z_m,
+        max_step_m=bounds.max_step_m,
+        min_sub_step_m=params.sub_step_m,
+        objective=params.objective,
+        focal_px=camera.focal_px,
+        max_evaluations=params.max_evaluations,
+    )
+    active = set(bounds.active(step.position_m))
+    active |= {Constraint.SAFETY} if step.active & ACTIVE_SAFETY else set()
+    active |= {Constraint.MIN_ALTITUDE} if step.active & ACTIVE_ALTITUDE else set()
+    reasons = {
+        StopReason.BUDGET: "step budget used",
+        StopReason.CONVERGED: "objective stopped improving",
+        StopReason.STATIONARY: "stationary point",
+        StopReason.MAX_EVALUATIONS: "evaluation limit reached",
+    }
+    return PlanResult(
+        planner,
+        PlanStatus.PLANNED,
+        reasons[step.reason],
+        step.position_m,
+        actor.pose.look_at_m,
+        value_before=step.value_before,
+        value_after=step.value_after,
+        objective=params.objective.value,
+        iterations=step.evaluations,
+        active=tuple(sorted(active)),
+    )
+
+
+def enumeration_candidates(start: np.ndarray, params: PlanParams) -> np.ndarray:
+    """The current position, then ``enum_directions`` points on each shell of radius T, T/2, ..."""
+    directions = fibonacci_directions(params.enum_directions)
+    shells = [params.max_step_m / (i + 1) for i in range(params.enum_shells)]
+    return np.concatenate([start[None], *(start + radius * directions for radius in shells)])
+
+
+def _enumerate(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: _Bounds, camera: CameraSpec) -> PlanResult:
+    planner = params.planner
+    look_at = actor.pose.look_at_m
+    truth = actor.truth
+    if truth is None:
+        return _hold(planner, start, look_at, f"{planner.value} needs the ground-truth mesh")
+    candidates = [q for q in enumeration_candidates(start, params) if not bounds.violations(q)]
+    rays = camera.rays_camera()
+    reference = truth.samples(params.cd_samples, params.seed) if planner is Planner.ENUM_CD else None
+    scores = []
+    for q in candidates:
+        points, _ = actor_points(camera, camera_pose(q, look_at), truth.vertices_m, truth.triangles, rays_camera=rays)
+        if planner is Planner.ENUM_COVERAGE:
+            scores.append(float((truth.prisms.counts(points) > 0).mean()))
+        else:
+            scores.append(-chamfer_mm(points, reference))
+    best = int(np.argmax(scores))
+    name = "coverage" if planner is Planner.ENUM_COVERAGE else "-chamfer-mm"
+    q = candidates[best]
+    reason = "current view is the best candidate" if best == 0 else f"best of {len(candidates)} candidates"
+    return PlanResult(
+        planner, PlanStatus.PLANNED, reason, q, look_at,
+        value_before=scores[0], value_after=scores[best], objective=name,
+        iterations=len(candidates), active=bounds.active(q),
+    )  # fmt: skip
+

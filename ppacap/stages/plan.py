@@ -1,0 +1,239 @@
+"""``plan``: the next view for every frame, as ppacap.ViewPlan plus a foxglove.SceneUpdate.
+
+Messages are grouped into frames by log time (everything stamped alike belongs to one frame);
+a frame with a drone state gets a plan from the latest actor estimate at or before it: an
+ActorTrack, or with ``--actor truth`` the simulation's ActorTruth. ppa-mesh triangulates the
+frame's depth and mask; the enumeration planners regenerate the true mesh from ActorTruth.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from enum import Enum
+from typing import Any
+
+import cv2
+import numpy as np
+from pydantic import Field
+
+from ppacap import topics
+from ppacap.errors import PpacapError
+from ppacap.images import decode_depth
+from ppacap.messages.foxglove import (
+    ArrowPrimitive,
+    CameraCalibration,
+    Color,
+    CompressedImage,
+    CubePrimitive,
+    FrameTransforms,
+    LinePrimitive,
+    Point3,
+    RawImage,
+    SceneEntity,
+    SceneUpdate,
+    Time,
+    Vector3,
+)
+from ppacap.messages.ppacap import ActorTrack, ActorTruth, DroneState, ViewPlan
+from ppacap.planning.models import DEPTH_PER_HEIGHT, WIDTH_PER_HEIGHT, ActorPose, observed_patches
+from ppacap.planning.planners import ActorModel, Planner, PlanParams, PlanResult, TruthMesh, plan_view
+from ppacap.sim.camera import CameraSpec
+from ppacap.stage import Envelope, Stage
+from ppacap.transforms import Transform, make_transform, matrix_from_quat, pose_from_transform, transform_from_pose, yaw_from_matrix
+
+
+class ActorSource(str, Enum):
+    TRACK = "track"
+    """The tracker's ActorTrack (x_m, y_m, yaw_rad entries)."""
+    TRUTH = "truth"
+    """The simulation's ActorTruth."""
+
+
+class PlanStageParams(PlanParams):
+    """The planners' parameters plus where the stage reads the actor from."""
+
+    actor: ActorSource = Field(ActorSource.TRACK, description="Actor estimate to plan on: track (ActorTrack) or truth (ActorTruth)")
+    every_n: int = Field(1, ge=1, description="Plan at every n-th frame with a drone state")
+
+
+def _pose_from_track(track: ActorTrack, height_m: float) -> ActorPose:
+    if len(track.state_names) != len(track.state):
+        raise PpacapError(f"ActorTrack at {track.stamp_ns} ns names {len(track.state_names)} state entries but holds {len(track.state)}")
+    values = dict(zip(track.state_names, track.state, strict=True))
+    missing = [name for name in ("x_m", "y_m", "yaw_rad") if name not in values]
+    if missing:
+        raise PpacapError(f"ActorTrack at {track.stamp_ns} ns has no {', '.join(missing)} state entries")
+    return ActorPose(values["x_m"], values["y_m"], values["yaw_rad"], height_m=height_m)
+
+
+def _pose_from_truth(truth: ActorTruth, height_m: float) -> ActorPose:
+    world_from_actor = transform_from_pose(truth.world_from_actor)
+    x, y = world_from_actor[:2, 3]
+    return ActorPose(float(x), float(y), float(yaw_from_matrix(world_from_actor[:3, :3])), height_m=height_m)
+
+
+def _spec_from_calibration(calibration: CameraCalibration) -> CameraSpec:
+    """The recorded camera as a CameraSpec (square pixels, centred principal point; no frame rate)."""
+    focal = calibration.K[0]
+    if not (focal > 0 and calibration.width > 0 and calibration.height > 0):
+        raise PpacapError(f"camera calibration with focal length {focal} and size {calibration.width}x{calibration.height} is unusable")
+    return CameraSpec(calibration.width, calibration.height, 2 * math.atan(calibration.width / 2 / focal), 0.0)
+
+
+def _decode_mask(message: CompressedImage) -> np.ndarray:
+    image = cv2.imdecode(np.frombuffer(message.data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise PpacapError(f"mask image at {message.timestamp.to_ns()} ns is not a decodable {message.format}")
+    return image > 127
+
+
+def _scene(result: PlanResult, pose: ActorPose, camera_m: np.ndarray, stamp_ns: int) -> SceneUpdate:
+    """The cuboid, the planned view (an arrow along the optical axis) and the move to it."""
+    time = Time.from_ns(stamp_ns)
+    h = pose.height_m
+    cuboid_pose = pose_from_transform(
+        make_transform(matrix_from_quat([0.0, 0.0, math.sin(pose.yaw_rad / 2), math.cos(pose.yaw_rad / 2)]), pose.look_at_m)
+    )
+    cube = CubePrimitive(
+        pose=cuboid_pose,
+        size=Vector3(x=DEPTH_PER_HEIGHT * h, y=WIDTH_PER_HEIGHT * h, z=h),
+        color=Color(r=0.2, g=0.6, b=1.0, a=0.35),
+    )
+    rotation = result.world_from_camera[:3, :3]
+    arrow_frame = np.stack([rotation[:, 2], -rotation[:, 0], -rotation[:, 1]], axis=1)  # x along the optical axis
+    arrow = ArrowPrimitive(
+        pose=pose_from_transform(make_transform(arrow_frame, result.position_m)),
+        shaft_length=0.5,
+        shaft_diameter=0.04,
+        head_length=0.15,
+        head_diameter=0.1,
+        color=Color(r=1.0, g=0.5, b=0.0, a=1.0),
+    )
+    move = LinePrimitive(
+        points=[Point3(x=float(a), y=float(b), z=float(c)) for a, b, c in (camera_m, result.position_m)],
+        thickness=0.03,
+        color=Color(r=1.0, g=0.5, b=0.0, a=1.0),
+    )
+    return SceneUpdate(
+        entities=[
+            SceneEntity(timestamp=time, frame_id="world", id="actor-cuboid", cubes=[cube]),
+            SceneEntity(timestamp=time, frame_id="world", id="planned-view", arrows=[arrow], lines=[move]),
+        ]
+    )
+
+
+class PlanProcessor:
+    def __init__(self, params: PlanStageParams) -> None:
+        self.params = params
+        self._frame_ns: int | None = None
+        self._frame: dict[str, Any] = {}
+        self._actor_pose: ActorPose | None = None
+        self._truth: ActorTruth | None = None
+        self._truth_mesh: tuple[int, TruthMesh] | None = None
+        self._frames_with_state = 0
+        self._actor_messages = 0
+
+    def process(self, envelope: Envelope) -> Iterable[Envelope]:
+        out: list[Envelope] = []
+        if self._frame_ns is not None and envelope.stamp_ns != self._frame_ns:
+            out += self._close_frame()
+        self._frame_ns = envelope.stamp_ns
+        message = envelope.message
+        height = self.params.actor_height_m
+        if isinstance(message, ActorTruth):
+            self._truth = message
+            if self.params.actor is ActorSource.TRUTH:
+                self._actor_pose = _pose_from_truth(message, height)
+                self._actor_messages += 1
+        elif isinstance(message, ActorTrack):
+            if self.params.actor is ActorSource.TRACK:
+                self._actor_pose = _pose_from_track(message, height)
+                self._actor_messages += 1
+        else:
+            self._frame[envelope.topic] = message
+        return out
+
+    def finish(self) -> Iterable[Envelope]:
+        out = list(self._close_frame())
+        if self._actor_messages == 0:
+            source = topics.ACTOR_TRACK if self.params.actor is ActorSource.TRACK else topics.ACTOR_TRUTH
+            hint = " (run `ppacap track` first, or plan on the simulation's truth with --actor truth)" if self.params.actor is ActorSource.TRACK else ""
+            raise PpacapError(f"no messages on {source}: nothing to plan on{hint}")
+        return out
+
+    def _camera_world(self, state: DroneState, frame: dict[str, Any]) -> Transform:
+        world_from_drone = Transform(transform_from_pose(state.pose), dst="world", src="drone")
+        tf = frame.get(topics.TF)
+        if isinstance(tf, FrameTransforms):
+            for transform in tf.transforms:
+                if transform.parent_frame_id == "drone" and transform.child_frame_id == "camera":
+                    return world_from_drone @ Transform.from_message(transform)
+        return Transform(world_from_drone.matrix, dst="world", src="camera")
+
+    def _actor_model(self, pose: ActorPose, world_from_camera: np.ndarray, frame: dict[str, Any]) -> ActorModel:
+        planner = self.params.planner
+        observed = truth = None
+        calibration = frame.get(topics.CALIBRATION)
+        if planner is Planner.PPA_MESH:
+            depth, mask = frame.get(topics.DEPTH), frame.get(topics.MASK)
+            if isinstance(depth, RawImage) and isinstance(mask, CompressedImage) and isinstance(calibration, CameraCalibration):
+                k = np.asarray(calibration.K, dtype=float).reshape(3, 3)
+                depth_m = decode_depth(depth)
+                mask_px = _decode_mask(mask)
+                if mask_px.shape != depth_m.shape:
+                    raise PpacapError(f"mask {mask_px.shape} and depth {depth_m.shape} at {depth.timestamp.to_ns()} ns differ in size")
+                observed = observed_patches(np.nan_to_num(depth_m), mask_px, k, world_from_camera, stride=self.params.mesh_stride)
+        if planner in (Planner.ENUM_COVERAGE, Planner.ENUM_CD) and self._truth is not None:
+            if self._truth_mesh is None or self._truth_mesh[0] != self._truth.stamp_ns:
+                from ppacap.sim.actor import regenerate
+
+                vertices, triangles = regenerate(self._truth)
+                self._truth_mesh = (self._truth.stamp_ns, TruthMesh(vertices, triangles))
+            truth = self._truth_mesh[1]
+        return ActorModel(pose, observed=observed, truth=truth)
+
+    def _close_frame(self) -> list[Envelope]:
+        frame, stamp = self._frame, self._frame_ns
+        self._frame = {}
+        state = frame.get(topics.DRONE_STATE)
+        if not isinstance(state, DroneState) or self._actor_pose is None or stamp is None:
+            return []
+        self._frames_with_state += 1
+        if (self._frames_with_state - 1) % self.params.every_n:
+            return []
+        world_from_camera = self._camera_world(state, frame).matrix
+        camera_m = world_from_camera[:3, 3]
+        calibration = frame.get(topics.CALIBRATION)
+        camera = _spec_from_calibration(calibration) if isinstance(calibration, CameraCalibration) else None
+        pose = self._actor_pose
+        result = plan_view(camera_m, self._actor_model(pose, world_from_camera, frame), self.params, camera=camera)
+        plan = ViewPlan(
+            stamp_ns=stamp,
+            planner=result.planner.value,
+            target_pose=pose_from_transform(result.world_from_camera),
+            look_at=Vector3(x=float(result.look_at_m[0]), y=float(result.look_at_m[1]), z=float(result.look_at_m[2])),
+            ppa_before=result.value_before,
+            ppa_after=result.value_after,
+            active_constraints=list(result.active),
+            iterations=result.iterations,
+            status=result.status,
+            reason=result.reason,
+            objective=result.objective,
+        )
+        return [Envelope.of(topics.VIEW_PLAN, plan), Envelope.of(topics.PLAN_SCENE, _scene(result, pose, camera_m, stamp), stamp_ns=stamp)]
+
+
+PLAN = Stage(
+    name="plan",
+    version=1,
+    summary="Plan the next camera view of every frame by maximizing PPA (or with a baseline planner).",
+    params_model=PlanStageParams,
+    factory=PlanProcessor,
+    input_topics=(
+        topics.DRONE_STATE, topics.TF, topics.ACTOR_TRACK, topics.ACTOR_TRUTH,
+        topics.DEPTH, topics.MASK, topics.CALIBRATION,
+    ),  # fmt: skip
+    required_topics=(topics.DRONE_STATE,),
+    output_topics={topics.VIEW_PLAN: ViewPlan.schema_name, topics.PLAN_SCENE: SceneUpdate.schema_name},
+)
