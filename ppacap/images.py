@@ -42,6 +42,14 @@ def decode_color(message: CompressedImage) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
+def decode_mask(message: CompressedImage) -> np.ndarray:
+    """Boolean (H, W) from a mono8 mask image (255 on, 0 off)."""
+    image = cv2.imdecode(np.frombuffer(message.data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise PpacapError(f"mask in frame {message.frame_id!r} is not a decodable {message.format}")
+    return image > 127
+
+
 def depth_message(
     depth_m: np.ndarray, *, stamp_ns: int, frame_id: str, encoding: DepthEncoding = DepthEncoding.MM_16UC1
 ) -> RawImage:

@@ -11,22 +11,20 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from enum import Enum
-from typing import Any
 
-import cv2
 import numpy as np
 from pydantic import Field
 
 from ppacap import topics
 from ppacap.errors import PpacapError
-from ppacap.images import decode_depth
+from ppacap.frames import Frame, FrameGrouper, world_from_camera
+from ppacap.images import decode_depth, decode_mask
 from ppacap.messages.foxglove import (
     ArrowPrimitive,
     CameraCalibration,
     Color,
     CompressedImage,
     CubePrimitive,
-    FrameTransforms,
     LinePrimitive,
     Point3,
     RawImage,
@@ -40,7 +38,7 @@ from ppacap.planning.models import DEPTH_PER_HEIGHT, WIDTH_PER_HEIGHT, ActorPose
 from ppacap.planning.planners import ActorModel, Planner, PlanParams, PlanResult, TruthMesh, plan_view
 from ppacap.sim.camera import CameraSpec
 from ppacap.stage import Envelope, Stage
-from ppacap.transforms import Transform, make_transform, matrix_from_quat, pose_from_transform, transform_from_pose, yaw_from_matrix
+from ppacap.transforms import make_transform, matrix_from_quat, pose_from_transform, transform_from_pose, yaw_from_matrix
 
 
 class ActorSource(str, Enum):
@@ -81,13 +79,6 @@ def _spec_from_calibration(calibration: CameraCalibration) -> CameraSpec:
     return CameraSpec(calibration.width, calibration.height, 2 * math.atan(calibration.width / 2 / focal), 0.0)
 
 
-def _decode_mask(message: CompressedImage) -> np.ndarray:
-    image = cv2.imdecode(np.frombuffer(message.data, np.uint8), cv2.IMREAD_GRAYSCALE)
-    if image is None:
-        raise PpacapError(f"mask image at {message.timestamp.to_ns()} ns is not a decodable {message.format}")
-    return image > 127
-
-
 def _scene(result: PlanResult, pose: ActorPose, camera_m: np.ndarray, stamp_ns: int) -> SceneUpdate:
     """The cuboid, the planned view (an arrow along the optical axis) and the move to it."""
     time = Time.from_ns(stamp_ns)
@@ -126,8 +117,7 @@ def _scene(result: PlanResult, pose: ActorPose, camera_m: np.ndarray, stamp_ns: 
 class PlanProcessor:
     def __init__(self, params: PlanStageParams) -> None:
         self.params = params
-        self._frame_ns: int | None = None
-        self._frame: dict[str, Any] = {}
+        self._frames = FrameGrouper()
         self._actor_pose: ActorPose | None = None
         self._truth: ActorTruth | None = None
         self._truth_mesh: tuple[int, TruthMesh] | None = None
@@ -135,55 +125,47 @@ class PlanProcessor:
         self._actor_messages = 0
 
     def process(self, envelope: Envelope) -> Iterable[Envelope]:
-        out: list[Envelope] = []
-        if self._frame_ns is not None and envelope.stamp_ns != self._frame_ns:
-            out += self._close_frame()
-        self._frame_ns = envelope.stamp_ns
-        message = envelope.message
-        height = self.params.actor_height_m
-        if isinstance(message, ActorTruth):
-            self._truth = message
-            if self.params.actor is ActorSource.TRUTH:
-                self._actor_pose = _pose_from_truth(message, height)
-                self._actor_messages += 1
-        elif isinstance(message, ActorTrack):
-            if self.params.actor is ActorSource.TRACK:
-                self._actor_pose = _pose_from_track(message, height)
-                self._actor_messages += 1
-        else:
-            self._frame[envelope.topic] = message
-        return out
+        frame = self._frames.add(envelope)
+        return self._plan(frame) if frame is not None else ()
 
     def finish(self) -> Iterable[Envelope]:
-        out = list(self._close_frame())
+        frame = self._frames.flush()
+        out = self._plan(frame) if frame is not None else []
         if self._actor_messages == 0:
-            source = topics.ACTOR_TRACK if self.params.actor is ActorSource.TRACK else topics.ACTOR_TRUTH
-            hint = " (run `ppacap track` first, or plan on the simulation's truth with --actor truth)" if self.params.actor is ActorSource.TRACK else ""
-            raise PpacapError(f"no messages on {source}: nothing to plan on{hint}")
+            if self.params.actor is ActorSource.TRACK:
+                raise PpacapError(
+                    f"no messages on {topics.ACTOR_TRACK}: nothing to plan on "
+                    "(run `ppacap track` first, or plan on the simulation's truth with --actor truth)"
+                )
+            raise PpacapError(f"no messages on {topics.ACTOR_TRUTH}: nothing to plan on")
         return out
 
-    def _camera_world(self, state: DroneState, frame: dict[str, Any]) -> Transform:
-        world_from_drone = Transform(transform_from_pose(state.pose), dst="world", src="drone")
-        tf = frame.get(topics.TF)
-        if isinstance(tf, FrameTransforms):
-            for transform in tf.transforms:
-                if transform.parent_frame_id == "drone" and transform.child_frame_id == "camera":
-                    return world_from_drone @ Transform.from_message(transform)
-        return Transform(world_from_drone.matrix, dst="world", src="camera")
+    def _update_actor(self, frame: Frame) -> None:
+        height = self.params.actor_height_m
+        truth = frame.get(topics.ACTOR_TRUTH, ActorTruth)
+        if truth is not None:
+            self._truth = truth
+        track = frame.get(topics.ACTOR_TRACK, ActorTrack)
+        if self.params.actor is ActorSource.TRUTH and truth is not None:
+            self._actor_pose = _pose_from_truth(truth, height)
+            self._actor_messages += 1
+        elif self.params.actor is ActorSource.TRACK and track is not None:
+            self._actor_pose = _pose_from_track(track, height)
+            self._actor_messages += 1
 
-    def _actor_model(self, pose: ActorPose, world_from_camera: np.ndarray, frame: dict[str, Any]) -> ActorModel:
+    def _actor_model(self, pose: ActorPose, camera_pose: np.ndarray, frame: Frame) -> ActorModel:
         planner = self.params.planner
         observed = truth = None
-        calibration = frame.get(topics.CALIBRATION)
         if planner is Planner.PPA_MESH:
-            depth, mask = frame.get(topics.DEPTH), frame.get(topics.MASK)
-            if isinstance(depth, RawImage) and isinstance(mask, CompressedImage) and isinstance(calibration, CameraCalibration):
-                k = np.asarray(calibration.K, dtype=float).reshape(3, 3)
-                depth_m = decode_depth(depth)
-                mask_px = _decode_mask(mask)
+            depth = frame.get(topics.DEPTH, RawImage)
+            mask = frame.get(topics.MASK, CompressedImage)
+            calibration = frame.get(topics.CALIBRATION, CameraCalibration)
+            if depth is not None and mask is not None and calibration is not None:
+                depth_m, mask_px = decode_depth(depth), decode_mask(mask)
                 if mask_px.shape != depth_m.shape:
-                    raise PpacapError(f"mask {mask_px.shape} and depth {depth_m.shape} at {depth.timestamp.to_ns()} ns differ in size")
-                observed = observed_patches(np.nan_to_num(depth_m), mask_px, k, world_from_camera, stride=self.params.mesh_stride)
+                    raise PpacapError(f"mask {mask_px.shape} and depth {depth_m.shape} at {frame.stamp_ns} ns differ in size")
+                k = np.asarray(calibration.K, dtype=float).reshape(3, 3)
+                observed = observed_patches(np.nan_to_num(depth_m), mask_px, k, camera_pose, stride=self.params.mesh_stride)
         if planner in (Planner.ENUM_COVERAGE, Planner.ENUM_CD) and self._truth is not None:
             if self._truth_mesh is None or self._truth_mesh[0] != self._truth.stamp_ns:
                 from ppacap.sim.actor import regenerate
@@ -193,21 +175,18 @@ class PlanProcessor:
             truth = self._truth_mesh[1]
         return ActorModel(pose, observed=observed, truth=truth)
 
-    def _close_frame(self) -> list[Envelope]:
-        frame, stamp = self._frame, self._frame_ns
-        self._frame = {}
-        state = frame.get(topics.DRONE_STATE)
-        if not isinstance(state, DroneState) or self._actor_pose is None or stamp is None:
+    def _plan(self, frame: Frame) -> list[Envelope]:
+        self._update_actor(frame)
+        camera_pose = world_from_camera(frame)
+        if frame.get(topics.DRONE_STATE, DroneState) is None or camera_pose is None or self._actor_pose is None:
             return []
         self._frames_with_state += 1
         if (self._frames_with_state - 1) % self.params.every_n:
             return []
-        world_from_camera = self._camera_world(state, frame).matrix
-        camera_m = world_from_camera[:3, 3]
-        calibration = frame.get(topics.CALIBRATION)
-        camera = _spec_from_calibration(calibration) if isinstance(calibration, CameraCalibration) else None
-        pose = self._actor_pose
-        result = plan_view(camera_m, self._actor_model(pose, world_from_camera, frame), self.params, camera=camera)
+        calibration = frame.get(topics.CALIBRATION, CameraCalibration)
+        camera = _spec_from_calibration(calibration) if calibration is not None else None
+        pose, stamp, camera_m = self._actor_pose, frame.stamp_ns, camera_pose[:3, 3]
+        result = plan_view(camera_m, self._actor_model(pose, camera_pose, frame), self.params, camera=camera)
         plan = ViewPlan(
             stamp_ns=stamp,
             planner=result.planner.value,
