@@ -167,16 +167,20 @@ def surface_samples(vertices_m: np.ndarray, triangles: np.ndarray, count: int, *
     return a[chosen] + s[:, None] * u[chosen] + t[:, None] * v[chosen]
 
 
-def chamfer_mm(points_m: np.ndarray, reference_m: np.ndarray) -> float:
-    """Mean of the forward (points to reference) and backward mean nearest distances, in mm.
-
-    Forward measures accuracy, backward how much of the reference the points cover (the paper's
-    definition); inf when either set is empty.
-    """
+def chamfer_parts_mm(points_m: np.ndarray, reference_m: np.ndarray) -> tuple[float, float]:
+    """Forward (points to reference: accuracy) and backward (reference to points: how much of
+    the reference is covered) mean nearest distances, in mm; inf when either set is empty."""
     points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
     reference = np.asarray(reference_m, dtype=np.float64).reshape(-1, 3)
     if len(points) == 0 or len(reference) == 0:
-        return float("inf")
+        return float("inf"), float("inf")
     forward, _ = cKDTree(reference).query(points, workers=-1)
     backward, _ = cKDTree(points).query(reference, workers=-1)
-    return float(500.0 * (forward.mean() + backward.mean()))
+    return float(1000.0 * forward.mean()), float(1000.0 * backward.mean())
+
+
+def chamfer_mm(points_m: np.ndarray, reference_m: np.ndarray) -> float:
+    """Chamfer distance: the mean of the forward and backward mean nearest distances, in mm
+    (the paper's definition); inf when either set is empty."""
+    forward, backward = chamfer_parts_mm(points_m, reference_m)
+    return 0.5 * (forward + backward)

@@ -133,6 +133,7 @@ def run_stage(
                 if on_progress is not None and count % 64 == 0:
                     on_progress(sum(r.position for r in readers), total_bytes)
             emit(processor.finish())
+            outcome.warnings.extend(getattr(processor, "warnings", ()))
             outcome.messages_out = writer.message_count
         missing = [topic for topic in stage.required_topics if not seen[topic]]
         if missing:

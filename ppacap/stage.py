@@ -85,7 +85,11 @@ class Envelope:
 
 
 class Processor(Protocol):
-    """Streaming state of one stage run."""
+    """Streaming state of one stage run.
+
+    A processor may also carry a ``warnings`` list of strings (problems it worked around, such
+    as a skipped window); offline runs report them after the run.
+    """
 
     def process(self, envelope: Envelope) -> Iterable[Envelope]:
         """Consume one input message, in log-time order; return what it produces now."""

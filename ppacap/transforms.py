@@ -8,6 +8,7 @@ scalar part, unit norm, sign-normalized to w >= 0 where a canonical form is need
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,6 +103,17 @@ def yaw_from_matrix(rotation: np.ndarray) -> np.ndarray:
 def wrap_angle(angle_rad: float | np.ndarray) -> float | np.ndarray:
     """Angle wrapped into [-pi, pi)."""
     return (np.asarray(angle_rad) + np.pi) % (2 * np.pi) - np.pi
+
+
+def rotation_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of a rotation vector (axis times angle in radians), Rodrigues' formula."""
+    rotvec = np.asarray(rotvec, dtype=float)
+    angle = float(np.linalg.norm(rotvec))
+    if angle == 0.0:
+        return np.eye(3)
+    k = rotvec / angle
+    skew = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * skew + (1 - math.cos(angle)) * skew @ skew
 
 
 def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:

@@ -107,3 +107,18 @@ def test_planning_page_commands_run(monkeypatch, tmp_path):
         assert result.exit_code == 0, (command, result.output)
         out = tmp_path / args[args.index("-o") + 1]
         assert sum(1 for _ in ArtifactReader(out).messages([topics.VIEW_PLAN])) > 10
+
+
+def test_reconstruction_page_commands_run(monkeypatch, tmp_path):
+    """The commands of docs/reconstruction.md run as written, in order (from a copy of examples/)."""
+    text = (REPO / "docs" / "reconstruction.md").read_text()
+    commands = [line for block in re.findall(r"```bash\n(.*?)```", text, re.S) for line in block.splitlines() if line.startswith("ppacap ")]
+    assert [shlex.split(c)[1] for c in commands] == ["reconstruct", "eval"]
+    (tmp_path / "examples" / "data").mkdir(parents=True)
+    (tmp_path / "examples" / "data" / "flight.mcap").write_bytes(EXAMPLE.read_bytes())
+    monkeypatch.chdir(tmp_path)
+    for command in commands:
+        result = CliRunner().invoke(app, shlex.split(command)[1:])
+        assert result.exit_code == 0, (command, result.output)
+    assert (tmp_path / "recon.mcap").exists() and list((tmp_path / "ply").glob("*.ply"))
+    assert (tmp_path / "eval-flight" / "flight_scores.csv").exists()

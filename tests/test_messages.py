@@ -24,6 +24,8 @@ from ppacap.messages.ppacap import (
     DroneState,
     Keypoint2D,
     NamedValue,
+    PlanStatus,
+    ReconWindow,
     TrackStatus,
     ViewPlan,
 )
@@ -85,7 +87,10 @@ def populated_examples() -> dict[str, fg.Message]:
         ActorTrack(
             stamp_ns=5, state_names=["x_m", "y_m"], state=[1.0, 2.0], covariance=[1, 0, 0, 1], status=TrackStatus.COASTING
         ),
-        ViewPlan(stamp_ns=5, planner="greedy", target_pose=POSE, active_constraints=[Constraint.SAFETY, Constraint.STEP]),
+        ViewPlan(
+            stamp_ns=5, planner="greedy", target_pose=POSE, active_constraints=[Constraint.SAFETY, Constraint.STEP],
+            status=PlanStatus.RECOVERY, reason="inside the safety radius: moving out", objective="front-cos",
+        ),  # fmt: skip
         DroneState(stamp_ns=5, pose=POSE, velocity_mps=fg.Vector3(x=1.0)),
         ActorTruth(
             stamp_ns=5,
@@ -95,6 +100,7 @@ def populated_examples() -> dict[str, fg.Message]:
             gait_phase=0.25,
             pose_params=[0.1],
         ),
+        ReconWindow(stamp_ns=5, frame_stamps_ns=[1, 5, 9], points=100, fitness=[0.9, 0.8], rmse_m=[0.01, 0.01], accepted=[True, False]),
     ]
     return {type(m).schema_name: m for m in messages}
 

@@ -137,3 +137,13 @@ def test_look_at_refuses_vertical_view():
 @given(st.integers(0, 10**18))
 def test_ns_seconds_round_trip(stamp_ns):
     assert abs(ns_from_seconds(seconds_from_ns(stamp_ns)) - stamp_ns) <= max(1, stamp_ns * 1e-15)
+
+
+@given(vectors)
+def test_rotation_from_rotvec_is_a_rotation_about_its_axis(rotvec):
+    from ppacap.transforms import rotation_from_rotvec
+
+    rotation = rotation_from_rotvec(np.asarray(rotvec))
+    np.testing.assert_allclose(rotation @ rotation.T, np.eye(3), atol=1e-9)
+    assert np.linalg.det(rotation) == pytest.approx(1.0)
+    np.testing.assert_allclose(rotation @ np.asarray(rotvec), rotvec, atol=1e-9)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import inspect
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any
@@ -60,7 +60,19 @@ def _policy(force: bool) -> CachePolicy:
     return CachePolicy.FORCE if force else CachePolicy.USE
 
 
-def _add_stage_command(stage: Stage) -> None:
+def _add_stage_command(
+    stage: Stage,
+    *,
+    default_out: Path | None = None,
+    extra: list[inspect.Parameter] = (),
+    after: Callable[[dict[str, Any], RunOutcome], None] | None = None,
+) -> None:
+    """Register ``ppacap <stage>``: inputs, --out, the stage's parameters, --force, --cache-dir.
+
+    ``extra`` options are the command's own (not stage parameters, so not in the cache key);
+    ``after`` runs once the stage's output is in place, with the parsed values.
+    """
+
     def command(**values: Any) -> None:
         params = build_params(stage.params_model, values)
         with _progress(stage.name) as on_progress:
@@ -74,14 +86,35 @@ def _add_stage_command(stage: Stage) -> None:
                 on_progress=on_progress,
             )
         _report(outcome)
+        if after is not None:
+            after(values, outcome)
 
-    extra = [
+    out = OUT if default_out is None else OUT.replace(default=default_out)
+    options = [
+        *extra,
         inspect.Parameter("force", inspect.Parameter.KEYWORD_ONLY, annotation=Force, default=False),
         inspect.Parameter("cache_dir", inspect.Parameter.KEYWORD_ONLY, annotation=CacheDir, default=None),
     ]
-    with_signature(command, [INPUTS, OUT, *params_signature(stage.params_model), *extra])
+    with_signature(command, [INPUTS, out, *params_signature(stage.params_model), *options])
     command.__doc__ = f"{stage.summary}\n\nStage '{stage.name}' version {stage.version}; cached by params and input contents."
     app.command(stage.name)(command)
+
+
+def _export_ply(values: dict[str, Any], outcome: RunOutcome) -> None:
+    if values["ply"] is None:
+        return
+    from ppacap.reconstruct import export_ply
+
+    paths = export_ply(outcome.output, values["ply"])
+    typer.echo(f"wrote {len(paths)} PLY files to {values['ply']}")
+
+
+_PLY = inspect.Parameter(
+    "ply",
+    inspect.Parameter.KEYWORD_ONLY,
+    annotation=Annotated[Path | None, typer.Option("--ply", help="Also write one PLY file per window into this directory.")],
+    default=None,
+)
 
 
 class InfoFormat(str, Enum):
@@ -152,23 +185,24 @@ def run(
         progress_stack.close()
 
 
-def _later(name: str, issue: str, summary: str) -> None:
+def _later(name: str, issue: str, summary: str, *, group: typer.Typer = app, parent: str = "") -> None:
     def command(args: Annotated[list[str] | None, typer.Argument(help="Arguments (none accepted yet).")] = None) -> None:
-        raise PpacapError(f"'ppacap {name}' is not available in this version: it arrives with {issue}")
+        raise PpacapError(f"'ppacap {parent}{name}' is not available in this version: it arrives with {issue}")
 
     command.__doc__ = f"{summary}\n\nNot available in this version: arrives with {issue}."
-    app.command(name, context_settings={"ignore_unknown_options": True, "allow_extra_args": True})(command)
+    group.command(name, context_settings={"ignore_unknown_options": True, "allow_extra_args": True})(command)
 
 
 _later("detect", "the perception issue", "Detect the actor (box and 17 COCO keypoints) in every color frame.")
 _later("heading", "the perception issue", "Estimate the actor's heading from 2D keypoints with the MLP.")
 _later("track", "the perception issue", "Track the actor's ground-plane pose with a Kalman filter.")
-_later("reconstruct", "the reconstruction issue", "Reconstruct the moving actor with colored ICP over short windows of frames.")
-_later("eval", "the evaluation issue", "Evaluate coverage and Chamfer distance; reproduce the paper's experiments.")
 _later("train-heading", "the perception issue", "Train the heading MLP on simulated keypoints.")
 
 for _stage in STAGES.values():
-    _add_stage_command(_stage)
+    if _stage.name == "reconstruct":
+        _add_stage_command(_stage, default_out=Path("recon.mcap"), extra=[_PLY], after=_export_ply)
+    else:
+        _add_stage_command(_stage)
 
 
 _FLY_NAMES = {"duration_s": "--duration"}
@@ -225,3 +259,74 @@ following it at a fixed distance while circling slowly, and a ray-cast RGB-D cam
 is written with the foundation's topics (color, depth, mask, calibration, transforms, drone
 state, actor ground truth, a mesh preview) and opens in Foxglove."""
 app.command("fly")(with_signature(fly, _fly_parameters()))
+
+
+eval_app = typer.Typer(
+    help="Evaluate coverage and Chamfer distance against the simulation's ground truth; reproduce the paper's experiments.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+)
+app.add_typer(eval_app, name="eval")
+
+
+@eval_app.command("flight")
+def eval_flight(
+    flight: Annotated[Path, typer.Argument(help="A simulated flight (it must carry /actor/truth).")],
+    recon: Annotated[Path | None, typer.Argument(help="Its reconstruction by `ppacap reconstruct`, to score too.")] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for flight_scores.csv.")] = Path("eval-flight"),
+    every_n: Annotated[int, typer.Option("--every-n", min=1, help="Score every n-th recorded frame.")] = 1,
+    samples: Annotated[int, typer.Option("--samples", min=100, help="Points sampled on the true surface for the Chamfer distance.")] = 20000,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the surface samples.")] = 0,
+) -> None:
+    """Coverage and Chamfer distance of each recorded view, and of each reconstruction window.
+
+    A view's points are its depth pixels on the actor mask, placed by the recorded camera pose;
+    a window's are its fused cloud. Both are scored against the true mesh at their time:
+    coverage of its triangles (prism test, 1 cm) and the Chamfer distance (mean of the forward
+    and backward mean nearest distances, mm) to points sampled on its surface.
+    """
+    import csv
+
+    from ppacap.evaluation import TruthScorer, score_frames, score_windows
+
+    scorer = TruthScorer.from_flight(flight, samples=samples, seed=seed)
+    with _progress("scoring views") as on_progress:
+        scores = score_frames(flight, scorer, every_n=every_n, on_progress=on_progress)
+    if recon is not None:
+        with _progress("scoring windows") as on_progress:
+            scores += score_windows(recon, scorer, on_progress=on_progress)
+    if not scores:
+        raise PpacapError(f"{flight}: no frame with depth, mask, calibration and camera pose to score")
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "flight_scores.csv"
+    rows = [score.as_row() for score in scores]
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    table = Table(box=None, pad_edge=False)
+    for column in ("source", "count", "points", "coverage %", "CD mm", "forward mm", "backward mm"):
+        table.add_column(column, justify="left" if column == "source" else "right")
+    def mean(values: list[float]) -> float:
+        return sum(values) / len(values)
+
+    for source in ("frame", "window"):
+        chosen = [s for s in scores if s.source == source]
+        if not chosen:
+            continue
+        table.add_row(
+            "recorded views" if source == "frame" else "reconstruction windows",
+            str(len(chosen)),
+            f"{mean([s.points for s in chosen]):.0f}",
+            f"{100 * mean([s.coverage for s in chosen]):.2f}",
+            f"{mean([s.chamfer_mm for s in chosen]):.1f}",
+            f"{mean([s.chamfer_forward_mm for s in chosen]):.1f}",
+            f"{mean([s.chamfer_backward_mm for s in chosen]):.1f}",
+        )
+    Console(width=120).print(table)
+    typer.echo(f"wrote {path} ({len(rows)} rows)")
+
+
+_later("correlation", "the evaluation issue", "PPA against coverage and pixels per triangle over sampled views.", group=eval_app, parent="eval ")
+_later("planners", "the evaluation issue", "The paper's Table I: every planner's coverage and Chamfer distance.", group=eval_app, parent="eval ")
+_later("tracking", "the perception issue", "Position and yaw error of the tracker against the truth.", group=eval_app, parent="eval ")

@@ -177,3 +177,19 @@ class ActorTruth(Message):
     pose_params: list[float] = Field(
         default_factory=list, description="Model-specific joint parameters, flattened"
     )
+
+
+class ReconWindow(Message):
+    """How one reconstruction window was made (its cloud is on /recon/cloud at the same time)."""
+
+    schema_name = "ppacap.ReconWindow"
+    stamp_ns: int = Field(description="Time of the window's reference frame, ns")
+    frame_stamps_ns: list[int] = Field(description="Times of the frames fused, ns")
+    points: int = Field(0, ge=0, description="Points in the merged, downsampled cloud")
+    registration: str = Field("", description="colored-icp or none")
+    fitness: list[float] = Field(default_factory=list, description="Per registered frame: fraction of its points matched")
+    rmse_m: list[float] = Field(default_factory=list, description="Per registered frame: inlier RMSE")
+    accepted: list[bool] = Field(default_factory=list, description="Per registered frame: alignment kept (else the recorded pose)")
+    fallback: bool = Field(False, description="Some frame fell back to its recorded pose")
+    skipped: bool = Field(False, description="The window was not fused (see reason)")
+    reason: str = Field("", description="Why a window was skipped or fell back")

@@ -1,0 +1,87 @@
+"""Reconstruction speed on a 30 s flight and quality with exact and perturbed camera poses.
+
+Prints one JSON object per figure: {"bench": NAME, "value": V, "unit": U}.
+
+Speed: a simulated 30 s flight at 15 Hz, 640x480 (the d435 preset), windows of 3 frames,
+reconstructed by the reconstruct stage (cache bypassed); the baseline in the same run is the
+same stage without registration (back-projection, merging and downsampling only).
+
+Quality: the mean over the first --quality-windows windows of the Chamfer distance (mm, mean of
+both directions; forward alone in *-forward) and the coverage (%) of each window's cloud
+against the true actor at the window's time, for the four cases: recorded poses exact or
+perturbed (--noise-m, --noise-deg per frame, seeded), and registration none or colored-icp.
+
+    python benchmarks/reconstruct.py [--flight FILE] [--quality-windows 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from ppacap import topics
+from ppacap.artifact import ArtifactReader
+from ppacap.cache import CacheStore
+from ppacap.evaluation import TruthScorer, score_windows
+from ppacap.reconstruct import ReconstructParams, Registration
+from ppacap.runner import CachePolicy, run_stage
+from ppacap.sim.camera import CameraPreset
+from ppacap.sim.flight import FlightParams, simulate_flight
+from ppacap.stages.reconstruct import RECONSTRUCT
+from ppacap.stages.trim import TRIM, TrimParams
+
+
+def emit(name: str, value: float, unit: str) -> None:
+    print(json.dumps({"bench": name, "value": round(value, 3), "unit": unit}), flush=True)
+
+
+def reconstruct(flight: Path, out: Path, cache: CacheStore, **params) -> float:
+    start = time.perf_counter()
+    run_stage(RECONSTRUCT, ReconstructParams(**params), [flight], out, cache=cache, policy=CachePolicy.FORCE)
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--flight", type=Path, help="a recorded simulated flight (default: simulate 30 s at d435)")
+    parser.add_argument("--quality-windows", type=int, default=30, help="windows scored per quality case")
+    parser.add_argument("--noise-m", type=float, default=0.03)
+    parser.add_argument("--noise-deg", type=float, default=2.0)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as directory:
+        work = Path(directory)
+        cache = CacheStore(work / "cache")
+        flight = args.flight
+        if flight is None:
+            flight = work / "flight.mcap"
+            simulate_flight(FlightParams(duration_s=30.0, camera_preset=CameraPreset.D435, seed=0), flight)
+        frames = sum(1 for _ in ArtifactReader(flight).messages([topics.DEPTH]))
+        emit("reconstruct-flight-frames", frames, "frames")
+        seconds = reconstruct(flight, work / "recon.mcap", cache)
+        windows = sum(1 for _ in ArtifactReader(work / "recon.mcap").messages([topics.RECON_CLOUD]))
+        emit("reconstruct-30s-flight", seconds, "s")
+        emit("reconstruct-per-window", 1000 * seconds / max(windows, 1), "ms")
+        emit("reconstruct-30s-flight-no-registration", reconstruct(flight, work / "plain.mcap", cache, registration=Registration.NONE), "s")
+
+        # Quality on the first windows only: scoring regenerates the true mesh of every window.
+        end_s = args.quality_windows * 3 / 15.0
+        short = work / "short.mcap"
+        run_stage(TRIM, TrimParams(end_s=end_s), [flight], short, cache=cache)
+        scorer = TruthScorer.from_flight(short)
+        for poses, noise in (("exact", {}), ("perturbed", {"pose_noise_m": args.noise_m, "pose_noise_deg": args.noise_deg})):
+            for registration in Registration:
+                out = work / f"{poses}-{registration.value}.mcap"
+                reconstruct(short, out, cache, registration=registration, **noise)
+                scores = score_windows(out, scorer)
+                name = f"{poses}-{registration.value}"
+                emit(f"cd-{name}", statistics.mean(s.chamfer_mm for s in scores), "mm")
+                emit(f"cd-{name}-forward", statistics.mean(s.chamfer_forward_mm for s in scores), "mm")
+                emit(f"coverage-{name}", 100 * statistics.mean(s.coverage for s in scores), "%")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,458 @@
+"""Offline reconstruction of the moving actor: short windows of RGB-D frames fused by colored ICP.
+
+The actor moves, so only a few consecutive frames (2-5, under half a second) are fused at a
+time (the paper's Sec. V-B). In each window the frames' actor pixels are back-projected with the
+recorded camera poses, every other frame is registered onto the window's reference (middle)
+frame with multi-scale colored ICP (Park et al. 2017), and the merged cloud is voxel-downsampled.
+The registration also absorbs the actor's own motion between frames, so the merged cloud shows
+the actor as it was at the reference frame's time.
+
+Registration among a window's own frames cannot see an error shared by the whole window, so two
+steps fix what the rest of each frame shows: the ground seen around the actor levels the camera
+(height, pitch, roll: ``ground_correction``), and the actor's apparent path over neighbouring
+frames, which a walk keeps smooth, exposes each frame's horizontal error (``PathSmoother``).
+The measured effect of each step is in docs/reconstruction.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pydantic import Field
+
+from ppacap.errors import PpacapError
+from ppacap.messages.foxglove import NumericType, PackedElementField, PointCloud, Time
+from ppacap.o3d import open3d
+from ppacap.pointcloud import backproject_grid
+from ppacap.stage import Params
+from ppacap.transforms import rotation_from_rotvec
+
+ICP_SCALES = (16.0, 8.0, 4.0, 2.0)
+"""Voxel sizes of the colored-ICP pyramid, in multiples of the output voxel (coarse to fine);
+correspondences reach twice the voxel, so the first level catches misalignments up to about
+30 voxels (a 2 degree pose error moves an actor 4.5 m away by 16 cm)."""
+ICP_ITERATIONS = (30, 30, 30, 20)
+
+
+class Registration(str, Enum):
+    COLORED_ICP = "colored-icp"
+    """Multi-scale colored ICP from the recorded poses."""
+    NONE = "none"
+    """The recorded poses as they are (concatenation, as the paper's released code does)."""
+
+
+class GroundAlignment(str, Enum):
+    PLANE = "plane"
+    """Refine each camera's height, pitch and roll so the ground it sees lies on z = 0."""
+    NONE = "none"
+    """Keep the recorded camera poses' height, pitch and roll."""
+
+
+class ReconstructParams(Params):
+    """Parameters of the reconstruct stage."""
+
+    window: int = Field(3, ge=1, le=15, description="Frames fused per window")
+    stride: int = Field(3, ge=1, le=100, description="Frames from one window's start to the next's")
+    voxel_m: float = Field(0.01, gt=0.0, le=0.2, description="Voxel size of the merged cloud; ICP runs at 16x, 8x, 4x and 2x it")
+    depth_filter_px: int = Field(5, ge=1, le=31, description="Average the actor's depth over this many pixels square (1: raw depth)")
+    registration: Registration = Field(Registration.COLORED_ICP, description="colored-icp or none (the recorded poses)")
+    ground: GroundAlignment = Field(GroundAlignment.PLANE, description="plane: align the ground seen around the actor with z = 0 (docs/conventions.md) before registering; none: don't")
+    path_frames: int = Field(7, ge=0, le=60, description="Re-anchor each frame on the actor's apparent path smoothed over this many frames either side (0: off)")
+    min_fitness: float = Field(0.3, ge=0.0, le=1.0, description="Reject an alignment matching fewer of its points than this")
+    max_rmse_m: float = Field(0.02, gt=0.0, description="Reject an alignment whose inlier RMSE exceeds this")
+    min_points: int = Field(200, ge=1, description="Skip a window with fewer actor points than this in any frame")
+    max_depth_m: float = Field(10.0, gt=0.0, description="Ignore depth readings beyond this range")
+    box_depth_tolerance_m: float = Field(0.5, gt=0.0, description="Without a mask: keep box pixels this close to the depth at the box's centre")
+    pose_noise_m: float = Field(0.0, ge=0.0, description="Evaluation aid: perturb each recorded camera position by this std. dev.")
+    pose_noise_deg: float = Field(0.0, ge=0.0, description="Evaluation aid: perturb each recorded camera orientation by this std. dev.")
+    seed: int = Field(0, ge=0, description="Seed of the pose perturbation")
+
+
+@dataclass
+class FrameCloud:
+    """One frame's actor points, world frame (by the recorded, possibly perturbed, camera pose)."""
+
+    stamp_ns: int
+    points_m: np.ndarray
+    """(N, 3) float64."""
+    colors: np.ndarray
+    """(N, 3) float64 in [0, 1]."""
+    world_from_camera: np.ndarray
+
+
+@dataclass
+class Alignment:
+    """The registration of one frame onto the window's reference frame."""
+
+    stamp_ns: int
+    correction: np.ndarray
+    """4x4, applied in the world frame: world_from_camera refined = correction @ recorded."""
+    fitness: float
+    rmse_m: float
+    accepted: bool
+    reason: str = ""
+
+
+@dataclass
+class WindowCloud:
+    """A fused window: the merged cloud at the reference frame's time, and how it was made."""
+
+    stamp_ns: int
+    frame_stamps_ns: list[int]
+    points_m: np.ndarray
+    colors: np.ndarray
+    world_from_cameras: list[np.ndarray]
+    alignments: list[Alignment]
+
+    @property
+    def fallback(self) -> bool:
+        return any(not a.accepted for a in self.alignments)
+
+
+def segment_box(depth_m: np.ndarray, box: tuple[int, int, int, int], *, tolerance_m: float) -> np.ndarray:
+    """The actor's mask from a detection box: the box pixels at the actor's depth.
+
+    The actor's depth is the median reading of the box's central part (half its width, the
+    middle 60 % of its height: the torso), which background showing through the box's corners
+    cannot move; pixels within ``tolerance_m`` of it are kept. ``box`` is (col_min, row_min,
+    col_max, row_max), end-exclusive, in pixels.
+    """
+    mask = np.zeros(depth_m.shape, dtype=bool)
+    c0, r0, c1, r1 = box
+    inside = depth_m[r0:r1, c0:c1]
+    valid = np.isfinite(inside) & (inside > 0)
+    h, w = inside.shape
+    core = inside[int(0.2 * h) : max(int(0.8 * h), int(0.2 * h) + 1), int(0.25 * w) : max(int(0.75 * w), int(0.25 * w) + 1)]
+    core = core[np.isfinite(core) & (core > 0)]
+    if len(core) == 0:
+        return mask
+    mask[r0:r1, c0:c1] = valid & (np.abs(np.where(valid, inside, 0.0) - np.median(core)) <= tolerance_m)
+    return mask
+
+
+def smooth_masked_depth(depth_m: np.ndarray, mask: np.ndarray, size_px: int) -> np.ndarray:
+    """Depth averaged over a size x size window of the valid pixels of the mask only (0 elsewhere).
+
+    Stereo depth noise grows with the square of the range (about 7 cm RMS at 4.5 m for a D435
+    at 640x480); averaging 5 x 5 actor pixels cuts it about fivefold, and restricting the
+    average to the mask keeps the background from bleeding into the actor's silhouette.
+    """
+    weight = (mask & np.isfinite(depth_m) & (depth_m > 0)).astype(np.float32)
+    if size_px <= 1:
+        return np.where(weight > 0, depth_m, 0.0).astype(np.float32)
+    depth = np.where(weight > 0, depth_m, 0.0).astype(np.float32)
+    total = cv2.boxFilter(depth, -1, (size_px, size_px), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    count = cv2.boxFilter(weight, -1, (size_px, size_px), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    return np.where(weight > 0, total / np.maximum(count, 1.0), 0.0)
+
+
+def frame_cloud(
+    stamp_ns: int,
+    depth_m: np.ndarray,
+    color_rgb: np.ndarray,
+    mask: np.ndarray,
+    intrinsics: np.ndarray,
+    world_from_camera: np.ndarray,
+    *,
+    max_depth_m: float,
+    depth_filter_px: int = 1,
+) -> FrameCloud:
+    """The actor's colored points of one frame, back-projected with the given camera pose."""
+    in_range = np.isfinite(depth_m) & (depth_m <= max_depth_m)
+    depth = smooth_masked_depth(np.where(in_range, depth_m, 0.0), mask, depth_filter_px)
+    points, valid = backproject_grid(depth, intrinsics, world_from_camera)
+    keep = valid & mask
+    return FrameCloud(stamp_ns, points[keep], color_rgb[keep].astype(np.float64) / 255.0, world_from_camera)
+
+
+GROUND_BANDS_M = (0.3, 0.15, 0.08, 0.05)
+"""Successive inlier bands of the ground fit: around z = 0 by the recorded pose, then around the
+plane fitted so far."""
+GROUND_MAX_RANGE_M = 8.0
+_GROUND_STRIDE = 4
+
+
+def ground_correction(depth_m: np.ndarray, actor_mask: np.ndarray, intrinsics: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray | None:
+    """The world-frame correction (4x4) that puts the ground seen by a camera onto z = 0.
+
+    Fits a plane to the non-actor pixels within 8 m, weighting each by 1/z^4 (stereo depth
+    noise grows as z^2) and narrowing the inlier band around the fit at each round; returns
+    the rotation about the camera centre that levels the plane, followed by the vertical shift
+    onto z = 0. The camera's pitch, roll and height are observable from the ground, its yaw
+    and horizontal position are not. None when fewer than 200 ground pixels are seen.
+    """
+    step = _GROUND_STRIDE
+    depth = np.nan_to_num(depth_m)[::step, ::step]
+    depth = np.where(actor_mask[::step, ::step] | (depth > GROUND_MAX_RANGE_M), 0.0, depth)
+    points, valid = backproject_grid(depth, intrinsics, world_from_camera, stride=step)
+    points, weights = points[valid], 1.0 / depth[valid] ** 4
+    centre, normal = np.zeros(3), np.array([0.0, 0.0, 1.0])
+    for band in GROUND_BANDS_M:
+        inliers = np.abs((points - centre) @ normal) < band
+        if inliers.sum() < 200:
+            return None
+        chosen, w = points[inliers], weights[inliers]
+        centre = (w[:, None] * chosen).sum(0) / w.sum()
+        normal = np.linalg.svd((chosen - centre) * np.sqrt(w)[:, None], full_matrices=False)[2][2]
+        normal = normal if normal[2] > 0 else -normal
+    axis = np.cross(normal, [0.0, 0.0, 1.0])
+    sin = float(np.linalg.norm(axis))
+    rotation = rotation_from_rotvec(axis / sin * math.atan2(sin, normal[2])) if sin > 1e-12 else np.eye(3)
+    eye = world_from_camera[:3, 3]
+    correction = np.eye(4)
+    correction[:3, :3] = rotation
+    correction[:3, 3] = eye - rotation @ eye
+    correction[2, 3] -= (rotation @ centre + correction[:3, 3])[2]
+    return correction
+
+
+def perturb_pose(world_from_camera: np.ndarray, rng: np.random.Generator, *, sigma_m: float, sigma_rad: float) -> np.ndarray:
+    """The pose with a random rotation about the camera centre and a random shift (evaluation aid)."""
+    rotation = rotation_from_rotvec(rng.normal(scale=sigma_rad, size=3))
+    out = world_from_camera.copy()
+    out[:3, :3] = world_from_camera[:3, :3] @ rotation
+    out[:3, 3] = world_from_camera[:3, 3] + rng.normal(scale=sigma_m, size=3)
+    return out
+
+
+def _o3d_cloud(points: np.ndarray, colors: np.ndarray):
+    o3d = open3d()
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.colors = o3d.utility.Vector3dVector(colors)
+    return cloud
+
+
+def _align(source, target, params: ReconstructParams) -> tuple[np.ndarray, float, float]:
+    """Multi-scale colored ICP of source onto target (world frame): correction, fitness, RMSE."""
+    o3d = open3d()
+    registration = o3d.pipelines.registration
+    correction = np.eye(4)
+    fitness = rmse = 0.0
+    for scale, iterations in zip(ICP_SCALES, ICP_ITERATIONS, strict=True):
+        voxel = params.voxel_m * scale
+        src, tgt = source.voxel_down_sample(voxel), target.voxel_down_sample(voxel)
+        if len(src.points) < 10 or len(tgt.points) < 10:
+            break
+        search = o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30)
+        src.estimate_normals(search)
+        tgt.estimate_normals(search)
+        try:
+            result = registration.registration_colored_icp(
+                src, tgt, 2 * voxel, correction,
+                registration.TransformationEstimationForColoredICP(),
+                registration.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations),
+            )  # fmt: skip
+        except RuntimeError:  # open3d raises when no point pair is within reach
+            return np.eye(4), 0.0, 0.0
+        correction, fitness, rmse = np.asarray(result.transformation), float(result.fitness), float(result.inlier_rmse)
+    return correction, fitness, rmse
+
+
+def mean_transform(transforms: list[np.ndarray]) -> np.ndarray:
+    """The average of 4x4 rigid transforms: mean translation, rotation projected back onto SO(3)."""
+    mean = np.mean(transforms, axis=0)
+    u, _, vt = np.linalg.svd(mean[:3, :3])
+    rotation = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rotation, mean[:3, 3]
+    return out
+
+
+def _shifted(cloud: FrameCloud, shift_m: np.ndarray) -> FrameCloud:
+    pose = cloud.world_from_camera.copy()
+    pose[:3, 3] += shift_m
+    return FrameCloud(cloud.stamp_ns, cloud.points_m + shift_m, cloud.colors, pose)
+
+
+class PathSmoother:
+    """Re-anchors frames on the actor's smoothed apparent path; releases each frame K frames late.
+
+    Colored ICP of each frame onto the previous one measures how the actor's cloud moved: the
+    actor's own (smooth) walk plus the difference of the two frames' pose errors. Chaining the
+    moves gives the actor's apparent horizontal path; a straight-line fit over the K frames on
+    either side of a frame follows the walk, and the frame's deviation from it is its pose error,
+    which is removed. Height is the ground alignment's business, so only x and y are touched.
+    A failed link (or a frame without actor points) starts a new, separately smoothed segment.
+    """
+
+    def __init__(self, params: ReconstructParams) -> None:
+        self.params = params
+        self._pending: list[tuple[int, FrameCloud | None]] = []
+        self._path: dict[int, tuple[int, float, np.ndarray]] = {}
+        """frame index -> (segment, time s, apparent xy)."""
+        self._count = 0
+        self._segment = 0
+        self._previous: FrameCloud | None = None
+
+    def push(self, cloud: FrameCloud | None) -> list[FrameCloud | None]:
+        """Add the next frame (None: no actor points); return the frames now final, in order."""
+        index = self._count
+        self._count += 1
+        if cloud is not None:
+            self._link(index, cloud)
+        else:
+            self._segment += 1
+        self._previous = cloud
+        self._pending.append((index, cloud))
+        ready = [item for item in self._pending if item[0] <= index - self.params.path_frames]
+        self._pending = self._pending[len(ready) :]
+        return [self._correct(i, c) for i, c in ready]
+
+    def flush(self) -> list[FrameCloud | None]:
+        ready, self._pending = self._pending, []
+        return [self._correct(i, c) for i, c in ready]
+
+    def _link(self, index: int, cloud: FrameCloud) -> None:
+        time_s = cloud.stamp_ns / 1e9
+        previous = self._path.get(index - 1)
+        if self.params.path_frames == 0 or previous is None or self._previous is None:
+            self._segment += previous is None
+            self._path[index] = (self._segment, time_s, np.zeros(2))
+            return
+        correction, fitness, rmse = _align(
+            _o3d_cloud(cloud.points_m, cloud.colors), _o3d_cloud(self._previous.points_m, self._previous.colors), self.params
+        )
+        if fitness < self.params.min_fitness or rmse > self.params.max_rmse_m:
+            self._segment += 1
+            self._path[index] = (self._segment, time_s, np.zeros(2))
+            return
+        centre = cloud.points_m.mean(axis=0)
+        moved = correction[:3, :3] @ centre + correction[:3, 3] - centre
+        self._path[index] = (self._segment, time_s, previous[2] - moved[:2])
+        self._path.pop(index - 2 * self.params.path_frames - 2, None)
+
+    def _correct(self, index: int, cloud: FrameCloud | None) -> FrameCloud | None:
+        if cloud is None or self.params.path_frames == 0:
+            return cloud
+        segment, time_s, apparent = self._path[index]
+        k = self.params.path_frames
+        near = [self._path[j] for j in range(index - k, index + k + 1) if j in self._path and self._path[j][0] == segment]
+        if len(near) < 3:
+            return cloud
+        times = np.array([n[1] for n in near]) - time_s
+        xy = np.array([n[2] for n in near])
+        design = np.stack([np.ones_like(times), times], axis=1)
+        coefficients, *_ = np.linalg.lstsq(design, xy, rcond=None)
+        deviation = apparent - coefficients[0]  # the fitted line at this frame's time
+        return _shifted(cloud, -np.array([deviation[0], deviation[1], 0.0]))
+
+
+def fuse_window(frames: list[FrameCloud], params: ReconstructParams) -> WindowCloud:
+    """Register every frame onto the middle one, re-anchor, merge and voxel-downsample.
+
+    Registration makes the frames agree with the reference frame, errors of its pose included.
+    The window is then moved by the inverse of the mean correction (the reference's counts as
+    the identity): with independent pose errors the fused cloud's error becomes their mean
+    instead of the reference frame's own, and with exact poses the mean correction is the
+    actor's mean motion relative to the middle frame, near zero for a steady walk.
+    """
+    reference = len(frames) // 2
+    target = _o3d_cloud(frames[reference].points_m, frames[reference].colors)
+    alignments = []
+    for index, frame in enumerate(frames):
+        alignment = Alignment(frame.stamp_ns, np.eye(4), 1.0, 0.0, True)
+        if index != reference and params.registration is Registration.COLORED_ICP:
+            correction, fitness, rmse = _align(_o3d_cloud(frame.points_m, frame.colors), target, params)
+            alignment = Alignment(frame.stamp_ns, correction, fitness, rmse, True)
+            if fitness < params.min_fitness or rmse > params.max_rmse_m:
+                alignment.accepted = False
+                alignment.correction = np.eye(4)
+                alignment.reason = f"fitness {fitness:.2f}, RMSE {rmse * 1000:.1f} mm: kept the recorded pose"
+        alignments.append(alignment)
+    anchor = np.linalg.inv(mean_transform([a.correction for a in alignments if a.accepted]))
+    merged = _o3d_cloud(np.zeros((0, 3)), np.zeros((0, 3)))
+    poses = []
+    for frame, alignment in zip(frames, alignments, strict=True):
+        world_from_aligned = anchor @ alignment.correction if alignment.accepted else np.eye(4)
+        cloud = _o3d_cloud(frame.points_m, frame.colors)
+        cloud.transform(world_from_aligned)
+        merged += cloud
+        poses.append(world_from_aligned @ frame.world_from_camera)
+    merged = merged.voxel_down_sample(params.voxel_m)
+    return WindowCloud(
+        stamp_ns=frames[reference].stamp_ns,
+        frame_stamps_ns=[f.stamp_ns for f in frames],
+        points_m=np.asarray(merged.points),
+        colors=np.asarray(merged.colors),
+        world_from_cameras=poses,
+        alignments=[a for i, a in enumerate(alignments) if i != reference],
+    )
+
+
+_CLOUD_FIELDS = [
+    PackedElementField(name="x", offset=0, type=NumericType.FLOAT32),
+    PackedElementField(name="y", offset=4, type=NumericType.FLOAT32),
+    PackedElementField(name="z", offset=8, type=NumericType.FLOAT32),
+    PackedElementField(name="red", offset=12, type=NumericType.UINT8),
+    PackedElementField(name="green", offset=13, type=NumericType.UINT8),
+    PackedElementField(name="blue", offset=14, type=NumericType.UINT8),
+    PackedElementField(name="alpha", offset=15, type=NumericType.UINT8),
+]
+_CLOUD_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")])
+
+
+def cloud_message(points_m: np.ndarray, colors: np.ndarray, *, stamp_ns: int, frame_id: str = "world") -> PointCloud:
+    """A foxglove.PointCloud of float32 x, y, z and uint8 red, green, blue, alpha (16-byte points)."""
+    packed = np.zeros(len(points_m), dtype=_CLOUD_DTYPE)
+    for i, axis in enumerate("xyz"):
+        packed[axis] = points_m[:, i]
+    rgb = np.clip(np.rint(np.asarray(colors) * 255), 0, 255).astype(np.uint8)
+    for i, channel in enumerate(("red", "green", "blue")):
+        packed[channel] = rgb[:, i]
+    packed["alpha"] = 255
+    return PointCloud(
+        timestamp=Time.from_ns(stamp_ns), frame_id=frame_id, point_stride=_CLOUD_DTYPE.itemsize,
+        fields=_CLOUD_FIELDS, data=packed.tobytes(),
+    )  # fmt: skip
+
+
+def decode_cloud(message: PointCloud) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3) float64 and colors (N, 3) in [0, 1] of a PointCloud with x, y, z float32 fields.
+
+    Colors are the red, green, blue uint8 fields when present, else gray.
+    """
+    fields = {f.name: f for f in message.fields}
+    if not {"x", "y", "z"} <= fields.keys() or any(fields[a].type != NumericType.FLOAT32 for a in "xyz"):
+        raise PpacapError(f"point cloud {message.frame_id!r} has no float32 x, y, z fields")
+    stride = message.point_stride
+    if stride <= 0 or len(message.data) % stride:
+        raise PpacapError(f"point cloud data of {len(message.data)} bytes is not a whole number of {stride}-byte points")
+    raw = np.frombuffer(message.data, np.uint8).reshape(-1, stride)
+
+    def column(name: str, dtype: str) -> np.ndarray:
+        offset = fields[name].offset
+        return raw[:, offset : offset + np.dtype(dtype).itemsize].copy().view(dtype)[:, 0]
+
+    points = np.stack([column(a, "<f4") for a in "xyz"], axis=1).astype(np.float64)
+    if all(c in fields and fields[c].type == NumericType.UINT8 for c in ("red", "green", "blue")):
+        colors = np.stack([column(c, "u1") for c in ("red", "green", "blue")], axis=1) / 255.0
+    else:
+        colors = np.full_like(points, 0.5)
+    return points, colors
+
+
+def write_ply(path: Path, points_m: np.ndarray, colors: np.ndarray) -> None:
+    """A binary PLY of the colored points."""
+    if not open3d().io.write_point_cloud(str(path), _o3d_cloud(points_m, colors)):
+        raise PpacapError(f"{path}: could not write the PLY file")
+
+
+def export_ply(recon_path: Path, directory: Path) -> list[Path]:
+    """One PLY per window cloud of a reconstruction, named by its time: window_<stamp_ns>.ply."""
+    from ppacap import topics
+    from ppacap.artifact import ArtifactReader
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for raw in ArtifactReader(recon_path).messages([topics.RECON_CLOUD]):
+        points, colors = decode_cloud(raw.decode())
+        path = directory / f"window_{raw.log_time_ns:019d}.ply"
+        write_ply(path, points, colors)
+        paths.append(path)
+    return paths

@@ -1,0 +1,179 @@
+"""``reconstruct``: fuse short windows of a flight's RGB-D frames into point clouds of the actor.
+
+Each frame needs color, depth, the camera calibration and the camera pose (/tf), and the actor's
+pixels: the simulation's mask, or else the detection box with the dominant depth inside it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import numpy as np
+
+from ppacap import topics
+from ppacap.errors import PpacapError
+from ppacap.frames import Frame, FrameGrouper, world_from_camera
+from ppacap.images import decode_color, decode_depth, decode_mask
+from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCloud, PosesInFrame, RawImage, Time
+from ppacap.messages.ppacap import Detection, ReconWindow
+from ppacap.reconstruct import (
+    FrameCloud,
+    GroundAlignment,
+    PathSmoother,
+    ReconstructParams,
+    Registration,
+    cloud_message,
+    frame_cloud,
+    fuse_window,
+    ground_correction,
+    perturb_pose,
+    segment_box,
+)
+from ppacap.stage import Envelope, Stage
+from ppacap.transforms import pose_from_transform
+
+
+class ReconstructProcessor:
+    def __init__(self, params: ReconstructParams) -> None:
+        self.params = params
+        self.warnings: list[str] = []
+        self._frames = FrameGrouper()
+        self._path = PathSmoother(params if params.registration is Registration.COLORED_ICP else params.model_copy(update={"path_frames": 0}))
+        self._window: list[FrameCloud | None] = []
+        self._skip = 0
+        self._rng = np.random.default_rng(params.seed)
+        self._frames_with_images = 0
+        self._segmented = 0
+
+    def process(self, envelope: Envelope) -> Iterable[Envelope]:
+        frame = self._frames.add(envelope)
+        return self._add(frame) if frame is not None else ()
+
+    def finish(self) -> Iterable[Envelope]:
+        frame = self._frames.flush()
+        out = self._add(frame) if frame is not None else []
+        for cloud in self._path.flush():
+            out += self._collect(cloud)
+        if self._frames_with_images and not self._segmented:
+            raise PpacapError(
+                f"no frame has an actor mask ({topics.MASK}) or detection ({topics.DETECTION}): "
+                "cannot tell the actor's pixels (run `ppacap detect` first)"
+            )
+        return out
+
+    def _cloud(self, frame: Frame) -> FrameCloud | None:
+        """The frame's actor cloud; None when the frame lacks what it takes (nothing to fuse)."""
+        depth = frame.get(topics.DEPTH, RawImage)
+        color = frame.get(topics.COLOR, CompressedImage)
+        calibration = frame.get(topics.CALIBRATION, CameraCalibration)
+        camera_pose = world_from_camera(frame)
+        if depth is None or color is None or calibration is None or camera_pose is None:
+            return None
+        self._frames_with_images += 1
+        depth_m = decode_depth(depth)
+        rgb = decode_color(color)
+        if rgb.shape[:2] != depth_m.shape:
+            raise PpacapError(f"color {rgb.shape[:2]} and depth {depth_m.shape} at {frame.stamp_ns} ns differ in size")
+        mask_message = frame.get(topics.MASK, CompressedImage)
+        detection = frame.get(topics.DETECTION, Detection)
+        if mask_message is not None:
+            mask = decode_mask(mask_message)
+        elif detection is not None:
+            b = detection.bbox
+            box = (max(int(math.floor(b.x_min_px)), 0), max(int(math.floor(b.y_min_px)), 0), int(math.ceil(b.x_max_px)), int(math.ceil(b.y_max_px)))
+            mask = segment_box(depth_m, box, tolerance_m=self.params.box_depth_tolerance_m)
+        else:
+            return None
+        if mask.shape != depth_m.shape:
+            raise PpacapError(f"mask {mask.shape} and depth {depth_m.shape} at {frame.stamp_ns} ns differ in size")
+        self._segmented += 1
+        k = np.asarray(calibration.K, dtype=float).reshape(3, 3)
+        if self.params.pose_noise_m > 0 or self.params.pose_noise_deg > 0:
+            camera_pose = perturb_pose(
+                camera_pose, self._rng, sigma_m=self.params.pose_noise_m, sigma_rad=math.radians(self.params.pose_noise_deg)
+            )
+        if self.params.ground is GroundAlignment.PLANE:
+            correction = ground_correction(depth_m, mask, k, camera_pose)
+            if correction is not None:
+                camera_pose = correction @ camera_pose
+        return frame_cloud(
+            frame.stamp_ns, depth_m, rgb, mask, k, camera_pose,
+            max_depth_m=self.params.max_depth_m, depth_filter_px=self.params.depth_filter_px,
+        )  # fmt: skip
+
+    def _add(self, frame: Frame) -> list[Envelope]:
+        cloud = self._cloud(frame)
+        if cloud is None and frame.get(topics.DEPTH, RawImage) is None:
+            return []  # an instant without images (for example a lone log message)
+        out: list[Envelope] = []
+        for ready in self._path.push(cloud):
+            out += self._collect(ready)
+        return out
+
+    def _collect(self, cloud: FrameCloud | None) -> list[Envelope]:
+        if self._skip:
+            self._skip -= 1
+            return []
+        self._window.append(cloud)
+        if len(self._window) < self.params.window:
+            return []
+        window, self._window = self._window, []
+        keep = max(self.params.window - self.params.stride, 0)
+        if keep:
+            self._window = window[-keep:]
+        self._skip = max(self.params.stride - self.params.window, 0)
+        return self._fuse(window)
+
+    def _fuse(self, window: list[FrameCloud | None]) -> list[Envelope]:
+        params = self.params
+        present = [c for c in window if c is not None]
+        counts = [len(c.points_m) for c in present]
+        if len(present) < len(window) or min(counts) < params.min_points:
+            stamp = present[len(present) // 2].stamp_ns if present else None
+            if stamp is None:
+                return []
+            reason = f"too few actor points ({min(counts) if counts else 0} < {params.min_points} in a frame)"
+            self.warnings.append(f"window at {stamp / 1e9:.3f} s skipped: {reason}")
+            skipped = ReconWindow(stamp_ns=stamp, frame_stamps_ns=[c.stamp_ns for c in present], skipped=True, reason=reason)
+            return [Envelope.of(topics.RECON_WINDOW, skipped)]
+        fused = fuse_window(present, params)
+        reasons = [f"frame at {a.stamp_ns / 1e9:.3f} s: {a.reason}" for a in fused.alignments if not a.accepted]
+        if reasons:
+            self.warnings.append(f"window at {fused.stamp_ns / 1e9:.3f} s: " + "; ".join(reasons))
+        diagnostics = ReconWindow(
+            stamp_ns=fused.stamp_ns,
+            frame_stamps_ns=fused.frame_stamps_ns,
+            points=len(fused.points_m),
+            registration=params.registration.value,
+            fitness=[a.fitness for a in fused.alignments],
+            rmse_m=[a.rmse_m for a in fused.alignments],
+            accepted=[a.accepted for a in fused.alignments],
+            fallback=fused.fallback,
+            reason="; ".join(reasons),
+        )
+        poses = PosesInFrame(
+            timestamp=Time.from_ns(fused.stamp_ns), frame_id="world", poses=[pose_from_transform(p) for p in fused.world_from_cameras]
+        )
+        cloud = cloud_message(fused.points_m, fused.colors, stamp_ns=fused.stamp_ns)
+        return [
+            Envelope.of(topics.RECON_CLOUD, cloud, stamp_ns=fused.stamp_ns),
+            Envelope.of(topics.RECON_POSES, poses, stamp_ns=fused.stamp_ns),
+            Envelope.of(topics.RECON_WINDOW, diagnostics),
+        ]
+
+
+RECONSTRUCT = Stage(
+    name="reconstruct",
+    version=1,
+    summary="Reconstruct the moving actor: fuse short windows of RGB-D frames with multi-scale colored ICP.",
+    params_model=ReconstructParams,
+    factory=ReconstructProcessor,
+    input_topics=(topics.COLOR, topics.DEPTH, topics.MASK, topics.CALIBRATION, topics.TF, topics.DRONE_STATE, topics.DETECTION),
+    required_topics=(topics.DEPTH, topics.CALIBRATION, topics.COLOR),
+    output_topics={
+        topics.RECON_CLOUD: PointCloud.schema_name,
+        topics.RECON_POSES: PosesInFrame.schema_name,
+        topics.RECON_WINDOW: ReconWindow.schema_name,
+    },
+)
