@@ -14,7 +14,10 @@ from conftest import EXAMPLE, REPO, write_small
 from ppacap.artifact import RecordingWriter
 from ppacap.cli import app
 
-COMMANDS = ["fly", "detect", "heading", "track", "plan", "run", "reconstruct", "eval", "info", "train-heading", "trim", "drone-path"]
+COMMANDS = [
+    "fly", "detect", "localize", "heading", "track", "plan", "run", "reconstruct", "eval", "eval flight",
+    "info", "train-heading", "trim", "drone-path",
+]  # fmt: skip
 
 
 def ppacap(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
@@ -35,7 +38,7 @@ def assert_clean_error(result: subprocess.CompletedProcess, fragment: str) -> No
 
 @pytest.mark.parametrize("command", COMMANDS)
 def test_every_command_has_help(command):
-    result = invoke(command, "--help")
+    result = invoke(*command.split(), "--help")
     assert result.exit_code == 0, result.output
     assert "Usage" in result.output and len(result.output.splitlines()) > 4
 
@@ -43,7 +46,7 @@ def test_every_command_has_help(command):
 def test_top_level_help_lists_every_command():
     result = invoke()
     assert result.exit_code == 0
-    for command in COMMANDS:
+    for command in (c for c in COMMANDS if " " not in c):
         assert command in result.output
 
 
@@ -71,7 +74,7 @@ def test_not_mcap_missing_and_bad_option_are_one_line_errors(tmp_path):
     assert_clean_error(ppacap("info", str(tmp_path / "missing.mcap")), "no such file")
     assert_clean_error(ppacap("info", "--bogus"), "No such option")
     assert_clean_error(ppacap("trim", str(EXAMPLE), "-o", str(tmp_path / "t.mcap"), "--end-s", "-1"), "--end-s")
-    assert_clean_error(ppacap("detect", str(EXAMPLE)), "not available in this version")
+    assert_clean_error(ppacap("eval", "planners"), "not available in this version")
 
 
 def test_unwritable_outputs_are_one_line_errors(tmp_path):

@@ -100,6 +100,11 @@ def populated_examples() -> dict[str, fg.Message]:
             gait_phase=0.25,
             pose_params=[0.1],
         ),
+        fg.ImageAnnotations(
+            circles=[fg.CircleAnnotation(timestamp=fg.Time(sec=1), position=fg.Point2(x=3.5, y=4.5), diameter=5.0)],
+            points=[fg.PointsAnnotation(type=fg.PointsAnnotationType.LINE_LOOP, points=[fg.Point2(x=1.0, y=2.0), fg.Point2(x=3.0, y=2.0)])],
+            texts=[fg.TextAnnotation(position=fg.Point2(x=1.0, y=1.0), text="actor")],
+        ),
         ReconWindow(stamp_ns=5, frame_stamps_ns=[1, 5, 9], points=100, fitness=[0.9, 0.8], rmse_m=[0.01, 0.01], accepted=[True, False]),
     ]
     return {type(m).schema_name: m for m in messages}

@@ -65,7 +65,7 @@ def test_recorded_frames_rerender_from_the_recorded_truth(short_flight, body):
     record = by_stamp[stamp]
     frames = {(t.parent_frame_id, t.child_frame_id): Transform.from_message(t) for t in record[topics.TF].transforms}
     world_from_camera = (frames[("world", "drone")] @ frames[("drone", "camera")]).matrix
-    vertices, triangles = regenerate(record[topics.ACTOR_TRUTH], body)
+    vertices, triangles = regenerate(record[topics.ACTOR_TRUTH])
     view = render(spec, world_from_camera, vertices, triangles, body.vertex_colors)
     mask = decode_color(record[topics.MASK])[..., 0] > 127
     overlap = (mask & view.mask).sum() / (mask | view.mask).sum()

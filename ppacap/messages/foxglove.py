@@ -301,3 +301,59 @@ class SceneUpdate(Message):
     schema_name = "foxglove.SceneUpdate"
     deletions: list[SceneEntityDeletion] = Field(default_factory=list)
     entities: list[SceneEntity] = Field(default_factory=list)
+
+
+class Point2(Struct):
+    """A point in image pixel coordinates (pixel centres at integer + 0.5, docs/conventions.md)."""
+
+    x: float = 0.0
+    y: float = 0.0
+
+
+class CircleAnnotation(Struct):
+    timestamp: Time = Field(default_factory=Time)
+    position: Point2 = Field(default_factory=Point2)
+    diameter: float = 1.0
+    thickness: float = 1.0
+    fill_color: Color = Field(default_factory=Color)
+    outline_color: Color = Field(default_factory=Color)
+    metadata: list[KeyValuePair] = Field(default_factory=list)
+
+
+class PointsAnnotationType(IntEnum):
+    UNKNOWN = 0
+    POINTS = 1
+    LINE_LOOP = 2
+    LINE_STRIP = 3
+    LINE_LIST = 4
+
+
+class PointsAnnotation(Struct):
+    timestamp: Time = Field(default_factory=Time)
+    type: PointsAnnotationType = PointsAnnotationType.POINTS
+    points: list[Point2] = Field(default_factory=list)
+    outline_color: Color = Field(default_factory=Color)
+    outline_colors: list[Color] = Field(default_factory=list)
+    fill_color: Color = Field(default_factory=lambda: Color(a=0.0))
+    thickness: float = 1.0
+    metadata: list[KeyValuePair] = Field(default_factory=list)
+
+
+class TextAnnotation(Struct):
+    timestamp: Time = Field(default_factory=Time)
+    position: Point2 = Field(default_factory=Point2)
+    text: str = ""
+    font_size: float = 12.0
+    text_color: Color = Field(default_factory=Color)
+    background_color: Color = Field(default_factory=lambda: Color(a=0.0))
+    metadata: list[KeyValuePair] = Field(default_factory=list)
+
+
+class ImageAnnotations(Message):
+    """2D overlays on an image (detection box and skeleton) for Foxglove's Image panel."""
+
+    schema_name = "foxglove.ImageAnnotations"
+    circles: list[CircleAnnotation] = Field(default_factory=list)
+    points: list[PointsAnnotation] = Field(default_factory=list)
+    texts: list[TextAnnotation] = Field(default_factory=list)
+    metadata: list[KeyValuePair] = Field(default_factory=list)

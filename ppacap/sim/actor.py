@@ -99,11 +99,37 @@ class Actor:
         return frames
 
 
-def regenerate(truth: ActorTruth, body: BodyModel | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """World-frame vertices (V, 3) and triangles (F, 3) of the mesh an ActorTruth describes."""
-    shape = BodyShape.from_named_values(truth.shape)
-    if body is None or body.shape != shape:
+@dataclass
+class TruthFrame:
+    """The actor an ActorTruth describes, world frame: mesh and COCO keypoints."""
+
+    vertices_m: np.ndarray
+    triangles: np.ndarray
+    keypoints_m: np.ndarray
+    """(17, 3) in COCO order."""
+
+
+def regenerate_many(truths: list[ActorTruth]) -> list[TruthFrame]:
+    """Rebuild the exact meshes and keypoints of several ActorTruths, posing them in batches.
+
+    Posing costs about as much for a batch of eight as for one (``BodyModel.pose``), so callers
+    with many instants should pass them together.
+    """
+    out: list[TruthFrame | None] = [None] * len(truths)
+    by_shape: dict[BodyShape, list[int]] = {}
+    for index, truth in enumerate(truths):
+        by_shape.setdefault(BodyShape.from_named_values(truth.shape), []).append(index)
+    for shape, indices in by_shape.items():
         body = body_model(shape)
-    rotvecs = np.asarray(truth.pose_params).reshape(1, -1, 3)
-    vertices, _ = body.pose(rotvecs)
-    return _to_world(transform_from_pose(truth.world_from_actor), vertices[0]), body.triangles
+        rotvecs = np.stack([np.asarray(truths[i].pose_params).reshape(-1, 3) for i in indices])
+        vertices, keypoints = body.pose(rotvecs)
+        for k, i in enumerate(indices):
+            world_from_actor = transform_from_pose(truths[i].world_from_actor)
+            out[i] = TruthFrame(_to_world(world_from_actor, vertices[k]), body.triangles, _to_world(world_from_actor, keypoints[k]))
+    return out  # type: ignore[return-value]
+
+
+def regenerate(truth: ActorTruth) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame vertices (V, 3) and triangles (F, 3) of the mesh an ActorTruth describes."""
+    frame = regenerate_many([truth])[0]
+    return frame.vertices_m, frame.triangles

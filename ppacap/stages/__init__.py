@@ -2,10 +2,11 @@
 
 from ppacap.stage import Stage
 from ppacap.stages.drone_path import DRONE_PATH
+from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK
 from ppacap.stages.plan import PLAN
 from ppacap.stages.reconstruct import RECONSTRUCT
 from ppacap.stages.trim import TRIM
 
-STAGES: dict[str, Stage] = {stage.name: stage for stage in (TRIM, DRONE_PATH, PLAN, RECONSTRUCT)}
+STAGES: dict[str, Stage] = {stage.name: stage for stage in (TRIM, DRONE_PATH, DETECT, LOCALIZE, HEADING, TRACK, PLAN, RECONSTRUCT)}
 
 __all__ = ["STAGES"]

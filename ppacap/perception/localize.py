@@ -1,0 +1,60 @@
+"""Ground-plane localization of the actor from its detection box (the paper's Sec. V-A1).
+
+The midpoint of the box's bottom edge is where the actor stands in the image; its ray through
+the pinhole model and the camera pose meets the ground z = 0 at the actor's feet. The box's
+bottom is the near side of the body, so the point is pushed ``depth_offset_m`` further along the
+ray's horizontal direction to land at the body's centre.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ppacap.messages.ppacap import BoundingBox
+
+
+def ground_point(pixel_uv: np.ndarray, intrinsics: np.ndarray, world_from_camera: np.ndarray, *, ground_z_m: float = 0.0) -> np.ndarray | None:
+    """World (x, y) where the ray through pixel (u, v) meets the plane z = ground_z_m, or None."""
+    ray_camera = np.array([(pixel_uv[0] - intrinsics[0, 2]) / intrinsics[0, 0], (pixel_uv[1] - intrinsics[1, 2]) / intrinsics[1, 1], 1.0])
+    ray = world_from_camera[:3, :3] @ ray_camera
+    eye = world_from_camera[:3, 3]
+    if ray[2] >= -1e-9 or eye[2] <= ground_z_m:
+        return None  # at or above the horizon, or the camera under the ground
+    t = (ground_z_m - eye[2]) / ray[2]
+    return (eye + t * ray)[:2]
+
+
+def localize_box(
+    box: BoundingBox,
+    intrinsics: np.ndarray,
+    world_from_camera: np.ndarray,
+    *,
+    pixel_sigma_px: float,
+    depth_offset_m: float,
+    floor_sigma_m: float,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The actor's ground position (2,) and its covariance (2, 2), or None if the box's foot
+    point does not meet the ground.
+
+    The covariance carries the pixel uncertainty of the foot point through the ray-ground
+    intersection (its Jacobian, by central differences; it grows with range), plus an
+    isotropic ``floor_sigma_m`` for where the feet are relative to the body's centre.
+    """
+    foot = np.array([0.5 * (box.x_min_px + box.x_max_px), box.y_max_px])
+    centre = ground_point(foot, intrinsics, world_from_camera)
+    if centre is None:
+        return None
+    jacobian = np.zeros((2, 2))
+    for axis in range(2):
+        step = np.zeros(2)
+        step[axis] = 0.5
+        high, low = ground_point(foot + step, intrinsics, world_from_camera), ground_point(foot - step, intrinsics, world_from_camera)
+        if high is None or low is None:
+            return None
+        jacobian[:, axis] = high - low
+    covariance = pixel_sigma_px**2 * jacobian @ jacobian.T + floor_sigma_m**2 * np.eye(2)
+    horizontal = centre - world_from_camera[:2, 3]
+    distance = np.linalg.norm(horizontal)
+    if distance > 0:
+        centre = centre + depth_offset_m * horizontal / distance
+    return centre, covariance

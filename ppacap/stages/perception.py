@@ -1,0 +1,256 @@
+"""The perception stages: ``detect``, ``localize``, ``heading`` and ``track``.
+
+Each groups its input into frames (messages of one instant) and works frame by frame, so the
+same processors run offline and in the live loop; a frame it cannot use (no actor, too few
+keypoints) gives no output or a status, never an exception.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field, computed_field
+
+from ppacap import topics
+from ppacap.cache import file_digest
+from ppacap.errors import PpacapError
+from ppacap.frames import Frame, FrameGrouper, world_from_camera
+from ppacap.images import decode_mask
+from ppacap.messages.foxglove import CameraCalibration, CompressedImage, ImageAnnotations
+from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, Detection, DroneState, YawSource
+from ppacap.perception.detect import KeypointNoise, annotations, box_from_mask, truth_keypoints
+from ppacap.perception.heading import HeadingModel, bearing, features, shipped_model_path
+from ppacap.perception.localize import localize_box
+from ppacap.perception.track import TrackParams, Tracker
+from ppacap.stage import Envelope, Params, Stage
+
+
+def _intrinsics(frame: Frame) -> tuple[np.ndarray, CameraCalibration] | None:
+    calibration = frame.get(topics.CALIBRATION, CameraCalibration)
+    if calibration is None:
+        return None
+    return np.asarray(calibration.K, dtype=float).reshape(3, 3), calibration
+
+
+class DetectBackend(str, Enum):
+    TRUTH = "truth"
+    """Simulation: box from the mask, keypoints from the true 3D keypoints (noise, dropout, occlusion)."""
+
+
+class DetectParams(Params):
+    backend: DetectBackend = Field(DetectBackend.TRUTH, description="truth (simulation)")
+    noise_px: float = Field(2.0, ge=0.0, description="truth: std. dev. of the keypoint pixel noise")
+    dropout: float = Field(0.05, ge=0.0, le=1.0, description="truth: chance that a keypoint is not detected")
+    seed: int = Field(0, ge=0, description="truth: seed of the noise and dropout")
+
+
+class DetectProcessor:
+    """Buffers up to eight frames so the true poses are rebuilt in one batch (``regenerate_many``)."""
+
+    BATCH = 8
+
+    def __init__(self, params: DetectParams) -> None:
+        self.params = params
+        self._frames = FrameGrouper()
+        self._pending: list[Frame] = []
+        self._rng = np.random.default_rng(params.seed)
+        self._noise = KeypointNoise(sigma_px=params.noise_px, dropout=params.dropout)
+        self._truths = 0
+
+    def process(self, envelope: Envelope) -> Iterable[Envelope]:
+        frame = self._frames.add(envelope)
+        if frame is None:
+            return ()
+        self._pending.append(frame)
+        return self._detect() if len(self._pending) >= self.BATCH else ()
+
+    def finish(self) -> Iterable[Envelope]:
+        frame = self._frames.flush()
+        if frame is not None:
+            self._pending.append(frame)
+        out = self._detect()
+        if self._truths == 0:
+            raise PpacapError(f"the truth backend needs {topics.ACTOR_TRUTH} and {topics.MASK} (a simulated flight)")
+        return out
+
+    def _detect(self) -> list[Envelope]:
+        from ppacap.sim.actor import regenerate_many
+
+        frames, self._pending = self._pending, []
+        usable = []
+        for frame in frames:
+            truth = frame.get(topics.ACTOR_TRUTH, ActorTruth)
+            mask = frame.get(topics.MASK, CompressedImage)
+            camera = _intrinsics(frame)
+            pose = world_from_camera(frame)
+            if truth is not None and mask is not None and camera is not None and pose is not None:
+                usable.append((frame, truth, decode_mask(mask), camera, pose))
+        self._truths += len(usable)
+        out: list[Envelope] = []
+        rebuilt = regenerate_many([u[1] for u in usable])
+        for (frame, _, mask, (k, calibration), pose), actor in zip(usable, rebuilt, strict=True):
+            box = box_from_mask(mask)
+            if box is None:
+                continue  # no actor in view: no detection this frame
+            keypoints = truth_keypoints(
+                actor.keypoints_m, actor.vertices_m, actor.triangles, k, pose, (calibration.width, calibration.height),
+                noise=self._noise, rng=self._rng,
+            )  # fmt: skip
+            detection = Detection(stamp_ns=frame.stamp_ns, frame_id="camera", bbox=box, score=1.0, keypoints=keypoints, backend="truth")
+            out += [Envelope.of(topics.DETECTION, detection), Envelope.of(topics.DETECTION_OVERLAY, annotations(detection), frame.stamp_ns)]
+        return out
+
+
+DETECT = Stage(
+    name="detect",
+    version=1,
+    summary="Detect the actor in every image: a box and 17 COCO keypoints, with an overlay for viewing.",
+    params_model=DetectParams,
+    factory=DetectProcessor,
+    input_topics=(topics.MASK, topics.CALIBRATION, topics.TF, topics.DRONE_STATE, topics.ACTOR_TRUTH),
+    required_topics=(topics.CALIBRATION,),
+    output_topics={topics.DETECTION: Detection.schema_name, topics.DETECTION_OVERLAY: ImageAnnotations.schema_name},
+)
+
+
+class LocalizeParams(Params):
+    pixel_sigma_px: float = Field(2.0, gt=0.0, description="Std. dev. of the box's bottom-edge midpoint, pixels")
+    depth_offset_m: float = Field(0.1, ge=0.0, description="The body's centre lies this far beyond the box's foot point")
+    floor_sigma_m: float = Field(0.1, ge=0.0, description="Std. dev. of where the feet are relative to the body's centre")
+
+
+class LocalizeProcessor:
+    def __init__(self, params: LocalizeParams) -> None:
+        self.params = params
+        self._frames = FrameGrouper()
+
+    def process(self, envelope: Envelope) -> Iterable[Envelope]:
+        frame = self._frames.add(envelope)
+        return self._localize(frame) if frame is not None else ()
+
+    def finish(self) -> Iterable[Envelope]:
+        frame = self._frames.flush()
+        return self._localize(frame) if frame is not None else ()
+
+    def _localize(self, frame: Frame) -> list[Envelope]:
+        detection = frame.get(topics.DETECTION, Detection)
+        camera = _intrinsics(frame)
+        pose = world_from_camera(frame)
+        if detection is None or camera is None or pose is None:
+            return []
+        found = localize_box(
+            detection.bbox, camera[0], pose,
+            pixel_sigma_px=self.params.pixel_sigma_px, depth_offset_m=self.params.depth_offset_m, floor_sigma_m=self.params.floor_sigma_m,
+        )  # fmt: skip
+        if found is None:
+            return []
+        xy, covariance = found
+        observation = ActorObservation(stamp_ns=frame.stamp_ns, x_m=float(xy[0]), y_m=float(xy[1]), covariance_xy_m2=covariance.ravel().tolist())
+        return [Envelope.of(topics.ACTOR_OBSERVATION, observation)]
+
+
+LOCALIZE = Stage(
+    name="localize",
+    version=1,
+    summary="Place the actor on the ground plane from its detection box and the camera pose.",
+    params_model=LocalizeParams,
+    factory=LocalizeProcessor,
+    input_topics=(topics.DETECTION, topics.CALIBRATION, topics.TF, topics.DRONE_STATE),
+    required_topics=(topics.DETECTION, topics.CALIBRATION),
+    output_topics={topics.ACTOR_OBSERVATION: ActorObservation.schema_name},
+)
+
+
+class HeadingParams(Params):
+    model: Path | None = Field(None, description="Heading MLP weights (.npz from train-heading; default: the shipped ones)")
+    yaw_sigma_deg: float = Field(20.0, gt=0.0, description="Std. dev. reported with each MLP heading")
+
+    @computed_field(description="Content digest of the weights, so that retrained weights invalidate cached results")
+    @property
+    def model_sha256(self) -> str:
+        return file_digest(self.model if self.model is not None else shipped_model_path())
+
+
+class HeadingProcessor:
+    """Adds the MLP's heading to each frame's ActorObservation (yaw_source MLP, or NONE without one)."""
+
+    def __init__(self, params: HeadingParams) -> None:
+        self.params = params
+        self.model = HeadingModel.load(params.model)
+        self._frames = FrameGrouper()
+
+    def process(self, envelope: Envelope) -> Iterable[Envelope]:
+        frame = self._frames.add(envelope)
+        return self._heading(frame) if frame is not None else ()
+
+    def finish(self) -> Iterable[Envelope]:
+        frame = self._frames.flush()
+        return self._heading(frame) if frame is not None else ()
+
+    def _heading(self, frame: Frame) -> list[Envelope]:
+        observation = frame.get(topics.ACTOR_OBSERVATION, ActorObservation)
+        if observation is None:
+            return []
+        detection = frame.get(topics.DETECTION, Detection)
+        pose = world_from_camera(frame)
+        x = features(detection.keypoints, detection.bbox) if detection is not None else None
+        if x is None or pose is None:
+            out = observation.model_copy(update={"yaw_source": YawSource.NONE, "yaw_rad": 0.0, "yaw_variance_rad2": 0.0})
+        else:
+            theta = float(self.model.relative_heading(x[None])[0])
+            yaw = math.remainder(bearing(pose[:3, 3], np.array([observation.x_m, observation.y_m])) + theta, 2 * math.pi)
+            out = observation.model_copy(
+                update={"yaw_rad": yaw, "yaw_variance_rad2": math.radians(self.params.yaw_sigma_deg) ** 2, "yaw_source": YawSource.MLP}
+            )
+        return [Envelope.of(topics.ACTOR_OBSERVATION, out)]
+
+
+HEADING = Stage(
+    name="heading",
+    version=1,
+    summary="Estimate the actor's heading from its 2D keypoints with the MLP.",
+    params_model=HeadingParams,
+    factory=HeadingProcessor,
+    input_topics=(topics.DETECTION, topics.ACTOR_OBSERVATION, topics.TF, topics.DRONE_STATE),
+    required_topics=(topics.ACTOR_OBSERVATION,),
+    output_topics={topics.ACTOR_OBSERVATION: ActorObservation.schema_name},
+)
+
+
+class TrackProcessor:
+    """One ActorTrack per frame with a drone state (the frame clock), once the track has started."""
+
+    def __init__(self, params: TrackParams) -> None:
+        self.tracker = Tracker(params)
+        self._frames = FrameGrouper()
+
+    def process(self, envelope: Envelope) -> Iterable[Envelope]:
+        frame = self._frames.add(envelope)
+        return self._track(frame) if frame is not None else ()
+
+    def finish(self) -> Iterable[Envelope]:
+        frame = self._frames.flush()
+        return self._track(frame) if frame is not None else ()
+
+    def _track(self, frame: Frame) -> list[Envelope]:
+        observation = frame.get(topics.ACTOR_OBSERVATION, ActorObservation)
+        if frame.get(topics.DRONE_STATE, DroneState) is None and observation is None:
+            return []
+        track = self.tracker.step(frame.stamp_ns, observation)
+        return [Envelope.of(topics.ACTOR_TRACK, track)] if track is not None else []
+
+
+TRACK = Stage(
+    name="track",
+    version=1,
+    summary="Track the actor's ground-plane pose (x, y, yaw) with a constant-velocity Kalman filter.",
+    params_model=TrackParams,
+    factory=TrackProcessor,
+    input_topics=(topics.ACTOR_OBSERVATION, topics.DRONE_STATE),
+    required_topics=(topics.ACTOR_OBSERVATION,),
+    output_topics={topics.ACTOR_TRACK: ActorTrack.schema_name},
+)
