@@ -7,9 +7,11 @@ points sampled on the true surface, at the instant the points show the actor.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -26,6 +28,18 @@ from ppacap.reconstruct import decode_cloud
 from ppacap.stage import Envelope
 
 ProgressCallback = Callable[[int, int], None]
+
+
+def write_csv(path: Path, rows: list[dict]) -> Path:
+    """Rows (dicts with the same keys) as a CSV file with a header; creates the directory."""
+    import csv
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
 
 
 @dataclass(frozen=True)
@@ -118,4 +132,92 @@ def score_windows(recon: str | os.PathLike[str], scorer: TruthScorer, *, on_prog
             on_progress(reader.position, reader.report.size_bytes)
     if not scores:
         raise PpacapError(f"{recon}: no {topics.RECON_CLOUD} messages (is it the output of `ppacap reconstruct`?)")
+    return scores
+
+
+TRACKING_BODIES: dict[str, dict[str, float]] = {
+    "average": {},
+    "tall-male": {"body_gender": 1.0, "body_height": 0.9, "body_muscle": 0.7},
+    "short-female": {"body_gender": 0.0, "body_height": 0.15, "body_weight": 0.3},
+}
+"""Body shapes of the tracking evaluation (FlightParams overrides)."""
+
+
+@dataclass(frozen=True)
+class TrackingScore:
+    """Position and heading error of one estimate stream of one simulated walk."""
+
+    scenario: str
+    body: str
+    source: str
+    """``observation`` (per frame, from localize + heading) or ``track`` (the Kalman filter)."""
+    frames: int
+    position_rmse_m: float
+    yaw_mae_deg: float
+    yaw_frames: int
+
+    def as_row(self) -> dict:
+        return asdict(self)
+
+
+def _errors(truth: dict[int, tuple[float, float, float]], estimates: list[tuple[int, float, float, float | None]]) -> tuple[float, float, int]:
+    position = [math.hypot(x - truth[t][0], y - truth[t][1]) for t, x, y, _ in estimates if t in truth]
+    yaw = [abs(math.degrees(math.remainder(v - truth[t][2], 2 * math.pi))) for t, _, _, v in estimates if t in truth and v is not None]
+    rmse = math.sqrt(sum(p * p for p in position) / len(position)) if position else math.nan
+    return rmse, (sum(yaw) / len(yaw) if yaw else math.nan), len(yaw)
+
+
+def evaluate_tracking(
+    scenarios: list[str],
+    bodies: list[str],
+    *,
+    duration_s: float,
+    seed: int,
+    camera_preset: str = "d435",
+    noise_px: float = 2.0,
+    on_progress: ProgressCallback | None = None,
+) -> list[TrackingScore]:
+    """Simulate each (scenario, body) walk, run detect -> localize -> heading -> track on it and
+    score the per-frame observations and the track against the truth."""
+    import tempfile
+
+    from ppacap.cache import CacheStore
+    from ppacap.messages.ppacap import YawSource
+    from ppacap.perception.track import TrackParams
+    from ppacap.runner import run_stage
+    from ppacap.sim.flight import FlightParams, simulate_flight
+    from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
+    from ppacap.transforms import transform_from_pose, yaw_from_matrix
+
+    scores: list[TrackingScore] = []
+    runs = [(s, b) for s in scenarios for b in bodies]
+    with tempfile.TemporaryDirectory() as directory:
+        work = Path(directory)
+        cache = CacheStore(work / "cache")
+        for index, (scenario, body) in enumerate(runs):
+            flight = work / f"{scenario}-{body}.mcap"
+            params = FlightParams(
+                duration_s=duration_s, scenario=scenario, seed=seed + index, camera_preset=camera_preset, mesh_rate_hz=0.0,
+                **TRACKING_BODIES[body],
+            )  # fmt: skip
+            simulate_flight(params, flight)
+            det, loc, head, track = (work / f"{index}-{name}.mcap" for name in ("det", "loc", "head", "track"))
+            run_stage(DETECT, DetectParams(noise_px=noise_px, seed=seed + index), [flight], det, cache=cache)
+            run_stage(LOCALIZE, LocalizeParams(), [flight, det], loc, cache=cache)
+            run_stage(HEADING, HeadingParams(), [flight, det, loc], head, cache=cache)
+            run_stage(TRACK, TrackParams(), [flight, head], track, cache=cache)
+            truth = {}
+            for raw in ArtifactReader(flight).messages([topics.ACTOR_TRUTH]):
+                m = transform_from_pose(raw.decode().world_from_actor)
+                truth[raw.log_time_ns] = (float(m[0, 3]), float(m[1, 3]), float(yaw_from_matrix(m[:3, :3])))
+            observations = [
+                (o.stamp_ns, o.x_m, o.y_m, o.yaw_rad if o.yaw_source is not YawSource.NONE else None)
+                for o in (raw.decode() for raw in ArtifactReader(head).messages([topics.ACTOR_OBSERVATION]))
+            ]
+            tracks = [(t.stamp_ns, t.state[0], t.state[1], t.state[2]) for t in (raw.decode() for raw in ArtifactReader(track).messages([topics.ACTOR_TRACK]))]
+            for source, estimates in (("observation", observations), ("track", tracks)):
+                rmse, mae, yaw_frames = _errors(truth, estimates)
+                scores.append(TrackingScore(scenario, body, source, len(estimates), rmse, mae, yaw_frames))
+            if on_progress is not None:
+                on_progress(index + 1, len(runs))
     return scores

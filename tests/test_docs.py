@@ -93,14 +93,24 @@ def test_info_of_the_example_matches_the_golden_file(monkeypatch):
     assert summary == expected
 
 
-def test_planning_page_commands_run(monkeypatch, tmp_path):
-    """Each `ppacap plan` line of docs/planning.md runs as written (from a copy of examples/)."""
-    text = (REPO / "docs" / "planning.md").read_text()
-    commands = [line for block in re.findall(r"```bash\n(.*?)```", text, re.S) for line in block.splitlines() if line.startswith("ppacap ")]
-    assert commands
+def page_commands(page: str) -> list[str]:
+    """The `ppacap ...` lines of a docs page's bash blocks."""
+    text = (REPO / "docs" / page).read_text()
+    return [line for block in re.findall(r"```bash\n(.*?)```", text, re.S) for line in block.splitlines() if line.startswith("ppacap ")]
+
+
+def in_example_copy(monkeypatch, tmp_path) -> None:
+    """Work in tmp_path, which holds a copy of examples/data/flight.mcap at the same relative path."""
     (tmp_path / "examples" / "data").mkdir(parents=True)
     (tmp_path / "examples" / "data" / "flight.mcap").write_bytes(EXAMPLE.read_bytes())
     monkeypatch.chdir(tmp_path)
+
+
+def test_planning_page_commands_run(monkeypatch, tmp_path):
+    """Each `ppacap plan` line of docs/planning.md runs as written (from a copy of examples/)."""
+    commands = page_commands("planning.md")
+    assert commands
+    in_example_copy(monkeypatch, tmp_path)
     for command in commands:
         args = shlex.split(command)[1:]
         result = CliRunner().invoke(app, [*args, "--cache-dir", str(tmp_path / "cache")])
@@ -111,14 +121,25 @@ def test_planning_page_commands_run(monkeypatch, tmp_path):
 
 def test_reconstruction_page_commands_run(monkeypatch, tmp_path):
     """The commands of docs/reconstruction.md run as written, in order (from a copy of examples/)."""
-    text = (REPO / "docs" / "reconstruction.md").read_text()
-    commands = [line for block in re.findall(r"```bash\n(.*?)```", text, re.S) for line in block.splitlines() if line.startswith("ppacap ")]
+    commands = page_commands("reconstruction.md")
     assert [shlex.split(c)[1] for c in commands] == ["reconstruct", "eval"]
-    (tmp_path / "examples" / "data").mkdir(parents=True)
-    (tmp_path / "examples" / "data" / "flight.mcap").write_bytes(EXAMPLE.read_bytes())
-    monkeypatch.chdir(tmp_path)
+    in_example_copy(monkeypatch, tmp_path)
     for command in commands:
         result = CliRunner().invoke(app, shlex.split(command)[1:])
         assert result.exit_code == 0, (command, result.output)
     assert (tmp_path / "recon.mcap").exists() and list((tmp_path / "ply").glob("*.ply"))
     assert (tmp_path / "eval-flight" / "flight_scores.csv").exists()
+
+
+def test_perception_page_commands_run(monkeypatch, tmp_path):
+    """The commands of docs/perception.md run as written, in order (from a copy of examples/)."""
+    commands = page_commands("perception.md")
+    assert [shlex.split(c)[1] for c in commands] == ["detect", "localize", "heading", "track", "plan", "eval"]
+    in_example_copy(monkeypatch, tmp_path)
+    for command in commands:
+        result = CliRunner().invoke(app, shlex.split(command)[1:])
+        assert result.exit_code == 0, (command, result.output)
+    plans = [m.decode() for m in ArtifactReader(tmp_path / "plan.mcap").messages([topics.VIEW_PLAN])]
+    assert plans and all(p.status.name == "PLANNED" for p in plans[1:]), "the planner runs on the track"
+    rows = (tmp_path / "eval-tracking" / "tracking.csv").read_text().splitlines()
+    assert "position_rmse_m" in rows[0] and "yaw_mae_deg" in rows[0] and len(rows) == 3

@@ -22,6 +22,7 @@ from ppacap.errors import PpacapError
 from ppacap.info import FileSummary, summarize
 from ppacap.pipeline import load_pipeline, run_pipeline
 from ppacap.runner import CachePolicy, RunOutcome, run_stage
+from ppacap.sim.path import Scenario
 from ppacap.stage import Stage
 from ppacap.stages import STAGES
 
@@ -281,9 +282,7 @@ def eval_flight(
     coverage of its triangles (prism test, 1 cm) and the Chamfer distance (mean of the forward
     and backward mean nearest distances, mm) to points sampled on its surface.
     """
-    import csv
-
-    from ppacap.evaluation import TruthScorer, score_frames, score_windows
+    from ppacap.evaluation import TruthScorer, score_frames, score_windows, write_csv
 
     scorer = TruthScorer.from_flight(flight, samples=samples, seed=seed)
     with _progress("scoring views") as on_progress:
@@ -293,13 +292,7 @@ def eval_flight(
             scores += score_windows(recon, scorer, on_progress=on_progress)
     if not scores:
         raise PpacapError(f"{flight}: no frame with depth, mask, calibration and camera pose to score")
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "flight_scores.csv"
-    rows = [score.as_row() for score in scores]
-    with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    path = write_csv(out / "flight_scores.csv", [score.as_row() for score in scores])
     table = Table(box=None, pad_edge=False)
     for column in ("source", "count", "points", "coverage %", "CD mm", "forward mm", "backward mm"):
         table.add_column(column, justify="left" if column == "source" else "right")
@@ -320,12 +313,57 @@ def eval_flight(
             f"{mean([s.chamfer_backward_mm for s in chosen]):.1f}",
         )
     Console(width=120).print(table)
-    typer.echo(f"wrote {path} ({len(rows)} rows)")
+    typer.echo(f"wrote {path} ({len(scores)} rows)")
 
 
 _later("correlation", "the evaluation issue", "PPA against coverage and pixels per triangle over sampled views.", group=eval_app, parent="eval ")
 _later("planners", "the evaluation issue", "The paper's Table I: every planner's coverage and Chamfer distance.", group=eval_app, parent="eval ")
-_later("tracking", "the perception issue", "Position and yaw error of the tracker against the truth.", group=eval_app, parent="eval ")
+
+
+@eval_app.command("tracking")
+def eval_tracking(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for tracking.csv.")] = Path("eval-tracking"),
+    scenario: Annotated[list[Scenario] | None, typer.Option("--scenario", help="Walks to simulate (repeat the option; default: line, circle, waypoints).")] = None,
+    body: Annotated[list[str] | None, typer.Option("--body", help="Body shapes: average, tall-male, short-female (repeat; default: all).")] = None,
+    duration_s: Annotated[float, typer.Option("--duration", min=1.0, help="Seconds simulated per walk.")] = 20.0,
+    noise_px: Annotated[float, typer.Option("--noise-px", min=0.0, help="Keypoint pixel noise of the truth detector.")] = 2.0,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the walks and the detector noise.")] = 0,
+) -> None:
+    """Position RMSE and heading error of the per-frame observations and of the track.
+
+    Simulates each walk (scenario x body shape) with the d435 camera, runs detect (truth
+    backend: keypoints with pixel noise, dropout and occlusion) -> localize -> heading -> track,
+    and compares against the simulation's ActorTruth. Prints a table; writes tracking.csv.
+    """
+    from ppacap.evaluation import TRACKING_BODIES, evaluate_tracking, write_csv
+
+    scenarios = [s.value for s in (scenario or [Scenario.LINE, Scenario.CIRCLE, Scenario.WAYPOINTS])]
+    bodies = body or list(TRACKING_BODIES)
+    unknown = [b for b in bodies if b not in TRACKING_BODIES]
+    if unknown:
+        raise PpacapError(f"unknown body shape {', '.join(unknown)}: choose from {', '.join(TRACKING_BODIES)}")
+    with Progress(
+        TextColumn("simulating and tracking"), BarColumn(), TextColumn("{task.completed}/{task.total} walks"), TimeRemainingColumn(),
+        console=stderr, transient=True, disable=not stderr.is_terminal,
+    ) as progress:  # fmt: skip
+        task = progress.add_task("walks", total=len(scenarios) * len(bodies))
+        scores = evaluate_tracking(
+            scenarios, bodies, duration_s=duration_s, seed=seed, noise_px=noise_px,
+            on_progress=lambda done, total: progress.update(task, completed=done, total=total),
+        )  # fmt: skip
+    path = write_csv(out / "tracking.csv", [s.as_row() for s in scores])
+    table = Table(box=None, pad_edge=False)
+    for column in ("scenario", "body", "source", "frames", "position RMSE m", "yaw MAE deg"):
+        table.add_column(column, justify="right" if column in ("frames", "position RMSE m", "yaw MAE deg") else "left")
+    for s in scores:
+        table.add_row(s.scenario, s.body, s.source, str(s.frames), f"{s.position_rmse_m:.3f}", f"{s.yaw_mae_deg:.1f}")
+    for source in ("observation", "track"):
+        chosen = [s for s in scores if s.source == source]
+        rmse = (sum(s.position_rmse_m**2 * s.frames for s in chosen) / sum(s.frames for s in chosen)) ** 0.5
+        mae = sum(s.yaw_mae_deg * s.yaw_frames for s in chosen) / max(sum(s.yaw_frames for s in chosen), 1)
+        table.add_row("all", "all", source, str(sum(s.frames for s in chosen)), f"{rmse:.3f}", f"{mae:.1f}")
+    Console(width=120).print(table)
+    typer.echo(f"wrote {path} ({len(scores)} rows)")
 
 
 def train_heading(**values: Any) -> None:

@@ -10,14 +10,12 @@ measurement (people walk forward), with the variance that the velocity's uncerta
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import predict, update
 from pydantic import Field
-from scipy.stats import chi2
 
 from ppacap.messages.ppacap import ActorObservation, ActorTrack, TrackStatus, YawSource
 from ppacap.stage import Params
@@ -39,6 +37,15 @@ class TrackParams(Params):
     initial_speed_sigma_mps: float = Field(1.0, gt=0.0, description="Velocity std. dev. of a new track (the actor walks at most about 1 m/s)")
 
 
+@functools.cache
+def _filterpy():
+    """filterpy's predict and update, imported on first use: importing filterpy imports
+    matplotlib, a second of start-up for every command otherwise."""
+    from filterpy.kalman import predict, update
+
+    return predict, update
+
+
 def wrap(angle_rad: float) -> float:
     """The angle in [-pi, pi)."""
     return (angle_rad + math.pi) % (2 * math.pi) - math.pi
@@ -52,12 +59,15 @@ def transition(dt_s: float) -> np.ndarray:
 
 
 def process_noise(dt_s: float, params: TrackParams) -> np.ndarray:
-    """Q (6, 6): discrete white acceleration on each axis, (position, velocity) per axis."""
+    """Q (6, 6): discrete white acceleration on each axis (filterpy's Q_discrete_white_noise per
+    (position, velocity) pair: sigma^2 [[dt^4/4, dt^3/2], [dt^3/2, dt^2]]), written out because
+    building it block by block costs more than the rest of a filter step."""
+    sigma2 = np.array([params.accel_sigma_mps2, params.accel_sigma_mps2, params.yaw_accel_sigma_radps2]) ** 2
     q = np.zeros((6, 6))
-    for axis, sigma in ((0, params.accel_sigma_mps2), (1, params.accel_sigma_mps2), (2, params.yaw_accel_sigma_radps2)):
-        block = Q_discrete_white_noise(dim=2, dt=dt_s, var=sigma**2)
-        index = [axis, axis + 3]
-        q[np.ix_(index, index)] = block
+    index = np.arange(3)
+    q[index, index] = sigma2 * dt_s**4 / 4
+    q[index, index + 3] = q[index + 3, index] = sigma2 * dt_s**3 / 2
+    q[index + 3, index + 3] = sigma2 * dt_s**2
     return q
 
 
@@ -73,7 +83,7 @@ def update_wrapped(x: np.ndarray, p: np.ndarray, z: np.ndarray, r: np.ndarray, h
     z = np.array(z, dtype=float)
     if yaw_row is not None:
         z[yaw_row] = x[2] + wrap(z[yaw_row] - x[2])
-    x, p = update(x, p, z, r, h)
+    x, p = _filterpy()[1](x, p, z, r, h)
     x = np.array(x, dtype=float)
     x[2] = wrap(x[2])
     return x, p
@@ -88,6 +98,12 @@ class Tracker:
     p: np.ndarray | None = None
     stamp_ns: int | None = None
     missed: int = 0
+
+    def __post_init__(self) -> None:
+        from scipy.stats import chi2
+
+        # Chi-square gates for 1, 2 and 3 measured values (scipy's ppf is slow: compute once).
+        self._gate = {dof: float(chi2.ppf(self.params.gate_probability, dof)) for dof in (1, 2, 3)}
 
     def _start(self, observation: ActorObservation) -> None:
         yaw_known = observation.yaw_source is not YawSource.NONE
@@ -108,7 +124,7 @@ class Tracker:
             return self._message(stamp_ns)
         dt = max((stamp_ns - self.stamp_ns) / 1e9, 0.0)
         self.stamp_ns = stamp_ns
-        self.x, self.p = predict(self.x, self.p, transition(dt), process_noise(dt, self.params))
+        self.x, self.p = _filterpy()[0](self.x, self.p, transition(dt), process_noise(dt, self.params))
         self.x = np.asarray(self.x, dtype=float)
         self.x[2] = wrap(self.x[2])
         accepted = usable and self._fuse(observation)
@@ -120,7 +136,7 @@ class Tracker:
     def _fuse(self, observation: ActorObservation) -> bool:
         position = np.array([observation.x_m, observation.y_m])
         r_position = np.asarray(observation.covariance_xy_m2, dtype=float).reshape(2, 2)
-        gate2, gate3 = chi2.ppf(self.params.gate_probability, 2), chi2.ppf(self.params.gate_probability, 3)
+        gate2, gate3 = self._gate[2], self._gate[3]
         if observation.yaw_source is not YawSource.NONE:
             h = np.vstack([_H_POSITION, _H_YAW])
             z = np.array([*position, self.x[2] + wrap(observation.yaw_rad - self.x[2])])
@@ -144,7 +160,7 @@ class Tracker:
         variance = float(jacobian @ self.p[3:5, 3:5] @ jacobian) + self.params.velocity_yaw_floor_rad**2
         z = np.array([math.atan2(vy, vx)])
         r = np.array([[variance]])
-        if mahalanobis2(self.x, self.p, np.array([self.x[2] + wrap(z[0] - self.x[2])]), r, _H_YAW) <= chi2.ppf(self.params.gate_probability, 1):
+        if mahalanobis2(self.x, self.p, np.array([self.x[2] + wrap(z[0] - self.x[2])]), r, _H_YAW) <= self._gate[1]:
             self.x, self.p = update_wrapped(self.x, self.p, z, r, _H_YAW, yaw_row=0)
 
     def _message(self, stamp_ns: int) -> ActorTrack:

@@ -19,13 +19,14 @@ from ppacap import topics
 from ppacap.cache import file_digest
 from ppacap.errors import PpacapError
 from ppacap.frames import Frame, FrameGrouper, world_from_camera
-from ppacap.images import decode_mask
+from ppacap.images import decode_color, decode_mask
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, ImageAnnotations
-from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, Detection, DroneState, YawSource
+from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, BoundingBox, Detection, DroneState, YawSource
 from ppacap.perception.detect import KeypointNoise, annotations, box_from_mask, truth_keypoints
 from ppacap.perception.heading import HeadingModel, bearing, features, shipped_model_path
 from ppacap.perception.localize import localize_box
 from ppacap.perception.track import TrackParams, Tracker
+from ppacap.perception.yolo import YoloPose, choose
 from ppacap.stage import Envelope, Params, Stage
 
 
@@ -39,13 +40,24 @@ def _intrinsics(frame: Frame) -> tuple[np.ndarray, CameraCalibration] | None:
 class DetectBackend(str, Enum):
     TRUTH = "truth"
     """Simulation: box from the mask, keypoints from the true 3D keypoints (noise, dropout, occlusion)."""
+    ONNX = "onnx"
+    """A YOLO-pose ONNX model file that the user supplies (--model), run with onnxruntime."""
 
 
 class DetectParams(Params):
-    backend: DetectBackend = Field(DetectBackend.TRUTH, description="truth (simulation)")
+    backend: DetectBackend = Field(DetectBackend.TRUTH, description="truth (simulation) or onnx (a YOLO-pose model file)")
     noise_px: float = Field(2.0, ge=0.0, description="truth: std. dev. of the keypoint pixel noise")
     dropout: float = Field(0.05, ge=0.0, le=1.0, description="truth: chance that a keypoint is not detected")
     seed: int = Field(0, ge=0, description="truth: seed of the noise and dropout")
+    model: Path | None = Field(None, description="onnx: the YOLO-pose .onnx file (e.g. an Ultralytics yolov8n-pose export)")
+    score_threshold: float = Field(0.25, ge=0.0, le=1.0, description="onnx: lowest person score kept")
+    iou_threshold: float = Field(0.45, ge=0.0, le=1.0, description="onnx: boxes overlapping more than this are suppressed (NMS)")
+    keypoint_threshold: float = Field(0.5, ge=0.0, le=1.0, description="onnx: lowest keypoint confidence counted as visible")
+
+    @computed_field(description="Content digest of the onnx model file (empty for truth), so a new model invalidates the cache")
+    @property
+    def model_sha256(self) -> str:
+        return file_digest(self.model) if self.backend is DetectBackend.ONNX and self.model is not None else ""
 
 
 class DetectProcessor:
@@ -60,22 +72,57 @@ class DetectProcessor:
         self._rng = np.random.default_rng(params.seed)
         self._noise = KeypointNoise(sigma_px=params.noise_px, dropout=params.dropout)
         self._truths = 0
+        self.warnings: list[str] = []
+        self._model = None
+        self._previous: BoundingBox | None = None
+        if params.backend is DetectBackend.ONNX:
+            if params.model is None:
+                raise PpacapError("the onnx backend needs --model FILE.onnx (a YOLO-pose export)")
+            self._model = YoloPose(params.model)
 
     def process(self, envelope: Envelope) -> Iterable[Envelope]:
         frame = self._frames.add(envelope)
         if frame is None:
             return ()
+        if self._model is not None:
+            return self._detect_onnx(frame)
         self._pending.append(frame)
         return self._detect() if len(self._pending) >= self.BATCH else ()
 
     def finish(self) -> Iterable[Envelope]:
         frame = self._frames.flush()
+        if self._model is not None:
+            return self._detect_onnx(frame) if frame is not None else ()
         if frame is not None:
             self._pending.append(frame)
         out = self._detect()
         if self._truths == 0:
             raise PpacapError(f"the truth backend needs {topics.ACTOR_TRUTH} and {topics.MASK} (a simulated flight)")
         return out
+
+    def _detect_onnx(self, frame: Frame) -> list[Envelope]:
+        color = frame.get(topics.COLOR, CompressedImage)
+        if color is None:
+            return []
+        params = self.params
+        try:
+            rgb = decode_color(color)
+        except PpacapError as exc:
+            self.warnings.append(f"frame at {frame.stamp_ns / 1e9:.3f} s skipped: {exc}")
+            return []
+        candidates = self._model.candidates(
+            rgb, score_threshold=params.score_threshold, iou_threshold=params.iou_threshold,
+            keypoint_threshold=params.keypoint_threshold,
+        )  # fmt: skip
+        actor = choose(candidates, self._previous)
+        if actor is None:
+            return []  # no person this frame: no detection (the tracker coasts)
+        self._previous = actor.box
+        detection = Detection(
+            stamp_ns=frame.stamp_ns, frame_id=color.frame_id or "camera", bbox=actor.box,
+            score=float(np.clip(actor.score, 0.0, 1.0)), keypoints=actor.keypoints, backend="onnx",
+        )  # fmt: skip
+        return [Envelope.of(topics.DETECTION, detection), Envelope.of(topics.DETECTION_OVERLAY, annotations(detection), frame.stamp_ns)]
 
     def _detect(self) -> list[Envelope]:
         from ppacap.sim.actor import regenerate_many
@@ -88,7 +135,10 @@ class DetectProcessor:
             camera = _intrinsics(frame)
             pose = world_from_camera(frame)
             if truth is not None and mask is not None and camera is not None and pose is not None:
-                usable.append((frame, truth, decode_mask(mask), camera, pose))
+                try:
+                    usable.append((frame, truth, decode_mask(mask), camera, pose))
+                except PpacapError as exc:
+                    self.warnings.append(f"frame at {frame.stamp_ns / 1e9:.3f} s skipped: {exc}")
         self._truths += len(usable)
         out: list[Envelope] = []
         rebuilt = regenerate_many([u[1] for u in usable])
@@ -111,8 +161,8 @@ DETECT = Stage(
     summary="Detect the actor in every image: a box and 17 COCO keypoints, with an overlay for viewing.",
     params_model=DetectParams,
     factory=DetectProcessor,
-    input_topics=(topics.MASK, topics.CALIBRATION, topics.TF, topics.DRONE_STATE, topics.ACTOR_TRUTH),
-    required_topics=(topics.CALIBRATION,),
+    input_topics=(topics.COLOR, topics.MASK, topics.CALIBRATION, topics.TF, topics.DRONE_STATE, topics.ACTOR_TRUTH),
+    required_topics=(),
     output_topics={topics.DETECTION: Detection.schema_name, topics.DETECTION_OVERLAY: ImageAnnotations.schema_name},
 )
 

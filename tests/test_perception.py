@@ -1,0 +1,168 @@
+"""Perception: truth detection, ground localization, the heading MLP and the Kalman tracker."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from conftest import EXAMPLE
+from ppacap import topics
+from ppacap.artifact import ArtifactReader
+from ppacap.cache import CacheStore
+from ppacap.errors import PpacapError
+from ppacap.messages.ppacap import ActorObservation, BoundingBox, Keypoint2D, TrackStatus, YawSource
+from ppacap.perception.heading import HeadingModel, TrainHeadingParams, features, generate_examples, shipped_model_path, train_heading
+from ppacap.perception.localize import ground_point, localize_box
+from ppacap.perception.track import TrackParams, Tracker, wrap
+from ppacap.planning.planners import camera_pose
+from ppacap.runner import run_stage
+from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
+from ppacap.transforms import transform_from_pose, yaw_from_matrix
+
+K = np.array([[460.0, 0.0, 320.0], [0.0, 460.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+def _observation(stamp_ns: int, x: float, y: float, yaw: float | None = None, sigma_m: float = 0.1) -> ActorObservation:
+    return ActorObservation(
+        stamp_ns=stamp_ns, x_m=x, y_m=y, covariance_xy_m2=[sigma_m**2, 0.0, 0.0, sigma_m**2],
+        yaw_rad=0.0 if yaw is None else yaw, yaw_variance_rad2=0.0 if yaw is None else 0.1**2,
+        yaw_source=YawSource.NONE if yaw is None else YawSource.MLP,
+    )  # fmt: skip
+
+
+@settings(max_examples=60, deadline=None)
+@given(x=st.floats(-5, 5), y=st.floats(-5, 5), height=st.floats(1.0, 6.0), distance=st.floats(2.0, 12.0), azimuth=st.floats(-3.1, 3.1))
+def test_ground_point_inverts_the_projection(x, y, height, distance, azimuth):
+    eye = np.array([x + distance * math.cos(azimuth), y + distance * math.sin(azimuth), height])
+    pose = camera_pose(eye, np.array([x, y, 0.8]))
+    camera = np.linalg.inv(pose) @ np.array([x, y, 0.0, 1.0])
+    pixel = K[:2, :2] @ (camera[:2] / camera[2]) + K[:2, 2]
+    np.testing.assert_allclose(ground_point(pixel, K, pose), [x, y], atol=1e-9)
+
+
+def test_localize_box_places_the_foot_point_and_grows_uncertain_with_range():
+    near, far = (camera_pose(np.array([d, 0.0, 2.0]), np.array([0.0, 0.0, 0.8])) for d in (4.0, 10.0))
+    results = []
+    for pose in (near, far):
+        camera = np.linalg.inv(pose) @ np.array([0.0, 0.0, 0.0, 1.0])
+        u, v = K[:2, :2] @ (camera[:2] / camera[2]) + K[:2, 2]
+        box = BoundingBox(x_min_px=u - 20, y_min_px=v - 200, x_max_px=u + 20, y_max_px=v)
+        xy, covariance = localize_box(box, K, pose, pixel_sigma_px=2.0, depth_offset_m=0.1, floor_sigma_m=0.05)
+        np.testing.assert_allclose(xy, [-0.1, 0.0], atol=1e-9)  # 10 cm beyond the foot point, away from the camera
+        results.append(covariance)
+    assert results[1][0, 0] > 4 * results[0][0, 0], "range uncertainty grows faster than linearly"
+    high = camera_pose(np.array([4.0, 0.0, 2.0]), np.array([0.0, 0.0, 5.0]))  # looking up: no ground
+    assert localize_box(BoundingBox(x_min_px=300, y_min_px=0, x_max_px=340, y_max_px=10), K, high, pixel_sigma_px=2, depth_offset_m=0, floor_sigma_m=0) is None
+
+
+def test_tracker_crosses_plus_minus_pi_without_a_jump():
+    tracker = Tracker(TrackParams())
+    yaws = []
+    for i in range(60):
+        truth_yaw = wrap(math.pi - 0.3 + 0.01 * i)  # turns through +pi into -pi
+        track = tracker.step(i * 66_666_667, _observation(i * 66_666_667, 0.0, 0.0, truth_yaw))
+        yaws.append(track.state[2])
+        assert abs(wrap(track.state[2] - truth_yaw)) < 0.15
+    steps = np.abs([wrap(b - a) for a, b in zip(yaws, yaws[1:], strict=False)])
+    assert steps.max() < 0.1 and min(yaws) < -2.9 and max(yaws) > 2.9
+
+
+def test_tracker_gates_outliers_coasts_and_is_lost_then_restarts():
+    params = TrackParams(lost_after=5)
+    tracker = Tracker(params)
+    dt = 66_666_667
+    for i in range(20):
+        track = tracker.step(i * dt, _observation(i * dt, 0.07 * i, 0.0))
+    assert track.status is TrackStatus.TRACKING
+    speed = math.hypot(track.state[3], track.state[4])
+    assert speed == pytest.approx(1.05, abs=0.15)
+    assert abs(wrap(track.state[2])) < 0.2, "walking along +x: the velocity direction gives the heading"
+    outlier = tracker.step(20 * dt, _observation(20 * dt, 10.0, 10.0))
+    assert outlier.status is TrackStatus.COASTING and outlier.missed_updates == 1 and outlier.state[0] < 2.0
+    broken = _observation(21 * dt, 0.0, 0.0).model_copy(update={"x_m": math.nan})  # as a live source could hand over
+    nan = tracker.step(21 * dt, broken)
+    assert nan.status is TrackStatus.COASTING and all(math.isfinite(v) for v in nan.state)
+    for i in range(22, 26):
+        track = tracker.step(i * dt, None)
+    assert track.status is TrackStatus.LOST
+    restarted = tracker.step(26 * dt, _observation(26 * dt, 10.0, 10.0))
+    assert restarted.status is TrackStatus.TRACKING and restarted.state[:2] == [10.0, 10.0]
+
+
+def test_shipped_heading_model_loads_and_a_wrong_file_is_refused(tmp_path):
+    model = HeadingModel.load()
+    assert model.report["held_out_mean_abs_error_deg"] < 10
+    assert shipped_model_path().stat().st_size < 200_000
+    bogus = tmp_path / "bogus.npz"
+    bogus.write_bytes(b"not a model")
+    with pytest.raises(PpacapError, match="cannot read"):
+        HeadingModel.load(bogus)
+    other = tmp_path / "other.npz"
+    np.savez(other, format=np.array("something else"))
+    with pytest.raises(PpacapError, match="not a ppacap heading model"):
+        HeadingModel.load(other)
+
+
+def test_heading_features_refuse_too_few_or_nan_keypoints():
+    box = BoundingBox(x_min_px=100, y_min_px=50, x_max_px=160, y_max_px=250)
+    few = [Keypoint2D(x_px=120, y_px=100, score=1, visible=i < 3) for i in range(17)]
+    assert features(few, box) is None
+    nan = [Keypoint2D.model_construct(x_px=math.nan, y_px=100.0, score=1.0, visible=True) for _ in range(17)]
+    assert features(nan, box) is None
+    fine = [Keypoint2D(x_px=120 + i, y_px=60 + 10 * i, score=1, visible=True) for i in range(17)]
+    x = features(fine, box)
+    assert x.shape == (51,) and np.all(np.isfinite(x))
+
+
+def test_shipped_heading_model_on_fresh_simulated_keypoints(body):
+    x, y = generate_examples(TrainHeadingParams(samples=1500, shapes=1, poses_per_shape=8, seed=123))
+    error = np.degrees(np.abs([wrap(a - b) for a, b in zip(HeadingModel.load().relative_heading(x), y, strict=True)]))
+    assert error.mean() < 10.0 and np.median(error) < 8.0
+
+
+def test_train_heading_is_seeded_and_reproducible(tmp_path, body):
+    params = TrainHeadingParams(samples=1000, shapes=1, poses_per_shape=8, epochs=2, seed=5)
+    first, second = train_heading(params), train_heading(params)
+    for (w1, b1), (w2, b2) in zip(first.layers, second.layers, strict=True):
+        assert np.array_equal(w1, w2) and np.array_equal(b1, b2)
+    first.save(tmp_path / "m.npz")
+    assert HeadingModel.load(tmp_path / "m.npz").report == first.report
+
+
+def test_perception_chain_on_the_example_flight(tmp_path):
+    """detect -> localize -> heading -> track on the simulated example, scored against the truth."""
+    cache = CacheStore(tmp_path / "c")
+    run_stage(DETECT, DetectParams(), [EXAMPLE], tmp_path / "det.mcap", cache=cache)
+    run_stage(LOCALIZE, LocalizeParams(), [EXAMPLE, tmp_path / "det.mcap"], tmp_path / "loc.mcap", cache=cache)
+    run_stage(HEADING, HeadingParams(), [EXAMPLE, tmp_path / "det.mcap", tmp_path / "loc.mcap"], tmp_path / "head.mcap", cache=cache)
+    run_stage(TRACK, TrackParams(), [EXAMPLE, tmp_path / "head.mcap"], tmp_path / "track.mcap", cache=cache)
+    truth = {}
+    for raw in ArtifactReader(EXAMPLE).messages([topics.ACTOR_TRUTH]):
+        m = transform_from_pose(raw.decode().world_from_actor)
+        truth[raw.log_time_ns] = (m[0, 3], m[1, 3], float(yaw_from_matrix(m[:3, :3])))
+    detections = [r.decode() for r in ArtifactReader(tmp_path / "det.mcap").messages([topics.DETECTION])]
+    assert len(detections) == len(truth) and all(sum(k.visible for k in d.keypoints) >= 8 for d in detections)
+    overlays = list(ArtifactReader(tmp_path / "det.mcap").messages([topics.DETECTION_OVERLAY]))
+    assert len(overlays) == len(detections)
+    tracks = [r.decode() for r in ArtifactReader(tmp_path / "track.mcap").messages([topics.ACTOR_TRACK])]
+    assert len(tracks) == len(truth)
+    position = [math.hypot(t.state[0] - truth[t.stamp_ns][0], t.state[1] - truth[t.stamp_ns][1]) for t in tracks]
+    yaw = [abs(math.degrees(wrap(t.state[2] - truth[t.stamp_ns][2]))) for t in tracks]
+    assert math.sqrt(np.mean(np.square(position))) < 0.25 and np.mean(yaw) < 15.0
+
+
+def test_process_noise_is_filterpys_white_noise_model():
+    from filterpy.common import Q_discrete_white_noise
+
+    from ppacap.perception.track import process_noise
+
+    params = TrackParams(accel_sigma_mps2=0.6, yaw_accel_sigma_radps2=1.7)
+    q = process_noise(0.07, params)
+    for axis, sigma in ((0, 0.6), (1, 0.6), (2, 1.7)):
+        index = [axis, axis + 3]
+        np.testing.assert_allclose(q[np.ix_(index, index)], Q_discrete_white_noise(dim=2, dt=0.07, var=sigma**2), rtol=1e-12)
+    assert np.count_nonzero(q) == 12
