@@ -86,6 +86,18 @@ class TruthScorer:
         return ViewScore(source, stamp_ns, len(points_m), float(covered), 0.5 * (forward + backward), forward, backward)
 
 
+def trajectories(flight: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    """The drone's (from /drone/state) and the actor's (from /actor/truth) ground paths (N, 2)."""
+    from ppacap.transforms import transform_from_pose
+
+    drone, actor = [], []
+    for raw in ArtifactReader(flight).messages([topics.DRONE_STATE, topics.ACTOR_TRUTH]):
+        message = raw.decode()
+        pose = message.pose if raw.topic == topics.DRONE_STATE else message.world_from_actor
+        (drone if raw.topic == topics.DRONE_STATE else actor).append(transform_from_pose(pose)[:2, 3])
+    return np.array(drone).reshape(-1, 2), np.array(actor).reshape(-1, 2)
+
+
 def score_frames(flight: str | os.PathLike[str], scorer: TruthScorer, *, every_n: int = 1, on_progress: ProgressCallback | None = None) -> list[ViewScore]:
     """Scores of the actor points of every ``every_n``-th recorded frame (depth + mask + pose)."""
     reader = ArtifactReader(flight)
@@ -135,12 +147,11 @@ def score_windows(recon: str | os.PathLike[str], scorer: TruthScorer, *, on_prog
     return scores
 
 
-TRACKING_BODIES: dict[str, dict[str, float]] = {
-    "average": {},
-    "tall-male": {"body_gender": 1.0, "body_height": 0.9, "body_muscle": 0.7},
-    "short-female": {"body_gender": 0.0, "body_height": 0.15, "body_weight": 0.3},
-}
-"""Body shapes of the tracking evaluation (FlightParams overrides)."""
+def _flight_body(name: str) -> dict[str, float]:
+    """FlightParams' body_* options for one of the named body shapes."""
+    from ppacap.sim.body import NAMED_SHAPES, PHENOTYPES
+
+    return {f"body_{field}": getattr(NAMED_SHAPES[name], field) for field in PHENOTYPES}
 
 
 @dataclass(frozen=True)
@@ -198,7 +209,7 @@ def evaluate_tracking(
             flight = work / f"{scenario}-{body}.mcap"
             params = FlightParams(
                 duration_s=duration_s, scenario=scenario, seed=seed + index, camera_preset=camera_preset, mesh_rate_hz=0.0,
-                **TRACKING_BODIES[body],
+                **_flight_body(body),
             )  # fmt: skip
             simulate_flight(params, flight)
             det, loc, head, track = (work / f"{index}-{name}.mcap" for name in ("det", "loc", "head", "track"))

@@ -74,7 +74,6 @@ def test_not_mcap_missing_and_bad_option_are_one_line_errors(tmp_path):
     assert_clean_error(ppacap("info", str(tmp_path / "missing.mcap")), "no such file")
     assert_clean_error(ppacap("info", "--bogus"), "No such option")
     assert_clean_error(ppacap("trim", str(EXAMPLE), "-o", str(tmp_path / "t.mcap"), "--end-s", "-1"), "--end-s")
-    assert_clean_error(ppacap("eval", "planners"), "not available in this version")
 
 
 def test_unwritable_outputs_are_one_line_errors(tmp_path):

@@ -143,3 +143,15 @@ def test_perception_page_commands_run(monkeypatch, tmp_path):
     assert plans and all(p.status.name == "PLANNED" for p in plans[1:]), "the planner runs on the track"
     rows = (tmp_path / "eval-tracking" / "tracking.csv").read_text().splitlines()
     assert "position_rmse_m" in rows[0] and "yaw_mae_deg" in rows[0] and len(rows) == 3
+
+
+def test_evaluation_page_commands_name_real_options():
+    """The (long-running) commands of docs/evaluation.md: each subcommand and option exists."""
+    commands = page_commands("evaluation.md")
+    assert [shlex.split(c)[2] for c in commands] == ["correlation", "planners", "tracking", "flight"]
+    for command in commands:
+        words = shlex.split(command)
+        result = CliRunner().invoke(app, [*words[1:3], "--help"])
+        assert result.exit_code == 0, result.output
+        for option in (w for w in words[3:] if w.startswith("-")):
+            assert option in result.output, (command, option)

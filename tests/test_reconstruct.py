@@ -193,6 +193,8 @@ def test_eval_flight_scores_views_and_windows(tmp_path):
     windows = [r for r in rows if r["source"] == "window"]
     assert len(windows) == len(_windows(recon))
     assert all(0 < float(r["coverage"]) < 0.5 and 0 < float(r["chamfer_mm"]) < 200 for r in rows)
+    for figure in ("flight_coverage.png", "flight_trajectory.png"):
+        assert (tmp_path / "eval" / figure).read_bytes().startswith(b"\x89PNG")
 
 
 def test_path_smoother_removes_independent_pose_errors(example_frames):

@@ -19,6 +19,7 @@ from ppacap.cache import CacheStore
 from ppacap.cli import app
 from ppacap.cli.params import INPUTS, OUT, build_params, params_signature, with_signature
 from ppacap.errors import PpacapError
+from ppacap.experiments import Preset
 from ppacap.info import FileSummary, summarize
 from ppacap.pipeline import load_pipeline, run_pipeline
 from ppacap.runner import CachePolicy, RunOutcome, run_stage
@@ -47,6 +48,17 @@ def _progress(label: str) -> Iterator[Any]:
         transient=True,
         disable=not stderr.is_terminal,
     ) as progress:
+        task = progress.add_task(label, total=None)
+        yield lambda done, total: progress.update(task, completed=done, total=total)
+
+
+@contextlib.contextmanager
+def _count_progress(label: str, unit: str) -> Iterator[Any]:
+    """A counting progress bar with an ETA on stderr; the callback takes (done, total)."""
+    with Progress(
+        TextColumn(label), BarColumn(), TextColumn(f"{{task.completed}}/{{task.total}} {unit}"), TimeRemainingColumn(),
+        console=stderr, transient=True, disable=not stderr.is_terminal,
+    ) as progress:  # fmt: skip
         task = progress.add_task(label, total=None)
         yield lambda done, total: progress.update(task, completed=done, total=total)
 
@@ -186,14 +198,6 @@ def run(
         progress_stack.close()
 
 
-def _later(name: str, issue: str, summary: str, *, group: typer.Typer = app, parent: str = "") -> None:
-    def command(args: Annotated[list[str] | None, typer.Argument(help="Arguments (none accepted yet).")] = None) -> None:
-        raise PpacapError(f"'ppacap {parent}{name}' is not available in this version: it arrives with {issue}")
-
-    command.__doc__ = f"{summary}\n\nNot available in this version: arrives with {issue}."
-    group.command(name, context_settings={"ignore_unknown_options": True, "allow_extra_args": True})(command)
-
-
 
 for _stage in STAGES.values():
     if _stage.name == "reconstruct":
@@ -213,16 +217,12 @@ def fly(**values: Any) -> None:
     out: Path = values["out"]
     if not anny_cache_ready():
         stderr.print("first use of the anny body model on this machine: building its cache (a few minutes)")
-    with Progress(
-        TextColumn("flying"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"), TimeRemainingColumn(),
-        console=stderr, transient=True, disable=not stderr.is_terminal,
-    ) as progress:  # fmt: skip
-        task = progress.add_task("fly", total=None)
+    with _count_progress("flying", "frames") as on_progress:
         summary = simulate_flight(
             params,
             out,
             realtime=values["realtime"],
-            on_progress=lambda done, total: progress.update(task, completed=done, total=total),
+            on_progress=on_progress,
         )
     typer.echo(
         f"wrote {summary.path}: {summary.frames} frames, {summary.sim_duration_s:.1f} s simulated in "
@@ -282,7 +282,8 @@ def eval_flight(
     coverage of its triangles (prism test, 1 cm) and the Chamfer distance (mean of the forward
     and backward mean nearest distances, mm) to points sampled on its surface.
     """
-    from ppacap.evaluation import TruthScorer, score_frames, score_windows, write_csv
+    from ppacap.evaluation import TruthScorer, score_frames, score_windows, trajectories, write_csv
+    from ppacap.plots import coverage_over_time_figure, trajectory_figure
 
     scorer = TruthScorer.from_flight(flight, samples=samples, seed=seed)
     with _progress("scoring views") as on_progress:
@@ -293,6 +294,8 @@ def eval_flight(
     if not scores:
         raise PpacapError(f"{flight}: no frame with depth, mask, calibration and camera pose to score")
     path = write_csv(out / "flight_scores.csv", [score.as_row() for score in scores])
+    coverage_over_time_figure(scores, out / "flight_coverage.png")
+    trajectory_figure(*trajectories(flight), out / "flight_trajectory.png")
     table = Table(box=None, pad_edge=False)
     for column in ("source", "count", "points", "coverage %", "CD mm", "forward mm", "backward mm"):
         table.add_column(column, justify="left" if column == "source" else "right")
@@ -316,8 +319,96 @@ def eval_flight(
     typer.echo(f"wrote {path} ({len(scores)} rows)")
 
 
-_later("correlation", "the evaluation issue", "PPA against coverage and pixels per triangle over sampled views.", group=eval_app, parent="eval ")
-_later("planners", "the evaluation issue", "The paper's Table I: every planner's coverage and Chamfer distance.", group=eval_app, parent="eval ")
+
+
+@eval_app.command("correlation")
+def eval_correlation(
+    views: Annotated[int, typer.Option("--views", min=3, help="Views sampled uniformly in range, azimuth and elevation.")] = 100,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for correlation.csv and the scatter PNGs.")] = Path("eval-correlation"),
+    preset: Annotated[Preset, typer.Option("--preset", help="Camera and view ranges: paper, d435 or quick.")] = Preset.D435,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the sampled views.")] = 0,
+) -> None:
+    """How well PPA predicts reconstruction quality (the paper's Sec. VI-A and its correlation figure).
+
+    For each view of a standing actor: PPA averaged over the visible mesh triangles and over the
+    cuboid's faces, for each objective variant, and the view's coverage and average points per
+    covered triangle (exact depth render). Prints the Spearman correlations; writes
+    correlation.csv (one row per view), correlation_spearman.csv and a scatter PNG per variant.
+    """
+    from scipy.stats import spearmanr
+
+    from ppacap.evaluation import write_csv
+    from ppacap.experiments import PRESETS, correlation_rows, sample_views
+    from ppacap.planning.ppa import Objective
+    from ppacap.plots import correlation_figure
+
+    spec = PRESETS[preset]
+    with _count_progress("rendering views", "") as on_progress:
+        rows = correlation_rows(
+            sample_views(views, seed=seed, range_m=spec.range_m), camera=spec.camera,
+            on_progress=on_progress,
+        )  # fmt: skip
+    write_csv(out / "correlation.csv", rows)
+    correlations = []
+    table = Table(box=None, pad_edge=False)
+    for column in ("PPA", "on", "Spearman vs coverage", "Spearman vs points/triangle"):
+        table.add_column(column, justify="left" if column in ("PPA", "on") else "right")
+    for objective in Objective:
+        variant = objective.value.replace("-", "_")
+        for model in ("mesh", "cuboid"):
+            values = [r[f"ppa_{model}_{variant}"] for r in rows]
+            coverage = float(spearmanr(values, [r["coverage"] for r in rows]).statistic)
+            density = float(spearmanr(values, [r["pixels_per_triangle"] for r in rows]).statistic)
+            correlations.append({"ppa": objective.value, "model": model, "spearman_coverage": coverage, "spearman_pixels_per_triangle": density})
+            table.add_row(objective.value, model, f"{coverage:.3f}", f"{density:.3f}")
+        correlation_figure(rows, variant, out / f"correlation_{variant}.png")
+    write_csv(out / "correlation_spearman.csv", correlations)
+    Console(width=120).print(table)
+    typer.echo(f"wrote {out}/correlation.csv ({len(rows)} views), correlation_spearman.csv and {len(Objective)} PNGs")
+
+
+@eval_app.command("planners")
+def eval_planners(
+    views: Annotated[int, typer.Option("--views", min=1, help="Initial views sampled around the actor.")] = 50,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for planners.csv, planner_cells.csv and planners.md.")] = Path("eval-planners"),
+    preset: Annotated[Preset, typer.Option("--preset", help="paper (R_safe 8 m, 90 degree 1920x1080), d435 (R_safe 4 m) or quick.")] = Preset.D435,
+    seed: Annotated[list[int] | None, typer.Option("--seed", min=0, help="Seeds of the views and the actor-pose noise (repeat for a sweep; default 0).")] = None,
+    body: Annotated[list[str] | None, typer.Option("--body", help="Body shapes: average, tall-male, short-female (repeat for a sweep; default average).")] = None,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="Local worker processes.")] = 2,
+    scheduler: Annotated[str | None, typer.Option("--scheduler", help="Run the cells on this Dask cluster (tcp://HOST:PORT) instead.")] = None,
+) -> None:
+    """The paper's Table I: coverage and Chamfer distance after one planning step, per planner.
+
+    From each sampled view (for each body shape and seed) every planner (none, greedy,
+    ppa-cuboid, ppa-mesh, enum-coverage, enum-cd) takes one step, without and with noise on the actor pose it is given (N(0, 0.5) on
+    x, y in m and yaw in rad); the planned view is rendered and scored against the true actor.
+    Cells run on a local process pool, or on a Dask cluster with --scheduler; either way the
+    results are the same. Writes planners.csv (means), planner_cells.csv and planners.md.
+    """
+    from ppacap.evaluation import write_csv
+    from ppacap.experiments import markdown_table, planner_cells, run_cells, summarize_planners
+
+    seeds = seed or [0]
+    cells = [c for s in seeds for b in _body_names(body, default=["average"]) for c in planner_cells(preset, views, seed=s, body=b)]
+    with _count_progress("planning and scoring", "cells") as on_progress:
+        rows = run_cells(cells, scheduler=scheduler, workers=workers, on_progress=on_progress)
+    summary = summarize_planners(rows)
+    write_csv(out / "planner_cells.csv", rows)
+    write_csv(out / "planners.csv", summary)
+    table = markdown_table(summary)
+    (out / "planners.md").write_text(f"# Planners, preset {preset.value}, {views} views, seeds {seeds}, bodies {sorted({c.body for c in cells})}\n\n{table}")
+    typer.echo(table, nl=False)
+    typer.echo(f"wrote {out}/planners.csv, planner_cells.csv ({len(rows)} cells) and planners.md")
+
+
+def _body_names(names: list[str] | None, *, default: list[str]) -> list[str]:
+    from ppacap.sim.body import NAMED_SHAPES
+
+    chosen = names or default
+    unknown = [b for b in chosen if b not in NAMED_SHAPES]
+    if unknown:
+        raise PpacapError(f"unknown body shape {', '.join(unknown)}: choose from {', '.join(NAMED_SHAPES)}")
+    return chosen
 
 
 @eval_app.command("tracking")
@@ -335,21 +426,15 @@ def eval_tracking(
     backend: keypoints with pixel noise, dropout and occlusion) -> localize -> heading -> track,
     and compares against the simulation's ActorTruth. Prints a table; writes tracking.csv.
     """
-    from ppacap.evaluation import TRACKING_BODIES, evaluate_tracking, write_csv
+    from ppacap.evaluation import evaluate_tracking, write_csv
+    from ppacap.sim.body import NAMED_SHAPES
 
     scenarios = [s.value for s in (scenario or [Scenario.LINE, Scenario.CIRCLE, Scenario.WAYPOINTS])]
-    bodies = body or list(TRACKING_BODIES)
-    unknown = [b for b in bodies if b not in TRACKING_BODIES]
-    if unknown:
-        raise PpacapError(f"unknown body shape {', '.join(unknown)}: choose from {', '.join(TRACKING_BODIES)}")
-    with Progress(
-        TextColumn("simulating and tracking"), BarColumn(), TextColumn("{task.completed}/{task.total} walks"), TimeRemainingColumn(),
-        console=stderr, transient=True, disable=not stderr.is_terminal,
-    ) as progress:  # fmt: skip
-        task = progress.add_task("walks", total=len(scenarios) * len(bodies))
+    bodies = _body_names(body, default=list(NAMED_SHAPES))
+    with _count_progress("simulating and tracking", "walks") as on_progress:
         scores = evaluate_tracking(
             scenarios, bodies, duration_s=duration_s, seed=seed, noise_px=noise_px,
-            on_progress=lambda done, total: progress.update(task, completed=done, total=total),
+            on_progress=on_progress,
         )  # fmt: skip
     path = write_csv(out / "tracking.csv", [s.as_row() for s in scores])
     table = Table(box=None, pad_edge=False)
@@ -372,12 +457,8 @@ def train_heading(**values: Any) -> None:
 
     params = build_params(TrainHeadingParams, values)
     out: Path = values["out"]
-    with Progress(
-        TextColumn("generating examples"), BarColumn(), TextColumn("{task.completed}/{task.total} body shapes"), TimeRemainingColumn(),
-        console=stderr, transient=True, disable=not stderr.is_terminal,
-    ) as progress:  # fmt: skip
-        task = progress.add_task("shapes", total=params.shapes)
-        model = train(params, on_progress=lambda done, total: progress.update(task, completed=done, total=total))
+    with _count_progress("generating examples", "body shapes") as on_progress:
+        model = train(params, on_progress=on_progress)
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
     report = out.with_suffix(".json")

@@ -224,6 +224,14 @@ class BodyModel:
         return vertices @ ACTOR_FROM_ANNY_ROTATION.T + offset, keypoints @ ACTOR_FROM_ANNY_ROTATION.T + offset
 
 
+NAMED_SHAPES: dict[str, BodyShape] = {
+    "average": BodyShape(),
+    "tall-male": BodyShape(gender=1.0, height=0.9, muscle=0.7),
+    "short-female": BodyShape(gender=0.0, height=0.15, weight=0.3),
+}
+"""The body shapes the evaluation commands sweep over, by name."""
+
+
 @functools.lru_cache(maxsize=8)
 def body_model(shape: BodyShape = BodyShape(), color_seed: int = 0) -> BodyModel:
     """A shared BodyModel per (shape, color seed): building one takes about a second."""
