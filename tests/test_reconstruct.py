@@ -221,3 +221,20 @@ def test_path_smoother_removes_independent_pose_errors(example_frames):
         walk = np.array([1.0, 0.2, 0.0]) * i / 15.0
         after.append(np.linalg.norm(cloud.points_m.mean(0) - (base.points_m.mean(0) + walk)))
     assert np.sqrt(np.mean(np.square(after))) < 0.5 * np.sqrt(np.mean(np.square(before)))
+
+
+def test_a_damaged_image_costs_its_window_not_the_run(tmp_path):
+    source = tmp_path / "damaged.mcap"
+    with RecordingWriter(source) as writer:
+        colors = 0
+        for raw in ArtifactReader(EXAMPLE).messages(list(RECONSTRUCT.input_topics)):
+            data = raw.data
+            if raw.topic == topics.COLOR:
+                colors += 1
+                if colors == 5:
+                    data = b'{"timestamp":{"sec":0,"nsec":0},"frame_id":"camera","data":"AAAA","format":"jpeg"}'
+            writer.write_raw(raw.topic, schema_name=raw.schema_name, schema_data=raw.schema_data, data=data, log_time_ns=raw.log_time_ns)
+    outcome = run_stage(RECONSTRUCT, ReconstructParams(), [source], tmp_path / "r.mcap", cache=CacheStore(tmp_path / "c"))
+    windows = _windows(tmp_path / "r.mcap")
+    assert len(windows) == colors // 3 and sum(w.skipped for w in windows) == 1
+    assert any("skipped" in w and "jpeg" in w for w in outcome.warnings)

@@ -71,8 +71,11 @@ class ReconstructProcessor:
         if depth is None or color is None or calibration is None or camera_pose is None:
             return None
         self._frames_with_images += 1
-        depth_m = decode_depth(depth)
-        rgb = decode_color(color)
+        try:
+            depth_m, rgb = decode_depth(depth), decode_color(color)
+        except PpacapError as exc:  # one damaged image costs its window, not the run
+            self.warnings.append(f"frame at {frame.stamp_ns / 1e9:.3f} s skipped: {exc}")
+            return None
         if rgb.shape[:2] != depth_m.shape:
             raise PpacapError(f"color {rgb.shape[:2]} and depth {depth_m.shape} at {frame.stamp_ns} ns differ in size")
         mask_message = frame.get(topics.MASK, CompressedImage)

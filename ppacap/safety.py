@@ -1,0 +1,151 @@
+"""The safety module between the planner and the drone: setpoint limits and failsafes.
+
+``check_setpoint`` turns a planned camera position into one the drone may fly to: inside the
+geofence box, between the altitude limits, outside the actor's safety radius and within the
+step and speed limits, clamped where it can be and replaced by a hold where it cannot, with the
+reasons. ``failsafe`` decides from the loop's health (track status, camera frames, the link)
+whether setpoints may be sent at all. Both are pure functions of their inputs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from ppacap.messages.ppacap import TrackStatus
+from ppacap.stage import Params
+
+_SLACK = 1e-9
+
+
+class SafetyParams(Params):
+    """Limits of the safety module (world frame, docs/conventions.md)."""
+
+    fence_x_m: tuple[float, float] = Field((-50.0, 50.0), description="Geofence: allowed x range")
+    fence_y_m: tuple[float, float] = Field((-50.0, 50.0), description="Geofence: allowed y range")
+    min_altitude_m: float = Field(1.0, ge=0.0, description="Lowest allowed altitude")
+    max_altitude_m: float = Field(20.0, gt=0.0, description="Highest allowed altitude")
+    safe_radius_m: float = Field(3.0, ge=0.0, description="Smallest allowed distance to the actor's ground point")
+    max_speed_mps: float = Field(3.0, gt=0.0, description="Fastest allowed move between setpoints")
+    max_step_m: float = Field(1.0, gt=0.0, description="Longest allowed move of one setpoint")
+    frame_timeout_s: float = Field(0.5, gt=0.0, description="Hold when no camera frame arrived for this long")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SafetyParams:
+        for name in ("fence_x_m", "fence_y_m"):
+            low, high = getattr(self, name)
+            if not low < high:
+                raise ValueError(f"{name}: {low} is not below {high}")
+        if not self.min_altitude_m < self.max_altitude_m:
+            raise ValueError(f"min_altitude_m {self.min_altitude_m} is not below max_altitude_m {self.max_altitude_m}")
+        return self
+
+
+class Verdict(str, Enum):
+    PASS = "pass"
+    """The setpoint was safe as planned."""
+    CLAMPED = "clamped"
+    """The setpoint was moved to the nearest allowed point (see reasons)."""
+    HOLD = "hold"
+    """No allowed point was found: the drone holds its position (see reasons)."""
+
+
+@dataclass(frozen=True)
+class SafetyResult:
+    setpoint_m: np.ndarray
+    verdict: Verdict
+    reasons: tuple[str, ...] = field(default_factory=tuple)
+
+
+def _inside_box(q: np.ndarray, params: SafetyParams) -> bool:
+    (x0, x1), (y0, y1) = params.fence_x_m, params.fence_y_m
+    return x0 - _SLACK <= q[0] <= x1 + _SLACK and y0 - _SLACK <= q[1] <= y1 + _SLACK and params.min_altitude_m - _SLACK <= q[2] <= params.max_altitude_m + _SLACK
+
+
+def violations(q: np.ndarray, *, current_m: np.ndarray, actor_ground_m: np.ndarray | None, dt_s: float, params: SafetyParams) -> list[str]:
+    """The limits a setpoint breaks, by name (empty when it is safe)."""
+    out = []
+    if not _inside_box(q, params):
+        out.append("geofence or altitude")
+    if actor_ground_m is not None and np.linalg.norm(q - actor_ground_m) < params.safe_radius_m - _SLACK:
+        out.append("safety radius")
+    if np.linalg.norm(q - current_m) > min(params.max_step_m, params.max_speed_mps * dt_s) + _SLACK:
+        out.append("step or speed")
+    return out
+
+
+def check_setpoint(
+    target_m: np.ndarray, *, current_m: np.ndarray, actor_ground_m: np.ndarray | None, dt_s: float, params: SafetyParams
+) -> SafetyResult:
+    """The setpoint to send for a planned target, given the drone's position and the actor's.
+
+    Clamping order: the step (towards the target, at most min(max_step, max_speed * dt)), the
+    geofence and altitude box, then the safety radius (radially out). A drone already inside the
+    safety radius is sent horizontally out of it instead, within the step. If the result still
+    breaks a limit, the drone holds.
+    """
+    current = np.asarray(current_m, dtype=float)
+    target = np.asarray(target_m, dtype=float)
+    actor = None if actor_ground_m is None else np.asarray(actor_ground_m, dtype=float)
+    if not (np.all(np.isfinite(target)) and np.all(np.isfinite(current)) and math.isfinite(dt_s)):
+        return SafetyResult(current if np.all(np.isfinite(current)) else np.zeros(3), Verdict.HOLD, ("non-finite setpoint or state",))
+    if actor is not None and not np.all(np.isfinite(actor)):
+        return SafetyResult(current, Verdict.HOLD, ("non-finite actor position",))
+    reach = min(params.max_step_m, params.max_speed_mps * max(dt_s, 0.0))
+    reasons: list[str] = []
+    inside = actor is not None and np.linalg.norm(current - actor) < params.safe_radius_m
+    if inside:
+        target = _out_of_radius(current, actor, params.safe_radius_m, reach)
+        reasons.append("inside the safety radius: moving out")
+    q = target.copy()
+    step = q - current
+    if np.linalg.norm(step) > reach:
+        q = current + step * (reach / np.linalg.norm(step))
+        reasons.append("step or speed limit")
+    clamped = np.array([np.clip(q[0], *params.fence_x_m), np.clip(q[1], *params.fence_y_m), np.clip(q[2], params.min_altitude_m, params.max_altitude_m)])
+    if not np.array_equal(clamped, q):
+        q = clamped
+        reasons.append("geofence or altitude limit")
+    if actor is not None and not inside:
+        e = q - actor
+        distance = np.linalg.norm(e)
+        if distance < params.safe_radius_m:
+            q = actor + (e / distance if distance > 0 else np.array([0.0, 0.0, 1.0])) * params.safe_radius_m
+            reasons.append("safety radius")
+    broken = violations(q, current_m=current, actor_ground_m=actor, dt_s=dt_s, params=params)
+    if inside and "safety radius" in broken and np.linalg.norm(q - actor) >= np.linalg.norm(current - actor):
+        broken.remove("safety radius")  # recovering: moving out is what is allowed
+    if broken:
+        return SafetyResult(current.copy(), Verdict.HOLD, (*reasons, f"no safe setpoint ({', '.join(broken)})"))
+    return SafetyResult(q, Verdict.CLAMPED if reasons else Verdict.PASS, tuple(reasons))
+
+
+def _out_of_radius(current: np.ndarray, actor: np.ndarray, radius: float, reach: float) -> np.ndarray:
+    e = current - actor
+    horizontal = np.array([e[0], e[1], 0.0])
+    direction = horizontal / np.linalg.norm(horizontal) if np.linalg.norm(horizontal) > 1e-9 else np.array([1.0, 0.0, 0.0])
+    return current + direction * min(reach, radius)
+
+
+class Action(str, Enum):
+    FLY = "fly"
+    """Send the checked setpoint."""
+    HOLD = "hold"
+    """Command a hold at the current position."""
+    SILENT = "silent"
+    """Send nothing: the link is down (the autopilot's own failsafe is in charge)."""
+
+
+def failsafe(now_ns: int, *, track_status: TrackStatus | None, last_frame_ns: int | None, link_alive: bool, params: SafetyParams) -> tuple[Action, str]:
+    """What the loop may do now, and why: the link first, then the camera, then the track."""
+    if not link_alive:
+        return Action.SILENT, "link lost: not commanding until it is back"
+    if last_frame_ns is None or now_ns - last_frame_ns > params.frame_timeout_s * 1e9:
+        return Action.HOLD, "no camera frame"
+    if track_status is None or track_status is TrackStatus.LOST:
+        return Action.HOLD, "no actor track" if track_status is None else "track lost"
+    return Action.FLY, ""

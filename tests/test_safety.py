@@ -1,0 +1,63 @@
+"""The safety module: no setpoint it passes breaks a limit; failsafes in the documented order."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ppacap.messages.ppacap import TrackStatus
+from ppacap.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe
+
+PARAMS = SafetyParams(fence_x_m=(-10.0, 10.0), fence_y_m=(-8.0, 8.0), min_altitude_m=1.0, max_altitude_m=6.0, safe_radius_m=3.0, max_speed_mps=2.0, max_step_m=1.0)
+coordinate = st.floats(-15, 15)
+point = st.tuples(coordinate, coordinate, st.floats(-2, 9)).map(np.array)
+
+
+@settings(max_examples=300, deadline=None)
+@given(current=point, target=point, actor=st.tuples(st.floats(-9, 9), st.floats(-7, 7)), dt=st.floats(0.0, 1.0))
+def test_a_passed_setpoint_keeps_every_limit(current, target, actor, dt):
+    actor_m = np.array([actor[0], actor[1], 0.0])
+    result = check_setpoint(target, current_m=current, actor_ground_m=actor_m, dt_s=dt, params=PARAMS)
+    q = result.setpoint_m
+    assert np.all(np.isfinite(q))
+    if result.verdict is Verdict.HOLD:
+        assert np.array_equal(q, current) and result.reasons
+        return
+    assert np.linalg.norm(q - current) <= min(PARAMS.max_step_m, PARAMS.max_speed_mps * dt) + 1e-9
+    assert -10 - 1e-9 <= q[0] <= 10 + 1e-9 and -8 - 1e-9 <= q[1] <= 8 + 1e-9 and 1 - 1e-9 <= q[2] <= 6 + 1e-9
+    start, end = np.linalg.norm(current - actor_m), np.linalg.norm(q - actor_m)
+    assert end >= min(PARAMS.safe_radius_m, start) - 1e-9, "never into the safety radius, never deeper"
+    assert (result.verdict is Verdict.PASS) == (not result.reasons)
+
+
+def test_safe_setpoints_pass_and_unsafe_ones_are_clamped_with_reasons():
+    actor = np.array([0.0, 0.0, 0.0])
+    ok = check_setpoint(np.array([5.0, 0.5, 2.0]), current_m=np.array([5.0, 0.0, 2.0]), actor_ground_m=actor, dt_s=0.5, params=PARAMS)
+    assert ok.verdict is Verdict.PASS and np.allclose(ok.setpoint_m, [5.0, 0.5, 2.0])
+    far = check_setpoint(np.array([9.0, 0.0, 2.0]), current_m=np.array([5.0, 0.0, 2.0]), actor_ground_m=actor, dt_s=0.2, params=PARAMS)
+    assert far.verdict is Verdict.CLAMPED and far.setpoint_m[0] == pytest.approx(5.4) and "step or speed limit" in far.reasons
+    close = check_setpoint(np.array([3.5, 0.0, 0.5]), current_m=np.array([4.0, 0.0, 1.5]), actor_ground_m=actor, dt_s=1.0, params=PARAMS)
+    assert close.verdict is Verdict.CLAMPED and close.setpoint_m[2] == pytest.approx(1.0)
+    inside = check_setpoint(np.array([0.0, 0.0, 2.0]), current_m=np.array([2.0, 0.0, 2.0]), actor_ground_m=actor, dt_s=1.0, params=PARAMS)
+    assert inside.setpoint_m[0] == pytest.approx(3.0) and "inside the safety radius: moving out" in inside.reasons
+    broken = check_setpoint(np.array([math.nan, 0.0, 2.0]), current_m=np.array([5.0, 0.0, 2.0]), actor_ground_m=actor, dt_s=0.1, params=PARAMS)
+    assert broken.verdict is Verdict.HOLD and "non-finite" in broken.reasons[0]
+
+
+def test_failsafes_in_order_link_camera_track():
+    now = 10_000_000_000
+    assert failsafe(now, track_status=TrackStatus.TRACKING, last_frame_ns=now, link_alive=False, params=PARAMS)[0] is Action.SILENT
+    assert failsafe(now, track_status=TrackStatus.TRACKING, last_frame_ns=now - 600_000_000, link_alive=True, params=PARAMS) == (Action.HOLD, "no camera frame")
+    assert failsafe(now, track_status=TrackStatus.LOST, last_frame_ns=now, link_alive=True, params=PARAMS) == (Action.HOLD, "track lost")
+    assert failsafe(now, track_status=TrackStatus.COASTING, last_frame_ns=now, link_alive=True, params=PARAMS) == (Action.FLY, "")
+
+
+def test_limits_must_be_ordered():
+    with pytest.raises(ValueError):
+        SafetyParams(min_altitude_m=5.0, max_altitude_m=2.0)
+    with pytest.raises(ValueError):
+        SafetyParams(fence_x_m=(3.0, -3.0))
