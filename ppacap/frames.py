@@ -53,15 +53,21 @@ class FrameGrouper:
 
 
 def world_from_camera(frame: Frame) -> np.ndarray | None:
-    """The camera's 4x4 pose: /tf's world_from_drone @ drone_from_camera.
-
-    Without /tf, the drone state's pose stands for the camera (a camera at the drone's centre,
-    axes as the drone's); None when the frame has neither.
-    """
+    """The camera's 4x4 pose, /tf's world_from_drone @ drone_from_camera; None without them."""
     tf = frame.get(topics.TF, FrameTransforms)
-    if tf is not None:
-        found = {(t.parent_frame_id, t.child_frame_id): Transform.from_message(t) for t in tf.transforms}
-        if ("world", "drone") in found and ("drone", "camera") in found:
-            return (found["world", "drone"] @ found["drone", "camera"]).matrix
+    if tf is None:
+        return None
+    found = {(t.parent_frame_id, t.child_frame_id): Transform.from_message(t) for t in tf.transforms}
+    if ("world", "drone") in found and ("drone", "camera") in found:
+        return (found["world", "drone"] @ found["drone", "camera"]).matrix
+    return None
+
+
+def camera_position(frame: Frame) -> np.ndarray | None:
+    """Where the camera is (3,): from /tf, else the drone state's position (the camera's offset
+    from the drone's centre is a few centimetres); None when the frame has neither."""
+    pose = world_from_camera(frame)
+    if pose is not None:
+        return pose[:3, 3]
     state = frame.get(topics.DRONE_STATE, DroneState)
-    return None if state is None else transform_from_pose(state.pose)
+    return None if state is None else transform_from_pose(state.pose)[:3, 3]

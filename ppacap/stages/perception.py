@@ -18,7 +18,7 @@ from pydantic import Field, computed_field
 from ppacap import topics
 from ppacap.cache import file_digest
 from ppacap.errors import PpacapError
-from ppacap.frames import Frame, FrameGrouper, world_from_camera
+from ppacap.frames import Frame, FrameGrouper, camera_position, world_from_camera
 from ppacap.images import decode_color, decode_mask
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, ImageAnnotations
 from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, BoundingBox, Detection, DroneState, YawSource
@@ -246,13 +246,13 @@ class HeadingProcessor:
         if observation is None:
             return []
         detection = frame.get(topics.DETECTION, Detection)
-        pose = world_from_camera(frame)
+        camera_m = camera_position(frame)
         x = features(detection.keypoints, detection.bbox) if detection is not None else None
-        if x is None or pose is None:
+        if x is None or camera_m is None:
             out = observation.model_copy(update={"yaw_source": YawSource.NONE, "yaw_rad": 0.0, "yaw_variance_rad2": 0.0})
         else:
             theta = float(self.model.relative_heading(x[None])[0])
-            yaw = math.remainder(bearing(pose[:3, 3], np.array([observation.x_m, observation.y_m])) + theta, 2 * math.pi)
+            yaw = math.remainder(bearing(camera_m, np.array([observation.x_m, observation.y_m])) + theta, 2 * math.pi)
             out = observation.model_copy(
                 update={"yaw_rad": yaw, "yaw_variance_rad2": math.radians(self.params.yaw_sigma_deg) ** 2, "yaw_source": YawSource.MLP}
             )

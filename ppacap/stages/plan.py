@@ -17,7 +17,7 @@ from pydantic import Field
 
 from ppacap import topics
 from ppacap.errors import PpacapError
-from ppacap.frames import Frame, FrameGrouper, world_from_camera
+from ppacap.frames import Frame, FrameGrouper, camera_position, world_from_camera
 from ppacap.images import decode_depth, decode_mask
 from ppacap.messages.foxglove import (
     ArrowPrimitive,
@@ -153,14 +153,14 @@ class PlanProcessor:
             self._actor_pose = _pose_from_track(track, height)
             self._actor_messages += 1
 
-    def _actor_model(self, pose: ActorPose, camera_pose: np.ndarray, frame: Frame) -> ActorModel:
+    def _actor_model(self, pose: ActorPose, camera_pose: np.ndarray | None, frame: Frame) -> ActorModel:
         planner = self.params.planner
         observed = truth = None
         if planner is Planner.PPA_MESH:
             depth = frame.get(topics.DEPTH, RawImage)
             mask = frame.get(topics.MASK, CompressedImage)
             calibration = frame.get(topics.CALIBRATION, CameraCalibration)
-            if depth is not None and mask is not None and calibration is not None:
+            if depth is not None and mask is not None and calibration is not None and camera_pose is not None:
                 depth_m, mask_px = decode_depth(depth), decode_mask(mask)
                 if mask_px.shape != depth_m.shape:
                     raise PpacapError(f"mask {mask_px.shape} and depth {depth_m.shape} at {frame.stamp_ns} ns differ in size")
@@ -177,16 +177,16 @@ class PlanProcessor:
 
     def _plan(self, frame: Frame) -> list[Envelope]:
         self._update_actor(frame)
-        camera_pose = world_from_camera(frame)
-        if frame.get(topics.DRONE_STATE, DroneState) is None or camera_pose is None or self._actor_pose is None:
+        camera_m = camera_position(frame)
+        if frame.get(topics.DRONE_STATE, DroneState) is None or camera_m is None or self._actor_pose is None:
             return []
         self._frames_with_state += 1
         if (self._frames_with_state - 1) % self.params.every_n:
             return []
         calibration = frame.get(topics.CALIBRATION, CameraCalibration)
         camera = _spec_from_calibration(calibration) if calibration is not None else None
-        pose, stamp, camera_m = self._actor_pose, frame.stamp_ns, camera_pose[:3, 3]
-        result = plan_view(camera_m, self._actor_model(pose, camera_pose, frame), self.params, camera=camera)
+        pose, stamp = self._actor_pose, frame.stamp_ns
+        result = plan_view(camera_m, self._actor_model(pose, world_from_camera(frame), frame), self.params, camera=camera)
         plan = ViewPlan(
             stamp_ns=stamp,
             planner=result.planner.value,
