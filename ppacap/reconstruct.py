@@ -346,10 +346,12 @@ def fuse_window(frames: list[FrameCloud], params: ReconstructParams) -> WindowCl
     """Register every frame onto the middle one, re-anchor, merge and voxel-downsample.
 
     Registration makes the frames agree with the reference frame, errors of its pose included.
-    The window is then moved by the inverse of the mean correction (the reference's counts as
-    the identity): with independent pose errors the fused cloud's error becomes their mean
-    instead of the reference frame's own, and with exact poses the mean correction is the
-    actor's mean motion relative to the middle frame, near zero for a steady walk.
+    The window is then moved by the inverse of the mean correction (the reference's, and a
+    rejected frame's, counting as the identity): with independent pose errors the fused cloud's
+    error becomes their mean instead of the reference frame's own, and with exact poses the
+    mean correction is the actor's mean motion relative to the middle frame, near zero for a
+    steady walk. A rejected frame moves with the reference, keeping its recorded pose relative
+    to it.
     """
     reference = len(frames) // 2
     target = _o3d_cloud(frames[reference].points_m, frames[reference].colors)
@@ -362,13 +364,14 @@ def fuse_window(frames: list[FrameCloud], params: ReconstructParams) -> WindowCl
             if fitness < params.min_fitness or rmse > params.max_rmse_m:
                 alignment.accepted = False
                 alignment.correction = np.eye(4)
-                alignment.reason = f"fitness {fitness:.2f}, RMSE {rmse * 1000:.1f} mm: kept the recorded pose"
+                found = "no point pairs within reach" if fitness == 0 else f"fitness {fitness:.2f}, RMSE {rmse * 1000:.1f} mm"
+                alignment.reason = f"{found}: kept the recorded pose"
         alignments.append(alignment)
-    anchor = np.linalg.inv(mean_transform([a.correction for a in alignments if a.accepted]))
+    anchor = np.linalg.inv(mean_transform([a.correction for a in alignments]))
     merged = _o3d_cloud(np.zeros((0, 3)), np.zeros((0, 3)))
     poses = []
     for frame, alignment in zip(frames, alignments, strict=True):
-        world_from_aligned = anchor @ alignment.correction if alignment.accepted else np.eye(4)
+        world_from_aligned = anchor @ alignment.correction
         cloud = _o3d_cloud(frame.points_m, frame.colors)
         cloud.transform(world_from_aligned)
         merged += cloud

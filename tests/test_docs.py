@@ -155,3 +155,18 @@ def test_evaluation_page_commands_name_real_options():
         assert result.exit_code == 0, result.output
         for option in (w for w in words[3:] if w.startswith("-")):
             assert option in result.output, (command, option)
+
+
+def test_readme_workflow_commands_name_real_options():
+    """The README's other bash blocks: every command and option exists (the runs are tested elsewhere)."""
+    text = (REPO / "README.md").read_text()
+    blocks = re.findall(r"```bash\n(.*?)```", text, re.S)[1:]
+    commands = [line.split("#")[0].strip() for block in blocks for line in block.splitlines() if line.startswith("ppacap ")]
+    assert len(commands) >= 4
+    for command in commands:
+        words = shlex.split(command)
+        path = [w for w in words[1:3] if not w.startswith("-") and not w.endswith((".mcap", ".toml"))]
+        result = CliRunner().invoke(app, [*path, "--help"])
+        assert result.exit_code == 0, (command, result.output)
+        for option in (w for w in words if w.startswith("-")):
+            assert option in result.output, (command, option)

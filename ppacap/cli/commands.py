@@ -316,7 +316,7 @@ def eval_flight(
             f"{mean([s.chamfer_backward_mm for s in chosen]):.1f}",
         )
     Console(width=120).print(table)
-    typer.echo(f"wrote {path} ({len(scores)} rows)")
+    typer.echo(f"wrote {path} ({len(scores)} rows), flight_coverage.png and flight_trajectory.png")
 
 
 
