@@ -30,8 +30,8 @@ class SafetyParams(Params):
     min_altitude_m: float = Field(1.0, ge=0.0, description="Lowest allowed altitude")
     max_altitude_m: float = Field(20.0, gt=0.0, description="Highest allowed altitude")
     safe_radius_m: float = Field(3.0, ge=0.0, description="Smallest allowed distance to the actor's ground point")
-    max_speed_mps: float = Field(3.0, gt=0.0, description="Fastest allowed move between setpoints")
-    max_step_m: float = Field(1.0, gt=0.0, description="Longest allowed move of one setpoint")
+    max_speed_mps: float = Field(3.0, gt=0.0, description="Fastest allowed change of the setpoint (distance between successive setpoints over their interval)")
+    max_step_m: float = Field(1.0, gt=0.0, description="Farthest allowed setpoint from the drone's position")
     frame_timeout_s: float = Field(0.5, gt=0.0, description="Hold when no camera frame arrived for this long")
 
     @model_validator(mode="after")
@@ -66,27 +66,38 @@ def _inside_box(q: np.ndarray, params: SafetyParams) -> bool:
     return x0 - _SLACK <= q[0] <= x1 + _SLACK and y0 - _SLACK <= q[1] <= y1 + _SLACK and params.min_altitude_m - _SLACK <= q[2] <= params.max_altitude_m + _SLACK
 
 
-def violations(q: np.ndarray, *, current_m: np.ndarray, actor_ground_m: np.ndarray | None, dt_s: float, params: SafetyParams) -> list[str]:
+def violations(
+    q: np.ndarray, *, current_m: np.ndarray, previous_m: np.ndarray | None, actor_ground_m: np.ndarray | None, dt_s: float, params: SafetyParams
+) -> list[str]:
     """The limits a setpoint breaks, by name (empty when it is safe)."""
     out = []
     if not _inside_box(q, params):
         out.append("geofence or altitude")
     if actor_ground_m is not None and np.linalg.norm(q - actor_ground_m) < params.safe_radius_m - _SLACK:
         out.append("safety radius")
-    if np.linalg.norm(q - current_m) > min(params.max_step_m, params.max_speed_mps * dt_s) + _SLACK:
-        out.append("step or speed")
+    if np.linalg.norm(q - current_m) > params.max_step_m + _SLACK:
+        out.append("step")
+    if previous_m is not None and np.linalg.norm(q - previous_m) > params.max_speed_mps * dt_s + _SLACK:
+        out.append("speed")
     return out
 
 
 def check_setpoint(
-    target_m: np.ndarray, *, current_m: np.ndarray, actor_ground_m: np.ndarray | None, dt_s: float, params: SafetyParams
+    target_m: np.ndarray,
+    *,
+    current_m: np.ndarray,
+    actor_ground_m: np.ndarray | None,
+    dt_s: float,
+    params: SafetyParams,
+    previous_m: np.ndarray | None = None,
 ) -> SafetyResult:
-    """The setpoint to send for a planned target, given the drone's position and the actor's.
+    """The setpoint to send for a planned target, given the drone's position, the previous
+    setpoint (sent ``dt_s`` ago; None for the first) and the actor's ground point.
 
-    Clamping order: the step (towards the target, at most min(max_step, max_speed * dt)), the
-    geofence and altitude box, then the safety radius (radially out). A drone already inside the
-    safety radius is sent horizontally out of it instead, within the step. If the result still
-    breaks a limit, the drone holds.
+    Clamping order: the step (towards the target, at most max_step from the drone), the speed
+    (at most max_speed * dt from the previous setpoint), the geofence and altitude box, then the
+    safety radius (radially out). A drone already inside the safety radius is sent horizontally
+    out of it instead, within the step. If the result still breaks a limit, the drone holds.
     """
     current = np.asarray(current_m, dtype=float)
     target = np.asarray(target_m, dtype=float)
@@ -95,7 +106,8 @@ def check_setpoint(
         return SafetyResult(current if np.all(np.isfinite(current)) else np.zeros(3), Verdict.HOLD, ("non-finite setpoint or state",))
     if actor is not None and not np.all(np.isfinite(actor)):
         return SafetyResult(current, Verdict.HOLD, ("non-finite actor position",))
-    reach = min(params.max_step_m, params.max_speed_mps * max(dt_s, 0.0))
+    reach = params.max_step_m
+    previous = None if previous_m is None else np.asarray(previous_m, dtype=float)
     reasons: list[str] = []
     inside = actor is not None and np.linalg.norm(current - actor) < params.safe_radius_m
     if inside:
@@ -105,7 +117,13 @@ def check_setpoint(
     step = q - current
     if np.linalg.norm(step) > reach:
         q = current + step * (reach / np.linalg.norm(step))
-        reasons.append("step or speed limit")
+        reasons.append("step limit")
+    if previous is not None and np.all(np.isfinite(previous)):
+        change = q - previous
+        allowed = params.max_speed_mps * max(dt_s, 0.0)
+        if np.linalg.norm(change) > allowed:
+            q = previous + change * (allowed / np.linalg.norm(change))
+            reasons.append("speed limit")
     clamped = np.array([np.clip(q[0], *params.fence_x_m), np.clip(q[1], *params.fence_y_m), np.clip(q[2], params.min_altitude_m, params.max_altitude_m)])
     if not np.array_equal(clamped, q):
         q = clamped
@@ -116,7 +134,7 @@ def check_setpoint(
         if distance < params.safe_radius_m:
             q = actor + (e / distance if distance > 0 else np.array([0.0, 0.0, 1.0])) * params.safe_radius_m
             reasons.append("safety radius")
-    broken = violations(q, current_m=current, actor_ground_m=actor, dt_s=dt_s, params=params)
+    broken = violations(q, current_m=current, previous_m=previous, actor_ground_m=actor, dt_s=dt_s, params=params)
     if inside and "safety radius" in broken and np.linalg.norm(q - actor) >= np.linalg.norm(current - actor):
         broken.remove("safety radius")  # recovering: moving out is what is allowed
     if broken:

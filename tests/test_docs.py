@@ -170,3 +170,14 @@ def test_readme_workflow_commands_name_real_options():
         assert result.exit_code == 0, (command, result.output)
         for option in (w for w in words if w.startswith("-")):
             assert option in result.output, (command, option)
+
+
+def test_live_page_commands_name_real_options():
+    commands = page_commands("live.md")
+    assert commands
+    for command in commands:
+        words = shlex.split(command)
+        result = CliRunner().invoke(app, [words[1], "--help"])
+        assert result.exit_code == 0
+        for option in (w for w in words if w.startswith("-")):
+            assert option in result.output, (command, option)

@@ -23,6 +23,7 @@ from ppacap.messages.ppacap import (
     Detection,
     DroneState,
     Keypoint2D,
+    LoopStep,
     NamedValue,
     PlanStatus,
     ReconWindow,
@@ -105,6 +106,7 @@ def populated_examples() -> dict[str, fg.Message]:
             points=[fg.PointsAnnotation(type=fg.PointsAnnotationType.LINE_LOOP, points=[fg.Point2(x=1.0, y=2.0), fg.Point2(x=3.0, y=2.0)])],
             texts=[fg.TextAnnotation(position=fg.Point2(x=1.0, y=1.0), text="actor")],
         ),
+        LoopStep(stamp_ns=5, latency_ms=12.5, action="fly", verdict="clamped", reasons=["step limit"], setpoint=fg.Vector3(x=1.0)),
         ReconWindow(stamp_ns=5, frame_stamps_ns=[1, 5, 9], points=100, fitness=[0.9, 0.8], rmse_m=[0.01, 0.01], accepted=[True, False]),
     ]
     return {type(m).schema_name: m for m in messages}

@@ -18,16 +18,17 @@ point = st.tuples(coordinate, coordinate, st.floats(-2, 9)).map(np.array)
 
 
 @settings(max_examples=300, deadline=None)
-@given(current=point, target=point, actor=st.tuples(st.floats(-9, 9), st.floats(-7, 7)), dt=st.floats(0.0, 1.0))
-def test_a_passed_setpoint_keeps_every_limit(current, target, actor, dt):
+@given(current=point, target=point, previous=point, actor=st.tuples(st.floats(-9, 9), st.floats(-7, 7)), dt=st.floats(0.0, 1.0))
+def test_a_passed_setpoint_keeps_every_limit(current, target, previous, actor, dt):
     actor_m = np.array([actor[0], actor[1], 0.0])
-    result = check_setpoint(target, current_m=current, actor_ground_m=actor_m, dt_s=dt, params=PARAMS)
+    result = check_setpoint(target, current_m=current, previous_m=previous, actor_ground_m=actor_m, dt_s=dt, params=PARAMS)
     q = result.setpoint_m
     assert np.all(np.isfinite(q))
     if result.verdict is Verdict.HOLD:
         assert np.array_equal(q, current) and result.reasons
         return
-    assert np.linalg.norm(q - current) <= min(PARAMS.max_step_m, PARAMS.max_speed_mps * dt) + 1e-9
+    assert np.linalg.norm(q - current) <= PARAMS.max_step_m + 1e-9
+    assert np.linalg.norm(q - previous) <= PARAMS.max_speed_mps * dt + 1e-9
     assert -10 - 1e-9 <= q[0] <= 10 + 1e-9 and -8 - 1e-9 <= q[1] <= 8 + 1e-9 and 1 - 1e-9 <= q[2] <= 6 + 1e-9
     start, end = np.linalg.norm(current - actor_m), np.linalg.norm(q - actor_m)
     assert end >= min(PARAMS.safe_radius_m, start) - 1e-9, "never into the safety radius, never deeper"
@@ -39,7 +40,9 @@ def test_safe_setpoints_pass_and_unsafe_ones_are_clamped_with_reasons():
     ok = check_setpoint(np.array([5.0, 0.5, 2.0]), current_m=np.array([5.0, 0.0, 2.0]), actor_ground_m=actor, dt_s=0.5, params=PARAMS)
     assert ok.verdict is Verdict.PASS and np.allclose(ok.setpoint_m, [5.0, 0.5, 2.0])
     far = check_setpoint(np.array([9.0, 0.0, 2.0]), current_m=np.array([5.0, 0.0, 2.0]), actor_ground_m=actor, dt_s=0.2, params=PARAMS)
-    assert far.verdict is Verdict.CLAMPED and far.setpoint_m[0] == pytest.approx(5.4) and "step or speed limit" in far.reasons
+    assert far.verdict is Verdict.CLAMPED and far.setpoint_m[0] == pytest.approx(6.0) and "step limit" in far.reasons
+    jump = check_setpoint(np.array([6.0, 0.0, 2.0]), current_m=np.array([5.0, 0.0, 2.0]), previous_m=np.array([5.0, 0.0, 2.0]), actor_ground_m=actor, dt_s=0.2, params=PARAMS)
+    assert jump.setpoint_m[0] == pytest.approx(5.4) and "speed limit" in jump.reasons
     close = check_setpoint(np.array([3.5, 0.0, 0.5]), current_m=np.array([4.0, 0.0, 1.5]), actor_ground_m=actor, dt_s=1.0, params=PARAMS)
     assert close.verdict is Verdict.CLAMPED and close.setpoint_m[2] == pytest.approx(1.0)
     inside = check_setpoint(np.array([0.0, 0.0, 2.0]), current_m=np.array([2.0, 0.0, 2.0]), actor_ground_m=actor, dt_s=1.0, params=PARAMS)

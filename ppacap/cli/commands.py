@@ -229,6 +229,8 @@ def fly(**values: Any) -> None:
         f"{summary.wall_s:.1f} s ({summary.realtime_factor:.1f}x real time); actor in view in "
         f"{summary.actor_in_view:.0%} of frames, closest approach {summary.min_distance_m:.2f} m"
     )
+    if params.planner.value != "follow":
+        typer.echo(f"live loop ({params.planner.value}): frame to setpoint p50 {summary.latency_p50_ms:.1f} ms, p99 {summary.latency_p99_ms:.1f} ms")
 
 
 def _fly_parameters() -> list[inspect.Parameter]:

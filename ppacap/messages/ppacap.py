@@ -193,3 +193,15 @@ class ReconWindow(Message):
     fallback: bool = Field(False, description="Some frame fell back to its recorded pose")
     skipped: bool = Field(False, description="The window was not fused (see reason)")
     reason: str = Field("", description="Why a window was skipped or fell back")
+
+
+class LoopStep(Message):
+    """One turn of the live loop: what the safety module let through, and how long it took."""
+
+    schema_name = "ppacap.LoopStep"
+    stamp_ns: int = Field(description="Time of the camera frame, ns")
+    latency_ms: float = Field(ge=0.0, description="From the frame's arrival to the setpoint sent")
+    action: str = Field(description="fly, hold or silent (the failsafe's decision)")
+    verdict: str = Field("", description="pass, clamped or hold (the safety module's), when flying")
+    reasons: list[str] = Field(default_factory=list, description="Why the setpoint was clamped or held")
+    setpoint: Vector3 = Field(default_factory=Vector3, description="Camera position commanded, world frame")

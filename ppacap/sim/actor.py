@@ -7,6 +7,7 @@ rotation vectors of the driven bones, so ``regenerate`` rebuilds the rendered me
 from __future__ import annotations
 
 import functools
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,18 +85,18 @@ class Actor:
                 make_transform(matrix_from_quat(quat_from_yaw(state.yaw_rad)), [state.xy_m[0], state.xy_m[1], pose.hip_drop_m])
             )
             world_from_actor = transform_from_pose(root)
-            frames.append(
-                ActorFrame(
-                    stamp_ns=stamp,
-                    state=state,
-                    root=root,
-                    world_from_actor=world_from_actor,
-                    rotvecs=pose.rotvecs,
-                    vertices_m=_to_world(world_from_actor, vertices[i]),
-                    triangles=self.body.triangles,
-                    keypoints_m=_to_world(world_from_actor, keypoints[i]),
-                )
+            posed = ActorFrame(
+                stamp_ns=stamp,
+                state=state,
+                root=root,
+                world_from_actor=world_from_actor,
+                rotvecs=pose.rotvecs,
+                vertices_m=_to_world(world_from_actor, vertices[i]),
+                triangles=self.body.triangles,
+                keypoints_m=_to_world(world_from_actor, keypoints[i]),
             )
+            remember(posed.truth(self.body.shape), TruthFrame(posed.vertices_m, posed.triangles, posed.keypoints_m))
+            frames.append(posed)
         return frames
 
 
@@ -109,16 +110,29 @@ class TruthFrame:
     """(17, 3) in COCO order."""
 
 
+_RECENT: OrderedDict[bytes, TruthFrame] = OrderedDict()
+_RECENT_SIZE = 32
+
+
+def remember(truth: ActorTruth, frame: TruthFrame) -> None:
+    """Keep a just-posed frame, so a stage asking for it in the same process (the live loop's
+    truth detector) gets it without posing the body again. Bounded; the oldest go first."""
+    _RECENT[truth.to_json_bytes()] = frame
+    while len(_RECENT) > _RECENT_SIZE:
+        _RECENT.popitem(last=False)
+
+
 def regenerate_many(truths: list[ActorTruth]) -> list[TruthFrame]:
     """Rebuild the exact meshes and keypoints of several ActorTruths, posing them in batches.
 
     Posing costs about as much for a batch of eight as for one (``BodyModel.pose``), so callers
-    with many instants should pass them together.
+    with many instants should pass them together. Frames this process posed recently are reused.
     """
-    out: list[TruthFrame | None] = [None] * len(truths)
+    out: list[TruthFrame | None] = [_RECENT.get(truth.to_json_bytes()) for truth in truths]
     by_shape: dict[BodyShape, list[int]] = {}
     for index, truth in enumerate(truths):
-        by_shape.setdefault(BodyShape.from_named_values(truth.shape), []).append(index)
+        if out[index] is None:
+            by_shape.setdefault(BodyShape.from_named_values(truth.shape), []).append(index)
     for shape, indices in by_shape.items():
         body = body_model(shape)
         rotvecs = np.stack([np.asarray(truths[i].pose_params).reshape(-1, 3) for i in indices])

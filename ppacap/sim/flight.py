@@ -13,6 +13,7 @@ from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 
 import cv2
@@ -21,6 +22,7 @@ from pydantic import Field
 
 from ppacap import topics
 from ppacap.artifact import Compression, RecordingWriter
+from ppacap.live import percentiles_ms
 from ppacap.images import color_message, depth_message
 from ppacap.messages.foxglove import (
     Color,
@@ -37,13 +39,26 @@ from ppacap.messages import Message
 from ppacap.sim.actor import Actor, ActorFrame
 from ppacap.sim.body import POSE_BATCH, BodyModel, BodyShape, body_model
 from ppacap.sim.camera import ActorLayer, CameraPreset, CameraSpec, NoiseSampler, compose, render_actor
-from ppacap.sim.drone import Setpoint, SimDrone, drone_from_camera
+from ppacap.sim.drone import DroneLimits, Setpoint, SimDrone, drone_from_camera
 from ppacap.sim.path import ActorPath, Scenario
 from ppacap.stage import Params
 from ppacap.transforms import Transform, ns_from_seconds
 
 LOOK_AT_HEIGHT_M = 1.0
 """The follow controller aims the camera at this height above the actor's root (the torso)."""
+
+
+class FlyPlanner(str, Enum):
+    """Who moves the drone: the scripted follow behaviour or the live loop with a planner."""
+
+    FOLLOW = "follow"
+    NONE = "none"
+    GREEDY = "greedy"
+    PPA_CUBOID = "ppa-cuboid"
+
+
+PLAN_MARGIN_M = 0.5
+"""The planner keeps this much more than the safety radius, so tracking error stays outside it."""
 
 
 class FlightParams(Params):
@@ -66,6 +81,8 @@ class FlightParams(Params):
     body_height: float = Field(0.5, ge=0.0, le=1.0, description="anny phenotype: height")
     body_proportions: float = Field(0.5, ge=0.0, le=1.0, description="anny phenotype: proportions")
     compression: Compression = Field(Compression.NONE, description="Chunk compression (none is cheapest while recording)")
+    planner: FlyPlanner = Field(FlyPlanner.FOLLOW, description="follow (scripted) or a planner run by the live loop: none, greedy, ppa-cuboid")
+    safe_radius_m: float = Field(3.5, gt=0.0, description="Live loop: the safety module's radius around the tracked actor (the planner keeps 0.5 m more)")
 
     def body_shape(self) -> BodyShape:
         return BodyShape(
@@ -88,6 +105,9 @@ class FlightSummary:
     """Fraction of frames in which at least 1% of the image shows the actor."""
     min_distance_m: float
     """Closest horizontal approach of the drone to the actor."""
+    latency_p50_ms: float = 0.0
+    """Live loop: median time from a frame to its setpoint (0 for the follow behaviour)."""
+    latency_p99_ms: float = 0.0
 
     @property
     def realtime_factor(self) -> float:
@@ -102,6 +122,51 @@ def follow_setpoint(frame: ActorFrame, time_s: float, params: FlightParams) -> S
     target_xy = state.xy_m + offset
     look_at = np.array([state.xy_m[0], state.xy_m[1], LOOK_AT_HEIGHT_M])
     return Setpoint(position_m=np.array([target_xy[0], target_xy[1], params.follow_height_m]), look_at_m=look_at)
+
+
+def _live_loop(params: FlightParams, spec: CameraSpec):
+    from ppacap.live import LiveLoop
+    from ppacap.planning.planners import Planner
+    from ppacap.safety import SafetyParams
+    from ppacap.stages.perception import DetectParams
+    from ppacap.stages.plan import ActorSource, PlanStageParams
+
+    limits = DroneLimits()
+    plan = PlanStageParams(
+        planner=Planner(params.planner.value), actor=ActorSource.TRACK, safe_radius_m=params.safe_radius_m + PLAN_MARGIN_M,
+        min_altitude_m=1.0, camera_preset=params.camera_preset,
+    )  # fmt: skip
+    safety = SafetyParams(
+        fence_x_m=(limits.min_position_m[0], limits.max_position_m[0]), fence_y_m=(limits.min_position_m[1], limits.max_position_m[1]),
+        min_altitude_m=1.0, max_altitude_m=limits.max_position_m[2], safe_radius_m=params.safe_radius_m,
+        max_speed_mps=limits.max_speed_mps, max_step_m=1.0, frame_timeout_s=2.0 / spec.rate_hz,
+    )  # fmt: skip
+    return LiveLoop(plan=plan, safety=safety, detect=DetectParams(seed=params.seed))
+
+
+def _live_step(loop, drone: SimDrone, spec: CameraSpec, frame: ActorFrame, layer: ActorLayer, world_from_camera: np.ndarray,
+               messages: list[tuple[str, Message]], look_at: np.ndarray, arrived: float, latencies: list[float]) -> np.ndarray:  # fmt: skip
+    """One turn of the live loop on a simulated frame: perception, planning, safety, setpoint."""
+    from ppacap.frames import Frame
+    from ppacap.live import step_message
+    from ppacap.safety import Action
+
+    mask = np.zeros((spec.height_px, spec.width_px), dtype=bool)
+    mask[layer.rows, layer.cols] = layer.seen
+    live = Frame(frame.stamp_ns, {topic: message for topic, message in messages})
+    live.messages[topics.MASK] = _mask_message(mask, frame.stamp_ns)
+    camera_m = world_from_camera[:3, 3]
+    result = loop.step(live, current_m=camera_m, dt_s=1.0 / spec.rate_hz)
+    if result.look_at_m is not None:
+        look_at = result.look_at_m
+    if result.action is not Action.SILENT and result.setpoint_m is not None:
+        offset = camera_m - drone.position_m  # the camera sits a few centimetres off the drone's centre
+        drone.send_setpoint(Setpoint(position_m=result.setpoint_m - offset, look_at_m=look_at))
+    latency = time.perf_counter() - arrived
+    latencies.append(latency)
+    messages += [(envelope.topic, envelope.message) for envelope in result.outputs]
+    messages.append((topics.LOOP_STEP, step_message(frame.stamp_ns, result, latency)))
+    return look_at
 
 
 def _mask_message(mask: np.ndarray, stamp_ns: int) -> CompressedImage:
@@ -225,16 +290,21 @@ def _fly(
     in_view, min_distance = 0, math.inf
     wall_start = time.perf_counter()
     recorder.submit(writer.write, topics.LOG, Log(message=f"simulated flight: {config}", name="ppacap.sim"))
+    loop = _live_loop(params, spec) if params.planner is not FlyPlanner.FOLLOW else None
+    latencies: list[float] = []
+    look_at = start.look_at_m
     for batch_start in range(0, count, POSE_BATCH):
         frames = actor.frames(stamps[batch_start : batch_start + POSE_BATCH])
         for index, frame in enumerate(frames, start=batch_start):
             stamp_ns = frame.stamp_ns
             time_s = stamp_ns / 1e9
             if index > 0:
-                drone.send_setpoint(follow_setpoint(frame, time_s, params))
+                if loop is None:
+                    drone.send_setpoint(follow_setpoint(frame, time_s, params))
                 drone.advance(1.0 / spec.rate_hz)
             world_from_camera = drone.world_from_camera()
             layer = render_actor(spec, world_from_camera, frame.vertices_m, body.triangles, body.vertex_colors, rays_camera=rays)
+            arrived = time.perf_counter()
             messages: list[tuple[str, Message]] = [(topics.CALIBRATION, spec.calibration(stamp_ns))]
             transforms = [
                 Transform(drone.world_from_drone(), dst="world", src="drone").to_message(stamp_ns),
@@ -246,6 +316,8 @@ def _fly(
                 (topics.DRONE_STATE, drone.state(stamp_ns)),
                 (topics.ACTOR_TRUTH, frame.truth(shape)),
             ]
+            if loop is not None:
+                look_at = _live_step(loop, drone, spec, frame, layer, world_from_camera, messages, look_at, arrived, latencies)
             if mesh_period and index % mesh_period == 0:
                 messages.append((topics.ACTOR_MESH, _mesh_message(frame, body)))
             recorder.submit(_record_frame, writer, spec, noise, stamp_ns, world_from_camera, layer, rays, messages)
@@ -257,6 +329,10 @@ def _fly(
                     time.sleep(delay)
             if on_progress is not None:
                 on_progress(index + 1, count)
+    p50, p99 = percentiles_ms(latencies)
+    if loop is not None:
+        summary = f"live loop ({params.planner.value}): frame to setpoint p50 {p50:.1f} ms, p99 {p99:.1f} ms over {len(latencies)} frames"
+        recorder.submit(writer.write, topics.LOG, Log(timestamp=Time.from_ns(stamps[-1]), message=summary, name="ppacap.live"))
     recorder.drain()
     return FlightSummary(
         path=out,
@@ -265,4 +341,6 @@ def _fly(
         wall_s=time.perf_counter() - wall_start,
         actor_in_view=in_view / count,
         min_distance_m=min_distance,
+        latency_p50_ms=p50,
+        latency_p99_ms=p99,
     )

@@ -100,6 +100,13 @@ class DetectProcessor:
             raise PpacapError(f"the truth backend needs {topics.ACTOR_TRUTH} and {topics.MASK} (a simulated flight)")
         return out
 
+    def on_frame(self, frame: Frame) -> list[Envelope]:
+        """Detect in one complete frame now (the live loop's entry; no batching)."""
+        if self._model is not None:
+            return self._detect_onnx(frame)
+        self._pending.append(frame)
+        return self._detect()
+
     def _detect_onnx(self, frame: Frame) -> list[Envelope]:
         color = frame.get(topics.COLOR, CompressedImage)
         if color is None:
@@ -180,13 +187,13 @@ class LocalizeProcessor:
 
     def process(self, envelope: Envelope) -> Iterable[Envelope]:
         frame = self._frames.add(envelope)
-        return self._localize(frame) if frame is not None else ()
+        return self.on_frame(frame) if frame is not None else ()
 
     def finish(self) -> Iterable[Envelope]:
         frame = self._frames.flush()
-        return self._localize(frame) if frame is not None else ()
+        return self.on_frame(frame) if frame is not None else ()
 
-    def _localize(self, frame: Frame) -> list[Envelope]:
+    def on_frame(self, frame: Frame) -> list[Envelope]:
         detection = frame.get(topics.DETECTION, Detection)
         camera = _intrinsics(frame)
         pose = world_from_camera(frame)
@@ -235,13 +242,13 @@ class HeadingProcessor:
 
     def process(self, envelope: Envelope) -> Iterable[Envelope]:
         frame = self._frames.add(envelope)
-        return self._heading(frame) if frame is not None else ()
+        return self.on_frame(frame) if frame is not None else ()
 
     def finish(self) -> Iterable[Envelope]:
         frame = self._frames.flush()
-        return self._heading(frame) if frame is not None else ()
+        return self.on_frame(frame) if frame is not None else ()
 
-    def _heading(self, frame: Frame) -> list[Envelope]:
+    def on_frame(self, frame: Frame) -> list[Envelope]:
         observation = frame.get(topics.ACTOR_OBSERVATION, ActorObservation)
         if observation is None:
             return []
@@ -280,13 +287,13 @@ class TrackProcessor:
 
     def process(self, envelope: Envelope) -> Iterable[Envelope]:
         frame = self._frames.add(envelope)
-        return self._track(frame) if frame is not None else ()
+        return self.on_frame(frame) if frame is not None else ()
 
     def finish(self) -> Iterable[Envelope]:
         frame = self._frames.flush()
-        return self._track(frame) if frame is not None else ()
+        return self.on_frame(frame) if frame is not None else ()
 
-    def _track(self, frame: Frame) -> list[Envelope]:
+    def on_frame(self, frame: Frame) -> list[Envelope]:
         observation = frame.get(topics.ACTOR_OBSERVATION, ActorObservation)
         if frame.get(topics.DRONE_STATE, DroneState) is None and observation is None:
             return []

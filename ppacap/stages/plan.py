@@ -126,11 +126,11 @@ class PlanProcessor:
 
     def process(self, envelope: Envelope) -> Iterable[Envelope]:
         frame = self._frames.add(envelope)
-        return self._plan(frame) if frame is not None else ()
+        return self.on_frame(frame) if frame is not None else ()
 
     def finish(self) -> Iterable[Envelope]:
         frame = self._frames.flush()
-        out = self._plan(frame) if frame is not None else []
+        out = self.on_frame(frame) if frame is not None else []
         if self._actor_messages == 0:
             if self.params.actor is ActorSource.TRACK:
                 raise PpacapError(
@@ -175,7 +175,8 @@ class PlanProcessor:
             truth = self._truth_mesh[1]
         return ActorModel(pose, observed=observed, truth=truth)
 
-    def _plan(self, frame: Frame) -> list[Envelope]:
+    def on_frame(self, frame: Frame) -> list[Envelope]:
+        """Plan on one complete frame now (also the live loop's entry)."""
         self._update_actor(frame)
         camera_m = camera_position(frame)
         if frame.get(topics.DRONE_STATE, DroneState) is None or camera_m is None or self._actor_pose is None:

@@ -1,0 +1,112 @@
+"""The live loop on one camera frame: detect -> localize -> heading -> track -> plan -> safety.
+
+Built from the same stage processors as the offline commands: each gets the frame (the
+messages of one instant) and adds what it produces to it for the next. The safety module then
+decides what the drone may be sent. The loop itself keeps only the last setpoint (for the safety module's speed limit).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ppacap import topics
+from ppacap.frames import Frame
+from ppacap.messages.foxglove import Vector3
+from ppacap.messages.ppacap import ActorTrack, LoopStep, PlanStatus, ViewPlan
+from ppacap.perception.track import TrackParams
+from ppacap.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe
+from ppacap.stage import Envelope
+from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
+from ppacap.stages.plan import PLAN, PlanStageParams
+from ppacap.transforms import transform_from_pose
+
+
+@dataclass
+class StepResult:
+    """What one turn of the loop decided."""
+
+    action: Action
+    setpoint_m: np.ndarray | None
+    """The camera position to command; None when nothing may be sent."""
+    look_at_m: np.ndarray | None
+    verdict: Verdict | None = None
+    reasons: tuple[str, ...] = ()
+    outputs: list[Envelope] = field(default_factory=list)
+    """Everything the stages produced on this frame, for the recording."""
+
+
+class LiveLoop:
+    """The perception and planning processors, chained frame by frame."""
+
+    def __init__(
+        self,
+        *,
+        plan: PlanStageParams,
+        safety: SafetyParams,
+        detect: DetectParams | None = None,
+        localize: LocalizeParams | None = None,
+        heading: HeadingParams | None = None,
+        track: TrackParams | None = None,
+    ) -> None:
+        self.safety = safety
+        self._previous: np.ndarray | None = None
+        self.chain = [
+            DETECT.processor(detect or DetectParams()),
+            LOCALIZE.processor(localize or LocalizeParams()),
+            HEADING.processor(heading or HeadingParams()),
+            TRACK.processor(track or TrackParams()),
+            PLAN.processor(plan),
+        ]
+
+    def step(self, frame: Frame, *, current_m: np.ndarray, dt_s: float, link_alive: bool = True) -> StepResult:
+        """Run the chain on a complete frame and check the planned view."""
+        outputs: list[Envelope] = []
+        for processor in self.chain:
+            for envelope in processor.on_frame(frame):
+                frame.messages[envelope.topic] = envelope.message
+                outputs.append(envelope)
+        track = frame.get(topics.ACTOR_TRACK, ActorTrack)
+        action, why = failsafe(
+            frame.stamp_ns, track_status=track.status if track is not None else None, last_frame_ns=frame.stamp_ns,
+            link_alive=link_alive, params=self.safety,
+        )  # fmt: skip
+        if action is Action.SILENT:
+            return StepResult(action, None, None, reasons=(why,), outputs=outputs)
+        plan = frame.get(topics.VIEW_PLAN, ViewPlan)
+        current = np.asarray(current_m, dtype=float)
+        if action is Action.HOLD or plan is None or plan.status is PlanStatus.HOLD:
+            reason = why or ("no plan" if plan is None else f"planner holds: {plan.reason}")
+            return StepResult(Action.HOLD, current, _look_at(plan), reasons=(reason,), outputs=outputs)
+        target = transform_from_pose(plan.target_pose)[:3, 3]
+        actor = np.array([track.state[0], track.state[1], 0.0])
+        checked = check_setpoint(target, current_m=current, previous_m=self._previous, actor_ground_m=actor, dt_s=dt_s, params=self.safety)
+        action = Action.HOLD if checked.verdict is Verdict.HOLD else Action.FLY
+        self._previous = checked.setpoint_m
+        return StepResult(action, checked.setpoint_m, _look_at(plan), checked.verdict, checked.reasons, outputs)
+
+
+def _look_at(plan: ViewPlan | None) -> np.ndarray | None:
+    return None if plan is None else np.array([plan.look_at.x, plan.look_at.y, plan.look_at.z])
+
+
+def step_message(stamp_ns: int, result: StepResult, latency_s: float) -> LoopStep:
+    """The recorded form of one turn."""
+    point = result.setpoint_m if result.setpoint_m is not None else np.zeros(3)
+    return LoopStep(
+        stamp_ns=stamp_ns,
+        latency_ms=1000.0 * latency_s,
+        action=result.action.value,
+        verdict=result.verdict.value if result.verdict is not None else "",
+        reasons=list(result.reasons),
+        setpoint=Vector3(x=float(point[0]), y=float(point[1]), z=float(point[2])),
+    )
+
+
+def percentiles_ms(latencies_s: list[float]) -> tuple[float, float]:
+    """p50 and p99 of per-frame latencies, in ms."""
+    if not latencies_s:
+        return 0.0, 0.0
+    p50, p99 = np.percentile(np.asarray(latencies_s) * 1000.0, [50, 99])
+    return float(p50), float(p99)

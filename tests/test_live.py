@@ -1,0 +1,66 @@
+"""The live loop on the simulator: perception -> planning -> safety drives the drone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ppacap import topics
+from ppacap.artifact import ArtifactReader
+from ppacap.sim.camera import CameraPreset
+from ppacap.sim.flight import FlightParams, FlyPlanner, simulate_flight
+from ppacap.transforms import transform_from_pose
+
+
+@pytest.fixture(scope="module", params=["line", "circle", "waypoints"])
+def live_flight(request, tmp_path_factory, body):
+    params = FlightParams(
+        duration_s=60.0, scenario=request.param, camera_preset=CameraPreset.D435_424, planner=FlyPlanner.PPA_CUBOID,
+        safe_radius_m=3.5, seed=2, mesh_rate_hz=0.0,
+    )  # fmt: skip
+    path = tmp_path_factory.mktemp("live") / "flight.mcap"
+    return params, simulate_flight(params, path), path
+
+
+def test_the_loop_keeps_the_actor_in_view_and_outside_the_safety_radius(live_flight):
+    params, summary, path = live_flight
+    assert summary.actor_in_view >= 0.95
+    by_time: dict[int, dict] = {}
+    for raw in ArtifactReader(path).messages([topics.DRONE_STATE, topics.ACTOR_TRUTH, topics.LOOP_STEP, topics.VIEW_PLAN, topics.TF]):
+        by_time.setdefault(raw.log_time_ns, {})[raw.topic] = raw.decode()
+    distances, flying = [], 0
+    for messages in by_time.values():
+        tf = {(t.parent_frame_id, t.child_frame_id): t for t in messages[topics.TF].transforms}
+        world_from_drone = transform_from_pose(messages[topics.DRONE_STATE].pose)
+        actor = transform_from_pose(messages[topics.ACTOR_TRUTH].world_from_actor)[:3, 3]
+        camera = world_from_drone[:3, :3] @ np.array([tf["drone", "camera"].translation.x, tf["drone", "camera"].translation.y, tf["drone", "camera"].translation.z]) + world_from_drone[:3, 3]
+        distances.append(np.linalg.norm(camera - np.array([actor[0], actor[1], 0.0])))
+        flying += messages[topics.LOOP_STEP].action == "fly"
+    assert min(distances) >= params.safe_radius_m, "R_safe is never violated (against the true actor)"
+    assert flying >= 0.95 * len(by_time)
+    assert len(by_time) == summary.frames
+
+
+def test_the_planned_views_are_flown(live_flight):
+    params, summary, path = live_flight
+    plans = {r.log_time_ns: r.decode() for r in ArtifactReader(path).messages([topics.VIEW_PLAN])}
+    states = {r.log_time_ns: r.decode() for r in ArtifactReader(path).messages([topics.DRONE_STATE])}
+    stamps = sorted(plans)
+    assert len(stamps) >= 0.95 * summary.frames and all(p.planner == "ppa-cuboid" for p in plans.values())
+    # A second after each plan, the drone has gone where that plan pointed (within the 1 m step).
+    ahead = [
+        np.linalg.norm(transform_from_pose(states[b].pose)[:3, 3] - transform_from_pose(plans[a].target_pose)[:3, 3])
+        for a, b in zip(stamps, stamps[15:], strict=False)
+    ]
+    assert np.median(ahead) < 1.0
+    gained = [p.ppa_after - p.ppa_before for p in plans.values()]
+    assert np.mean(gained) > 0
+
+
+def test_latency_is_recorded_and_reported(live_flight):
+    _, summary, path = live_flight
+    steps = [r.decode() for r in ArtifactReader(path).messages([topics.LOOP_STEP])]
+    assert len(steps) == summary.frames and all(s.latency_ms > 0 for s in steps)
+    assert summary.latency_p99_ms >= summary.latency_p50_ms > 0
+    logs = [r.decode().message for r in ArtifactReader(path).messages([topics.LOG])]
+    assert any("p99" in line for line in logs)
