@@ -30,7 +30,7 @@ from ppacap.evaluation import TruthScorer, score_windows
 from ppacap.reconstruct import ReconstructParams, Registration
 from ppacap.runner import CachePolicy, run_stage
 from ppacap.sim.camera import CameraPreset
-from ppacap.sim.flight import FlightParams, simulate_flight
+from ppacap.flight import FlightParams, FlyPlanner, run_flight
 from ppacap.stages.reconstruct import RECONSTRUCT
 from ppacap.stages.trim import TRIM, TrimParams
 
@@ -58,7 +58,7 @@ def main() -> None:
         flight = args.flight
         if flight is None:
             flight = work / "flight.mcap"
-            simulate_flight(FlightParams(duration_s=30.0, camera_preset=CameraPreset.D435, seed=0), flight)
+            run_flight(FlightParams(duration_s=30.0, camera_preset=CameraPreset.D435, seed=0, planner=FlyPlanner.FOLLOW), flight)
         frames = sum(1 for _ in ArtifactReader(flight).messages([topics.DEPTH]))
         emit("reconstruct-flight-frames", frames, "frames")
         seconds = reconstruct(flight, work / "recon.mcap", cache)

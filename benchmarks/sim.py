@@ -22,7 +22,7 @@ import numpy as np
 from ppacap.sim.actor import Actor
 from ppacap.sim.body import BodyModel, anny_model
 from ppacap.sim.camera import CameraPreset, render
-from ppacap.sim.flight import FlightParams, simulate_flight
+from ppacap.flight import FlightParams, FlyPlanner, run_flight
 from ppacap.sim.path import ActorPath, Scenario
 from ppacap.transforms import look_at_rotation, make_transform
 
@@ -53,8 +53,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for repeat in range(args.repeats):
             start = time.perf_counter()
-            summary = simulate_flight(FlightParams(duration_s=args.duration, seed=repeat), Path(tmp) / "flight.mcap")
-            with_setup.append(summary.sim_duration_s / (time.perf_counter() - start))
+            summary = run_flight(FlightParams(duration_s=args.duration, seed=repeat, planner=FlyPlanner.FOLLOW), Path(tmp) / "flight.mcap")
+            with_setup.append(summary.flight_s / (time.perf_counter() - start))
             factors.append(summary.realtime_factor)
             frame_ms.append(summary.wall_s / summary.frames * 1000)
     figures = [

@@ -196,7 +196,7 @@ def evaluate_tracking(
     from ppacap.messages.ppacap import YawSource
     from ppacap.perception.track import TrackParams
     from ppacap.runner import run_stage
-    from ppacap.sim.flight import FlightParams, simulate_flight
+    from ppacap.flight import FlightParams, FlyPlanner, run_flight
     from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
     from ppacap.transforms import transform_from_pose, yaw_from_matrix
 
@@ -209,9 +209,10 @@ def evaluate_tracking(
             flight = work / f"{scenario}-{body}.mcap"
             params = FlightParams(
                 duration_s=duration_s, scenario=scenario, seed=seed + index, camera_preset=camera_preset, mesh_rate_hz=0.0,
+                planner=FlyPlanner.FOLLOW,
                 **_flight_body(body),
             )  # fmt: skip
-            simulate_flight(params, flight)
+            run_flight(params, flight)
             det, loc, head, track = (work / f"{index}-{name}.mcap" for name in ("det", "loc", "head", "track"))
             run_stage(DETECT, DetectParams(noise_px=noise_px, seed=seed + index), [flight], det, cache=cache)
             run_stage(LOCALIZE, LocalizeParams(), [flight, det], loc, cache=cache)

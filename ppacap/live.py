@@ -14,7 +14,7 @@ import numpy as np
 from ppacap import topics
 from ppacap.frames import Frame
 from ppacap.messages.foxglove import Vector3
-from ppacap.messages.ppacap import ActorTrack, LoopStep, PlanStatus, ViewPlan
+from ppacap.messages.ppacap import ActorTrack, LoopStep, PlanStatus, TrackStatus, ViewPlan
 from ppacap.perception.track import TrackParams
 from ppacap.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe
 from ppacap.stage import Envelope
@@ -52,6 +52,7 @@ class LiveLoop:
     ) -> None:
         self.safety = safety
         self._previous: np.ndarray | None = None
+        self._last_frame_ns: int | None = None
         self.chain = [
             DETECT.processor(detect or DetectParams()),
             LOCALIZE.processor(localize or LocalizeParams()),
@@ -62,6 +63,7 @@ class LiveLoop:
 
     def step(self, frame: Frame, *, current_m: np.ndarray, dt_s: float, link_alive: bool = True) -> StepResult:
         """Run the chain on a complete frame and check the planned view."""
+        self._last_frame_ns = frame.stamp_ns
         outputs: list[Envelope] = []
         for processor in self.chain:
             for envelope in processor.on_frame(frame):
@@ -85,6 +87,12 @@ class LiveLoop:
         action = Action.HOLD if checked.verdict is Verdict.HOLD else Action.FLY
         self._previous = checked.setpoint_m
         return StepResult(action, checked.setpoint_m, _look_at(plan), checked.verdict, checked.reasons, outputs)
+
+
+    def idle(self, now_ns: int, *, link_alive: bool = True) -> StepResult:
+        """A turn without a camera frame: silent with the link down, a hold once frames are overdue."""
+        action, why = failsafe(now_ns, track_status=TrackStatus.TRACKING, last_frame_ns=self._last_frame_ns, link_alive=link_alive, params=self.safety)
+        return StepResult(action, None, None, reasons=(why or "waiting for a camera frame",))
 
 
 def _look_at(plan: ViewPlan | None) -> np.ndarray | None:

@@ -60,9 +60,9 @@ def body():
 def short_flight(tmp_path_factory, body):
     """A 1.5 s simulated flight at 424x240 (the fastest preset) and its parameters."""
     from ppacap.sim.camera import CameraPreset
-    from ppacap.sim.flight import FlightParams, simulate_flight
+    from ppacap.flight import FlightParams, FlyPlanner, run_flight
 
-    params = FlightParams(duration_s=1.5, camera_preset=CameraPreset.D435_424, scenario="circle", seed=4)
+    params = FlightParams(duration_s=1.5, camera_preset=CameraPreset.D435_424, scenario="circle", seed=4, planner=FlyPlanner.FOLLOW)
     path = tmp_path_factory.mktemp("flight") / "flight.mcap"
-    summary = simulate_flight(params, path)
+    summary = run_flight(params, path)
     return path, params, summary

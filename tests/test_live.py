@@ -8,7 +8,7 @@ import pytest
 from ppacap import topics
 from ppacap.artifact import ArtifactReader
 from ppacap.sim.camera import CameraPreset
-from ppacap.sim.flight import FlightParams, FlyPlanner, simulate_flight
+from ppacap.flight import FlightParams, FlyPlanner, run_flight
 from ppacap.transforms import transform_from_pose
 
 
@@ -19,7 +19,7 @@ def live_flight(request, tmp_path_factory, body):
         safe_radius_m=3.5, seed=2, mesh_rate_hz=0.0,
     )  # fmt: skip
     path = tmp_path_factory.mktemp("live") / "flight.mcap"
-    return params, simulate_flight(params, path), path
+    return params, run_flight(params, path), path
 
 
 def test_the_loop_keeps_the_actor_in_view_and_outside_the_safety_radius(live_flight):

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from ppacap.sim.drone import DroneInterface, DroneLimits, Setpoint, SimDrone, drone_from_camera
+from ppacap.sim.drone import DroneBackend, DroneLimits, Setpoint, SimDrone, drone_from_camera
 from ppacap.transforms import transform_from_pose
 
 
@@ -73,6 +73,6 @@ def test_reported_pose_noise_is_seeded_and_the_truth_is_not_affected():
 
 def test_the_simulator_implements_the_drone_interface():
     drone = SimDrone(position_m=[0.0, 0.0, 2.0])
-    assert isinstance(drone, DroneInterface)
+    assert isinstance(drone, DroneBackend)
     state = drone.state(42)
     assert (state.stamp_ns, state.source.name, state.pose.position.z) == (42, "SIM", 2.0)

@@ -3,10 +3,6 @@
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import jsonschema
@@ -21,7 +17,7 @@ from ppacap.images import decode_color, decode_depth
 from ppacap.info import summarize
 from ppacap.sim.actor import regenerate
 from ppacap.sim.camera import render
-from ppacap.sim.flight import simulate_flight
+from ppacap.flight import run_flight
 from ppacap.transforms import Transform
 
 FOXGLOVE = Path(__file__).parent / "data" / "foxglove"
@@ -79,9 +75,9 @@ def test_recorded_frames_rerender_from_the_recorded_truth(short_flight, body):
 
 def test_the_same_seed_gives_the_same_file(tmp_path, short_flight):
     path, params, _ = short_flight
-    again = simulate_flight(params, tmp_path / "again.mcap").path
+    again = run_flight(params, tmp_path / "again.mcap").path
     assert again.read_bytes() == path.read_bytes()
-    other = simulate_flight(params.model_copy(update={"seed": 5}), tmp_path / "other.mcap").path
+    other = run_flight(params.model_copy(update={"seed": 5}), tmp_path / "other.mcap").path
     assert other.read_bytes() != path.read_bytes()
 
 
@@ -97,26 +93,6 @@ def test_fly_command_writes_a_flight_and_refuses_bad_options(tmp_path, body):
 
 def test_realtime_paces_the_flight_to_the_wall_clock(tmp_path, short_flight):
     _, params, fast = short_flight
-    paced = simulate_flight(params.model_copy(update={"duration_s": 0.5}), tmp_path / "paced.mcap", realtime=True)
-    assert paced.wall_s >= paced.sim_duration_s and paced.realtime_factor <= 1.02
+    paced = run_flight(params.model_copy(update={"duration_s": 0.5}), tmp_path / "paced.mcap", realtime=True)
+    assert paced.wall_s >= paced.flight_s and paced.realtime_factor <= 1.02
     assert fast.realtime_factor > 1.0
-
-
-def test_ctrl_c_closes_the_recording_with_its_summary(tmp_path, body):
-    out = tmp_path / "interrupted.mcap"
-    process = subprocess.Popen(
-        [sys.executable, "-m", "ppacap", "fly", "--duration", "60", "--camera-preset", "d435-424x240", "-o", str(out)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
-    deadline = time.monotonic() + 60
-    while (not out.exists() or out.stat().st_size < 2_000_000) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    process.send_signal(signal.SIGINT)
-    _, stderr = process.communicate(timeout=60)
-    assert process.returncode == 130
-    assert stderr.strip() == "error: interrupted"
-    summary = summarize(out)
-    assert summary.complete and summary.messages > 0

@@ -5,6 +5,8 @@ from __future__ import annotations
 import contextlib
 import inspect
 import json
+import math
+import time
 from collections.abc import Callable, Iterator
 from enum import Enum
 from pathlib import Path
@@ -53,14 +55,27 @@ def _progress(label: str) -> Iterator[Any]:
 
 
 @contextlib.contextmanager
-def _count_progress(label: str, unit: str) -> Iterator[Any]:
-    """A counting progress bar with an ETA on stderr; the callback takes (done, total)."""
+def _count_progress(label: str, unit: str, *, plain_every_s: float | None = None) -> Iterator[Any]:
+    """A counting progress bar with an ETA on stderr; the callback takes (done, total).
+
+    Where stderr is no terminal (a log, a service), ``plain_every_s`` prints a plain line at
+    most that often instead, so a long flight shows that it is alive.
+    """
     with Progress(
         TextColumn(label), BarColumn(), TextColumn(f"{{task.completed}}/{{task.total}} {unit}"), TimeRemainingColumn(),
         console=stderr, transient=True, disable=not stderr.is_terminal,
     ) as progress:  # fmt: skip
         task = progress.add_task(label, total=None)
-        yield lambda done, total: progress.update(task, completed=done, total=total)
+        last_line_s = -math.inf
+
+        def update(done: int, total: int | None) -> None:
+            nonlocal last_line_s
+            progress.update(task, completed=done, total=total)
+            if plain_every_s is not None and not stderr.is_terminal and time.monotonic() - last_line_s >= plain_every_s:
+                last_line_s = time.monotonic()
+                typer.echo(f"{label}: {done}{'' if total is None else f'/{total}'} {unit}", err=True)
+
+        yield update
 
 
 def _report(outcome: RunOutcome) -> None:
@@ -210,31 +225,30 @@ _FLY_NAMES = {"duration_s": "--duration"}
 
 
 def fly(**values: Any) -> None:
+    import signal
+
+    from ppacap.flight import FlightParams, FlyCamera, run_flight
     from ppacap.sim.body import anny_cache_ready
-    from ppacap.sim.flight import FlightParams, simulate_flight
 
     params = build_params(FlightParams, values, names=_FLY_NAMES)
     out: Path = values["out"]
-    if not anny_cache_ready():
+    if params.camera is FlyCamera.SIM and not anny_cache_ready():
         stderr.print("first use of the anny body model on this machine: building its cache (a few minutes)")
-    with _count_progress("flying", "frames") as on_progress:
-        summary = simulate_flight(
-            params,
-            out,
-            realtime=values["realtime"],
-            on_progress=on_progress,
-        )
-    typer.echo(
-        f"wrote {summary.path}: {summary.frames} frames, {summary.sim_duration_s:.1f} s simulated in "
-        f"{summary.wall_s:.1f} s ({summary.realtime_factor:.1f}x real time); actor in view in "
-        f"{summary.actor_in_view:.0%} of frames, closest approach {summary.min_distance_m:.2f} m"
-    )
+    with _count_progress("flying", "frames", plain_every_s=1.0) as on_progress:
+        summary = run_flight(params, out, realtime=values["realtime"], on_progress=on_progress)
+    line = f"wrote {summary.path}: {summary.frames} frames, {summary.flight_s:.1f} s of flight in {summary.wall_s:.1f} s ({summary.realtime_factor:.1f}x real time)"
+    if not math.isnan(summary.actor_in_view):
+        line += f"; actor in view in {summary.actor_in_view:.0%} of frames, closest approach {summary.min_distance_m:.2f} m"
+    typer.echo(line)
     if params.planner.value != "follow":
         typer.echo(f"live loop ({params.planner.value}): frame to setpoint p50 {summary.latency_p50_ms:.1f} ms, p99 {summary.latency_p99_ms:.1f} ms")
+    if summary.stopped_by:
+        typer.echo(f"stopped by {summary.stopped_by}: the drone was told to hold and the recording is closed", err=True)
+        raise typer.Exit(128 + signal.Signals[summary.stopped_by].value)
 
 
 def _fly_parameters() -> list[inspect.Parameter]:
-    from ppacap.sim.flight import FlightParams
+    from ppacap.flight import FlightParams
 
     out = inspect.Parameter(
         "out",
@@ -251,12 +265,15 @@ def _fly_parameters() -> list[inspect.Parameter]:
     return [out, *params_signature(FlightParams, names=_FLY_NAMES), realtime]
 
 
-fly.__doc__ = """Fly the drone around a walking actor and record flight.mcap.
+fly.__doc__ = """Fly a drone around a walking actor with the live loop and record flight.mcap.
 
-The built-in simulator is the default: an anny body walking a scenario path, a kinematic drone
-following it at a fixed distance while circling slowly, and a ray-cast RGB-D camera. Every frame
-is written with the foundation's topics (color, depth, mask, calibration, transforms, drone
-state, actor ground truth, a mesh preview) and opens in Foxglove."""
+Each camera frame runs detect -> localize -> heading -> track -> plan -> safety and sends the
+checked setpoint to the drone. The built-in simulator is the default (an anny body walking a
+scenario path, a kinematic drone, a ray-cast RGB-D camera); --drone mavlink flies a PX4 or
+ArduPilot vehicle at --connect, --camera realsense films with an Intel RealSense. Every frame
+is recorded (images, calibration, transforms, drone state, the loop's outputs and timing, and
+in simulation the ground truth) and opens in Foxglove. Ctrl-C or SIGTERM: the drone holds and
+the recording is closed."""
 app.command("fly")(with_signature(fly, _fly_parameters()))
 
 

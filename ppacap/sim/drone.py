@@ -35,12 +35,38 @@ class Setpoint:
 
 
 @runtime_checkable
-class DroneInterface(Protocol):
+class DroneBackend(Protocol):
     """What the flight loop needs from any drone: the simulator here, MAVLink for real vehicles."""
+
+    gimbal_pitch_rad: float
+
+    @property
+    def position_m(self) -> np.ndarray: ...
+
+    @property
+    def link_alive(self) -> bool: ...
 
     def send_setpoint(self, setpoint: Setpoint) -> None: ...
 
+    def hold(self) -> None:
+        """Stay where it is."""
+        ...
+
+    def advance(self, dt_s: float) -> None:
+        """Let ``dt_s`` of flight pass (the simulator integrates; a real vehicle needs nothing)."""
+        ...
+
+    def world_from_drone(self) -> np.ndarray: ...
+
+    def world_from_camera(self) -> np.ndarray: ...
+
     def state(self, stamp_ns: int) -> DroneState: ...
+
+    def events(self) -> list[str]:
+        """What happened on the link since the last call, for the recording."""
+        ...
+
+    def close(self) -> None: ...
 
 
 def drone_from_camera(gimbal_pitch_rad: float) -> np.ndarray:
@@ -81,8 +107,21 @@ class SimDrone:
         self.position_m = np.asarray(self.position_m, dtype=float)
         self._rng = np.random.default_rng(self.seed)
 
+    link_alive = True
+    """The simulator's link never drops."""
+
     def send_setpoint(self, setpoint: Setpoint) -> None:
         self._setpoint = setpoint
+
+    def hold(self) -> None:
+        look_at = self._setpoint.look_at_m if self._setpoint is not None else self.world_from_camera()[:3, 3] + self.world_from_camera()[:3, 2]
+        self._setpoint = Setpoint(position_m=self.position_m.copy(), look_at_m=look_at)
+
+    def events(self) -> list[str]:
+        return []
+
+    def close(self) -> None:
+        """Nothing to release."""
 
     def advance(self, dt_s: float) -> None:
         if self._setpoint is None or dt_s <= 0:

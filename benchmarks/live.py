@@ -1,0 +1,49 @@
+"""Live-loop latency: frame to setpoint, truth detector, d435 (640x480) frames at 15 Hz.
+
+Prints one JSON object per figure: {"bench": NAME, "value": V, "unit": U}. Each planner flies
+the line, circle and waypoints walks for --duration s, paced to the wall clock (frames arrive
+at 15 Hz, as from the camera, while the recorder encodes and writes on the other core); p50
+and p99 are over all frames of the three flights. The baseline in the same run is the loop
+with planner none (detect, localize, heading, track and safety, no planning).
+
+    python benchmarks/live.py [--duration 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ppacap import topics
+from ppacap.artifact import ArtifactReader
+from ppacap.flight import FlightParams, FlyPlanner, run_flight
+from ppacap.sim.path import Scenario
+
+
+def latencies_ms(planner: FlyPlanner, duration_s: float, directory: Path) -> list[float]:
+    out = []
+    for seed, scenario in enumerate((Scenario.LINE, Scenario.CIRCLE, Scenario.WAYPOINTS)):
+        path = directory / f"{planner.value}-{scenario.value}.mcap"
+        run_flight(FlightParams(duration_s=duration_s, scenario=scenario, seed=seed, planner=planner, mesh_rate_hz=0.0), path, realtime=True)
+        out += [raw.decode().latency_ms for raw in ArtifactReader(path).messages([topics.LOOP_STEP])]
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=30.0)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        for planner, name in ((FlyPlanner.PPA_CUBOID, "live.ppa_cuboid"), (FlyPlanner.NONE, "live.baseline_no_planning")):
+            values = np.asarray(latencies_ms(planner, args.duration, Path(tmp)))
+            p50, p99 = np.percentile(values, [50, 99])
+            for suffix, value, unit in (("p50", p50, "ms"), ("p99", p99, "ms"), ("max", values.max(), "ms"), ("frames", len(values), "frames")):
+                print(json.dumps({"bench": f"{name}_{suffix}", "value": round(float(value), 3), "unit": unit}), flush=True)
+
+
+if __name__ == "__main__":
+    main()

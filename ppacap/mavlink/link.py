@@ -1,0 +1,341 @@
+"""The MAVLink drone backend: PX4 (OFFBOARD) and ArduPilot (GUIDED) vehicles through pymavlink.
+
+One I/O thread owns the connection. It reads HEARTBEAT, LOCAL_POSITION_NED and ATTITUDE,
+streams the latest position setpoint at ``setpoint_rate_hz`` (also before the vehicle is in
+OFFBOARD / GUIDED, which PX4 requires to enter it), sends its own heartbeat at 1 Hz, and
+tracks the link: when the vehicle's heartbeat is missing for ``link_timeout_s`` it stops
+commanding, and it resumes only once heartbeats are back and the vehicle is in OFFBOARD /
+GUIDED again, a mode the operator (or ``Engage.AUTO`` once, at the start) selects. Every change
+is reported by ``events`` for the recording. NED is converted in ``ppacap.mavlink.frames`` only.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from enum import Enum
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+
+from ppacap.errors import PpacapError
+from ppacap.messages.foxglove import Vector3
+from ppacap.messages.ppacap import DroneSource, DroneState
+from ppacap.mavlink import frames
+from ppacap.sim.drone import GIMBAL_PITCH_LIMITS_RAD, Setpoint, drone_from_camera
+from ppacap.transforms import pose_from_transform
+
+POSITION_ONLY_MASK = 8 | 16 | 32 | 64 | 128 | 256 | 2048
+"""SET_POSITION_TARGET type_mask: use x, y, z and yaw; ignore velocity, acceleration and yaw rate."""
+
+
+def mavutil_module() -> ModuleType:
+    """pymavlink's mavutil speaking MAVLink 2 (MAVLINK20 must be set before its first import)."""
+    os.environ.setdefault("MAVLINK20", "1")
+    try:
+        from pymavlink import mavutil
+    except ImportError:
+        raise PpacapError("the mavlink drone needs pymavlink: pip install pymavlink") from None
+    if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
+        raise PpacapError("pymavlink was imported speaking MAVLink 1: set MAVLINK20=1 before anything imports it")
+    return mavutil
+
+
+def load_signing_key(path: Path) -> bytes:
+    """The 32-byte MAVLink 2 signing key from a file: 64 hex digits, or 32 raw bytes."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise PpacapError(f"{path}: cannot read the signing key: {exc.strerror}") from None
+    text = data.strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    if len(data) == 32:
+        return data
+    raise PpacapError(f"{path}: a signing key is 64 hex digits or 32 raw bytes, this file has {len(data)} bytes")
+
+
+def refuse_unsigned(_mav: object, _message_id: int) -> bool:
+    """Refuse every unsigned packet (pymavlink then counts it in ``signing.reject_count``)."""
+    return False
+
+
+class Engage(str, Enum):
+    """Who puts the vehicle into OFFBOARD (PX4) or GUIDED (ArduPilot)."""
+
+    AUTO = "auto"
+    """ppacap requests it once, after streaming setpoints for a second; never again after a failsafe."""
+    OPERATOR = "operator"
+    """ppacap streams setpoints and waits for the operator to switch."""
+
+
+class LinkState(str, Enum):
+    STREAMING = "streaming"
+    """Heartbeats arrive; setpoints stream, but the vehicle is not in OFFBOARD / GUIDED."""
+    COMMANDING = "commanding"
+    """The vehicle follows the setpoints."""
+    LOST = "lost"
+    """No heartbeat for link_timeout_s: nothing is sent until it is back."""
+
+
+class MavlinkDrone:
+    """A real (or SITL, or emulated) vehicle behind the drone interface; use as a context manager."""
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        signing_key: bytes | None = None,
+        engage: Engage = Engage.AUTO,
+        heartbeat_timeout_s: float = 10.0,
+        link_timeout_s: float = 2.5,
+        setpoint_rate_hz: float = 20.0,
+    ) -> None:
+        mavutil = mavutil_module()
+        self._mavlink = mavutil.mavlink
+        self._mavutil = mavutil
+        self.url = url
+        self.engage = Engage(engage)
+        self._link_timeout_s = link_timeout_s
+        self._setpoint_period_s = 1.0 / setpoint_rate_hz
+        try:
+            self._connection = mavutil.mavlink_connection(url, source_system=255, source_component=self._mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
+        except Exception as exc:  # pymavlink raises bare OSError/ValueError/serial errors for bad URLs
+            raise PpacapError(f"cannot open MAVLink connection {url!r}: {exc}") from None
+        if signing_key is not None:
+            self._connection.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=refuse_unsigned)
+        self._lock = threading.Lock()
+        self._events: list[str] = []
+        self._position_ned_m: np.ndarray | None = None
+        self._velocity_ned_mps = np.zeros(3)
+        self._attitude_rad = (0.0, 0.0, 0.0)
+        self._desired: tuple[np.ndarray, float, float] | None = None  # NED position, NED yaw, gimbal pitch (down > 0)
+        self.gimbal_pitch_rad = 0.0
+        """The commanded camera pitch below the horizon (the gimbal's own report is not read)."""
+        self.mode = ""
+        self.state_name = LinkState.STREAMING
+        self._engaged_once = False
+        self.setpoints_sent = 0
+        self._stream_start_s: float | None = None
+        self._wait_heartbeat(heartbeat_timeout_s, signed=signing_key is not None)
+        self._last_heartbeat_s = time.monotonic()
+        self._request_streams()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="ppacap-mavlink", daemon=True)
+        self._thread.start()
+
+    def __enter__(self) -> MavlinkDrone:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    # the drone interface
+
+    def send_setpoint(self, setpoint: Setpoint) -> None:
+        """Stream this target from now on: the position, yaw and gimbal pitch that aim at ``look_at_m``."""
+        position = np.asarray(setpoint.position_m, dtype=float)
+        view = np.asarray(setpoint.look_at_m, dtype=float) - position
+        yaw = math.atan2(view[1], view[0]) if math.hypot(view[0], view[1]) > 1e-6 else self._world_yaw()
+        pitch = min(max(math.atan2(-view[2], math.hypot(view[0], view[1])), GIMBAL_PITCH_LIMITS_RAD[0]), GIMBAL_PITCH_LIMITS_RAD[1])
+        with self._lock:
+            self._desired = (frames.ned_from_world_point(position), frames.ned_yaw_from_world(yaw), pitch)
+            self.gimbal_pitch_rad = pitch
+
+    def hold(self) -> None:
+        """Stream the vehicle's own position and heading: stay where it is."""
+        with self._lock:
+            if self._position_ned_m is not None:
+                self._desired = (self._position_ned_m.copy(), self._attitude_rad[2], self.gimbal_pitch_rad)
+
+    def advance(self, dt_s: float) -> None:
+        """Nothing to integrate: a real vehicle moves on the wall clock."""
+
+    @property
+    def position_m(self) -> np.ndarray:
+        return self.world_from_drone()[:3, 3]
+
+    @property
+    def link_alive(self) -> bool:
+        return self.state_name is not LinkState.LOST
+
+    def world_from_drone(self) -> np.ndarray:
+        """4x4 pose from the latest LOCAL_POSITION_NED and ATTITUDE."""
+        with self._lock:
+            position = self._position_ned_m if self._position_ned_m is not None else np.zeros(3)
+            return frames.world_from_drone(position, *self._attitude_rad)
+
+    def world_from_camera(self) -> np.ndarray:
+        return self.world_from_drone() @ drone_from_camera(self.gimbal_pitch_rad)
+
+    def state(self, stamp_ns: int) -> DroneState:
+        with self._lock:
+            velocity = frames.world_from_ned_point(self._velocity_ned_mps)
+            mode = self.mode
+        return DroneState(
+            stamp_ns=stamp_ns, pose=pose_from_transform(self.world_from_drone()),
+            velocity_mps=Vector3(x=float(velocity[0]), y=float(velocity[1]), z=float(velocity[2])),
+            gimbal_pitch_rad=self.gimbal_pitch_rad, source=DroneSource.MAVLINK, mode=mode,
+        )  # fmt: skip
+
+    def events(self) -> list[str]:
+        """What happened on the link since the last call (for the recording's log)."""
+        with self._lock:
+            out, self._events = self._events, []
+        return out
+
+    def wait_for_position(self, timeout_s: float) -> None:
+        """Block until the first LOCAL_POSITION_NED has arrived."""
+        deadline = time.monotonic() + timeout_s
+        while self._position_ned_m is None:
+            if time.monotonic() > deadline:
+                raise PpacapError(f"{self.url}: no LOCAL_POSITION_NED within {timeout_s:g} s (is the vehicle's position estimate valid?)")
+            time.sleep(0.01)
+
+    def close(self, *, hold_s: float = 0.5) -> None:
+        """Hold for ``hold_s``, hand a commanded vehicle to LOITER, stop the I/O thread and close the link."""
+        if not self._stop.is_set():
+            self.hold()
+            if self.state_name is LinkState.COMMANDING:
+                time.sleep(hold_s)
+                self._set_mode("LOITER")
+                self._note("closing: vehicle handed to LOITER")
+            self._stop.set()
+            self._thread.join(timeout=5.0)
+        self._connection.close()
+
+    # the I/O thread
+
+    def _note(self, text: str) -> None:
+        with self._lock:
+            self._events.append(text)
+
+    def _offboard_mode(self) -> str:
+        return "OFFBOARD" if self._autopilot == self._mavlink.MAV_AUTOPILOT_PX4 else "GUIDED"
+
+    def _world_yaw(self) -> float:
+        return frames.world_yaw_from_ned(self._attitude_rad[2])
+
+    def _is_vehicle(self, message) -> bool:
+        return message.get_srcSystem() == self._target_system and message.get_srcComponent() == self._target_component
+
+    def _wait_heartbeat(self, timeout_s: float, *, signed: bool) -> None:
+        """The first vehicle heartbeat fixes the target and the autopilot's mode table (GCS heartbeats are skipped)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            message = self._connection.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+            if message is None or message.type == self._mavlink.MAV_TYPE_GCS or message.autopilot == self._mavlink.MAV_AUTOPILOT_INVALID:
+                continue
+            self._target_system, self._target_component = message.get_srcSystem(), message.get_srcComponent()
+            self._autopilot = message.autopilot
+            self._vehicle_type = message.type
+            self.mode = self._mavutil.mode_string_v10(message)
+            return
+        rejected = self._connection.mav.signing.badsig_count + self._connection.mav.signing.reject_count
+        hint = f"; {rejected} packets had no valid signature (check --signing-key)" if signed and rejected else ""
+        self._connection.close()
+        raise PpacapError(f"no heartbeat from a vehicle on {self.url} within {timeout_s:g} s{hint}")
+
+    def _request_streams(self) -> None:
+        for message_id in (self._mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self._mavlink.MAVLINK_MSG_ID_ATTITUDE):
+            self._connection.mav.command_long_send(
+                self._target_system, self._target_component, self._mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                message_id, 1e6 / 30.0, 0, 0, 0, 0, 0,
+            )  # fmt: skip
+
+    def _set_mode(self, name: str) -> None:
+        """DO_SET_MODE from the table of the autopilot that sent the first heartbeat."""
+        if self._autopilot == self._mavlink.MAV_AUTOPILOT_PX4:
+            base, main, sub = self._mavutil.px4_map[name]
+        else:
+            table = self._mavutil.mode_mapping_byname(self._vehicle_type) or {}
+            if name not in table:
+                self._note(f"mode {name} is unknown to this vehicle type")
+                return
+            base, main, sub = self._mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, table[name], 0
+        self._connection.mav.command_long_send(
+            self._target_system, self._target_component, self._mavlink.MAV_CMD_DO_SET_MODE, 0, base, main, sub, 0, 0, 0, 0
+        )
+
+    def _handle(self, message, now: float) -> None:
+        kind = message.get_type()
+        if kind == "HEARTBEAT" and self._is_vehicle(message):
+            self._last_heartbeat_s = now
+            mode = self._mavutil.mode_string_v10(message)
+            with self._lock:
+                self.mode = mode
+        elif kind == "LOCAL_POSITION_NED" and self._is_vehicle(message):
+            with self._lock:
+                self._position_ned_m = np.array([message.x, message.y, message.z])
+                self._velocity_ned_mps = np.array([message.vx, message.vy, message.vz])
+        elif kind == "ATTITUDE" and self._is_vehicle(message):
+            with self._lock:
+                self._attitude_rad = (message.roll, message.pitch, message.yaw)
+        elif kind == "COMMAND_ACK" and message.command == self._mavlink.MAV_CMD_DO_SET_MODE:
+            result = self._mavlink.enums["MAV_RESULT"][message.result].name
+            self._note(f"mode change: {result}")
+
+    def _update_link(self, now: float) -> None:
+        """The link state machine: lost on missing heartbeats, commanding only in OFFBOARD / GUIDED."""
+        offboard = self._offboard_mode()
+        alive = now - self._last_heartbeat_s < self._link_timeout_s
+        state = self.state_name
+        if not alive:
+            if state is not LinkState.LOST:
+                self._note(f"heartbeat lost for {self._link_timeout_s:.1f} s: setpoints stopped")
+            new = LinkState.LOST
+        else:
+            new = LinkState.COMMANDING if self.mode == offboard else LinkState.STREAMING
+            if state is LinkState.LOST:
+                waiting = "" if new is LinkState.COMMANDING else f"; waiting for the operator to select {offboard}"
+                self._note(f"link back, vehicle in {self.mode}{waiting}")
+            elif state is LinkState.STREAMING and new is LinkState.COMMANDING:
+                self._note(f"vehicle in {offboard}: commanding")
+            elif state is LinkState.COMMANDING and new is LinkState.STREAMING:
+                self._note(f"vehicle left {offboard} for {self.mode}: streaming only until {offboard} is selected again")
+        self.state_name = new
+        if new is LinkState.STREAMING and self.engage is Engage.AUTO and not self._engaged_once:
+            if self._stream_start_s is not None and now - self._stream_start_s >= 1.0:
+                self._engaged_once = True
+                self._set_mode(offboard)
+                self._note(f"requested {offboard}")
+
+    def _send(self, now: float) -> None:
+        with self._lock:
+            desired = self._desired
+        if desired is None:
+            return
+        (x, y, z), yaw, pitch = desired
+        boot_ms = int(now * 1000) & 0xFFFFFFFF
+        mav = self._connection.mav
+        mav.set_position_target_local_ned_send(
+            boot_ms, self._target_system, self._target_component, self._mavlink.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
+            x, y, z, 0, 0, 0, 0, 0, 0, yaw, 0,
+        )  # fmt: skip
+        mav.gimbal_manager_set_pitchyaw_send(self._target_system, self._target_component, 0, 0, -pitch, math.nan, math.nan, math.nan)
+        self.setpoints_sent += 1
+        if self._stream_start_s is None:
+            self._stream_start_s = now
+
+    def _run(self) -> None:
+        next_setpoint = next_heartbeat = time.monotonic()
+        while not self._stop.is_set():
+            message = self._connection.recv_match(blocking=True, timeout=0.005)
+            now = time.monotonic()
+            while message is not None:
+                self._handle(message, now)
+                message = self._connection.recv_match(blocking=False)
+            if now >= next_heartbeat:
+                self._connection.mav.heartbeat_send(self._mavlink.MAV_TYPE_ONBOARD_CONTROLLER, self._mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                next_heartbeat = now + 1.0
+            self._update_link(now)
+            if now >= next_setpoint:
+                if self.state_name is not LinkState.LOST:
+                    self._send(now)
+                next_setpoint = max(next_setpoint + self._setpoint_period_s, now)

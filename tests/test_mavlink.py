@@ -1,0 +1,226 @@
+"""The MAVLink backend against the vehicle emulator on 127.0.0.1: real MAVLink 2 through pymavlink."""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ppacap.errors import PpacapError
+from ppacap.mavlink import frames
+from ppacap.mavlink.emulator import Autopilot, VehicleEmulator
+from ppacap.mavlink.link import Engage, LinkState, MavlinkDrone, load_signing_key, mavutil_module
+from ppacap.sim.drone import Setpoint
+
+KEY = bytes(range(32))
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def wait_until(condition, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.02)
+    return condition()
+
+
+angles = st.floats(-math.pi, math.pi)
+coordinates = st.floats(-1e3, 1e3)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.tuples(coordinates, coordinates, coordinates), angles)
+def test_ned_conversions_round_trip(point, yaw):
+    assert np.allclose(frames.ned_from_world_point(frames.world_from_ned_point(point)), point)
+    assert math.isclose(math.remainder(frames.ned_yaw_from_world(frames.world_yaw_from_ned(yaw)) - yaw, 2 * math.pi), 0.0, abs_tol=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(angles, st.floats(-1.4, 1.4), angles)
+def test_world_from_drone_is_a_rotation_whose_forward_axis_has_the_world_yaw(roll, pitch, yaw):
+    pose = frames.world_from_drone(np.zeros(3), roll, pitch, yaw)
+    rotation = pose[:3, :3]
+    assert np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(rotation), 1.0)
+    forward = rotation[:, 0]
+    if math.hypot(forward[0], forward[1]) > 1e-3:
+        assert math.isclose(math.remainder(math.atan2(forward[1], forward[0]) - frames.world_yaw_from_ned(yaw), 2 * math.pi), 0.0, abs_tol=1e-6)
+
+
+def test_ned_axes_map_to_the_documented_world_axes():
+    north, east, down = np.eye(3)
+    assert frames.world_from_ned_point(north).tolist() == [0.0, 1.0, 0.0]  # north is world +y
+    assert frames.world_from_ned_point(east).tolist() == [1.0, 0.0, 0.0]  # east is world +x
+    assert frames.world_from_ned_point(down).tolist() == [0.0, 0.0, -1.0]
+    assert math.isclose(frames.world_yaw_from_ned(0.0), math.pi / 2)  # facing north
+    level = frames.world_from_drone(np.array([1.0, 2.0, -3.0]), 0.0, 0.0, math.pi / 2)  # facing east, 3 m up
+    assert np.allclose(level[:3, 3], [2.0, 1.0, 3.0])
+    assert np.allclose(level[:3, :3], np.eye(3), atol=1e-12)  # FLU facing east is the world frame itself
+    assert np.allclose(frames.world_from_drone(np.zeros(3), math.radians(10), 0.0, math.pi / 2)[:3, 2][1], -math.sin(math.radians(10)))
+
+
+def test_pymavlink_speaks_mavlink_2():
+    assert mavutil_module().mavlink.WIRE_PROTOCOL_VERSION == "2.0"
+
+
+def test_signing_key_files(tmp_path):
+    (tmp_path / "hex").write_text(KEY.hex() + "\n")
+    (tmp_path / "raw").write_bytes(KEY)
+    (tmp_path / "short").write_text("abc")
+    assert load_signing_key(tmp_path / "hex") == KEY == load_signing_key(tmp_path / "raw")
+    with pytest.raises(PpacapError, match="64 hex digits or 32 raw bytes"):
+        load_signing_key(tmp_path / "short")
+    with pytest.raises(PpacapError, match="cannot read"):
+        load_signing_key(tmp_path / "missing")
+
+
+def test_no_vehicle_is_a_clear_error_after_the_timeout():
+    start = time.monotonic()
+    with pytest.raises(PpacapError, match="no heartbeat from a vehicle"):
+        MavlinkDrone(f"udpin:127.0.0.1:{free_port()}", heartbeat_timeout_s=0.5)
+    assert time.monotonic() - start < 3.0
+
+
+@pytest.mark.parametrize("autopilot", [Autopilot.PX4, Autopilot.ARDUPILOT])
+def test_setpoints_stream_engage_the_right_mode_and_are_followed_in_the_world_frame(autopilot):
+    port = free_port()
+    with VehicleEmulator(port, autopilot=autopilot, position_ned_m=(0.0, 0.0, -2.0)) as vehicle:
+        with MavlinkDrone(f"udpin:127.0.0.1:{port}", heartbeat_timeout_s=5.0) as drone:
+            drone.wait_for_position(2.0)
+            assert np.allclose(drone.position_m, [0.0, 0.0, 2.0])
+            drone.send_setpoint(Setpoint(position_m=np.array([3.0, 1.0, 2.5]), look_at_m=np.array([3.0, 11.0, 1.0])))
+            assert wait_until(lambda: drone.state_name is LinkState.COMMANDING)
+            assert vehicle.mode == vehicle.offboard_mode
+            # the mode table came from the heartbeat: ArduCopter GUIDED is 4 (not PX4's OFFBOARD number)
+            expected = (29.0, 6.0) if autopilot is Autopilot.PX4 else (1.0, 4.0)
+            assert vehicle.mode_requests == [expected]
+            assert wait_until(lambda: np.allclose(drone.position_m, [3.0, 1.0, 2.5], atol=0.05))
+            assert np.allclose(vehicle.position_ned_m, [1.0, 3.0, -2.5], atol=0.05)  # north 1, east 3, 2.5 up
+            assert wait_until(lambda: abs(frames.world_yaw_from_ned(vehicle.yaw_ned_rad) - math.pi / 2) < 0.02)  # looking north
+            state = drone.state(123)
+            assert state.mode == vehicle.offboard_mode and state.source.name == "MAVLINK"
+        assert wait_until(lambda: vehicle.mode == "LOITER")  # closing hands the vehicle to LOITER
+
+
+def test_setpoints_stream_at_least_10_hz_before_and_while_engaged():
+    port = free_port()
+    with VehicleEmulator(port) as vehicle, MavlinkDrone(f"udpin:127.0.0.1:{port}", engage=Engage.OPERATOR) as drone:
+        drone.wait_for_position(2.0)
+        drone.hold()
+        time.sleep(2.0)
+        before = vehicle.setpoints_accepted
+        assert drone.state_name is LinkState.STREAMING and vehicle.mode == "POSCTL" and vehicle.mode_requests == []
+        assert before >= 2.0 * 10
+        vehicle.set_mode("OFFBOARD")  # the operator engages
+        assert wait_until(lambda: drone.state_name is LinkState.COMMANDING)
+        time.sleep(1.0)
+        assert vehicle.setpoints_accepted - before >= 10
+
+
+def test_a_dropped_link_stops_commanding_and_px4_needs_the_operator_to_resume():
+    port = free_port()
+    with VehicleEmulator(port, autopilot=Autopilot.PX4, offboard_loss_s=0.5) as vehicle:
+        with MavlinkDrone(f"udpin:127.0.0.1:{port}", link_timeout_s=1.5) as drone:
+            drone.wait_for_position(2.0)
+            drone.hold()
+            assert wait_until(lambda: drone.state_name is LinkState.COMMANDING)
+            vehicle.drop_link(3.0)
+            assert wait_until(lambda: drone.state_name is LinkState.LOST, 2.0)
+            sent = drone.setpoints_sent
+            time.sleep(1.0)
+            assert drone.setpoints_sent == sent, "setpoints sent while the link was lost"
+            assert wait_until(lambda: drone.link_alive, 4.0)
+            time.sleep(0.5)
+            # PX4 fell back to Hold (offboard loss); ppacap streams but never re-engages on its own
+            assert vehicle.mode == "LOITER" and drone.state_name is LinkState.STREAMING
+            assert len(vehicle.mode_requests) == 1
+            events = " | ".join(drone.events())
+            assert "heartbeat lost" in events and "waiting for the operator to select OFFBOARD" in events
+            drone.send_setpoint(Setpoint(position_m=np.array([2.0, 0.0, 2.0]), look_at_m=np.array([10.0, 0.0, 1.0])))
+            vehicle.set_mode("OFFBOARD")
+            assert wait_until(lambda: drone.state_name is LinkState.COMMANDING)
+            assert wait_until(lambda: np.allclose(drone.position_m, [2.0, 0.0, 2.0], atol=0.05))
+
+
+def test_signing_refuses_a_spoofed_unsigned_setpoint_and_a_wrong_key():
+    port = free_port()
+    with VehicleEmulator(port, signing_key=KEY) as vehicle:
+        with MavlinkDrone(f"udpin:127.0.0.1:{port}", signing_key=KEY) as drone:
+            drone.wait_for_position(2.0)
+            drone.hold()
+            assert wait_until(lambda: drone.state_name is LinkState.COMMANDING)
+            accepted = vehicle.setpoints_accepted
+            spoofer = mavutil_module().mavlink_connection(f"udpout:127.0.0.1:{vehicle.local_port}", source_system=255, source_component=1)
+            rejected = vehicle.signing_rejected
+            for _ in range(20):  # fly it away to the north: must be ignored
+                spoofer.mav.set_position_target_local_ned_send(0, 1, 1, 1, 3576, 50.0, 0.0, -10.0, 0, 0, 0, 0, 0, 0, 0.0, 0)
+                time.sleep(0.02)
+            spoofer.close()
+            assert wait_until(lambda: vehicle.signing_rejected >= rejected + 20, 2.0)
+            assert vehicle.setpoints_accepted > accepted  # the signed stream still arrives
+            time.sleep(0.3)
+            assert np.allclose(vehicle.position_ned_m, [0.0, 0.0, -2.0], atol=0.05)
+    port = free_port()
+    with VehicleEmulator(port, signing_key=KEY), pytest.raises(PpacapError, match="had no valid signature"):
+        MavlinkDrone(f"udpin:127.0.0.1:{port}", signing_key=bytes(32), heartbeat_timeout_s=1.5)
+
+
+def test_fly_over_mavlink_follows_the_actor_and_rides_out_a_dropped_link(tmp_path):
+    """The whole loop on the emulated vehicle: sim camera rendering from the MAVLink-reported pose."""
+    import threading
+
+    from ppacap import topics
+    from ppacap.artifact import ArtifactReader
+    from ppacap.flight import FlightParams, FlyDrone, run_flight
+    from ppacap.sim.camera import CameraPreset
+    from ppacap.sim.world import SimCamera, follow_setpoint
+
+    port = free_port()
+    params = FlightParams(
+        duration_s=8.0, camera_preset=CameraPreset.D435_424, drone=FlyDrone.MAVLINK, connect=f"udpin:127.0.0.1:{port}",
+        link_timeout_s=1.5, mesh_rate_hz=0.0,
+    )  # fmt: skip
+    camera = SimCamera(params.camera_preset.spec(), scenario=params.scenario, duration_s=params.duration_s, speed_mps=params.speed_mps,
+                       shape=params.body_shape(), seed=params.seed, mesh_rate_hz=0.0, realtime=True)  # fmt: skip
+    start = follow_setpoint(camera.first_frame(), 0.0, params.follow())  # the operator brings it there, facing the actor
+    view = start.look_at_m - start.position_m
+    yaw_ned = frames.ned_yaw_from_world(math.atan2(view[1], view[0]))
+    with VehicleEmulator(
+        port, autopilot=Autopilot.ARDUPILOT, position_ned_m=tuple(frames.ned_from_world_point(start.position_m)), yaw_ned_rad=yaw_ned
+    ) as vehicle:
+        def drop_once_engaged() -> None:
+            if wait_until(lambda: vehicle.mode == "GUIDED", 20.0):
+                time.sleep(1.5)
+                vehicle.drop_link(2.0)
+
+        dropper = threading.Thread(target=drop_once_engaged)
+        dropper.start()
+        summary = run_flight(params, tmp_path / "flight.mcap", camera=camera)
+        dropper.join()
+    assert summary.frames == camera.frame_count and summary.actor_in_view >= 0.9
+    assert summary.min_distance_m >= params.safe_radius_m - 0.3
+    reader = ArtifactReader(tmp_path / "flight.mcap")
+    steps, logs, sources = [], [], set()
+    for raw in reader.messages([topics.LOOP_STEP, topics.LOG, topics.DRONE_STATE]):
+        message = raw.decode()
+        if raw.topic == topics.LOOP_STEP:
+            steps.append(message.action)
+        elif raw.topic == topics.LOG:
+            logs.append(message.message)
+        else:
+            sources.add(message.source.name)
+    assert not reader.report.truncated and sources == {"MAVLINK"}
+    text = " | ".join(logs)
+    assert "vehicle in GUIDED: commanding" in text and "heartbeat lost" in text and "link back, vehicle in GUIDED" in text
+    first_silent, last_silent = steps.index("silent"), len(steps) - 1 - steps[::-1].index("silent")
+    assert "fly" in steps[:first_silent] and steps[last_silent + 1 :].count("fly") >= 15, "flying did not resume after the link came back"
