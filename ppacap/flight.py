@@ -33,13 +33,14 @@ from ppacap.errors import PpacapError
 from ppacap.frames import Frame
 from ppacap.live import LiveLoop, StepResult, percentiles_ms, step_message
 from ppacap.mavlink.link import Engage
+from ppacap.planning.ppa import Objective
 from ppacap.messages import Message
 from ppacap.messages.foxglove import FrameTransforms, Log, Time
 from ppacap.stages.perception import DetectBackend
 from ppacap.safety import Action
 from ppacap.sim.body import BodyShape
-from ppacap.sim.camera import CameraPreset, CameraSpec
-from ppacap.sim.drone import DroneBackend, DroneLimits, Setpoint, SimDrone, drone_from_camera
+from ppacap.sim.camera import CameraPreset
+from ppacap.sim.drone import DroneBackend, Setpoint, SimDrone, drone_from_camera
 from ppacap.sim.path import Scenario
 from ppacap.sim.world import FollowParams, SimCamera, follow_setpoint
 from ppacap.stage import Params
@@ -94,6 +95,9 @@ class FlightParams(Params):
     compression: Compression = Field(Compression.NONE, description="Chunk compression (none is cheapest while recording)")
     planner: FlyPlanner = Field(FlyPlanner.PPA_CUBOID, description="The live loop's planner (ppa-cuboid, greedy, none) or follow (scripted, sim camera only)")
     safe_radius_m: float = Field(3.5, gt=0.0, description="Safety radius around the tracked actor (the planner keeps 0.5 m more)")
+    objective: Objective = Field(Objective.FRONT_COS, description="ppa-cuboid: the PPA term (front-cos, abs-cos or pixel-density)")
+    max_step_m: float = Field(1.0, gt=0.0, le=5.0, description="T: the longest planned move per frame, also the safety module's step limit")
+    actor_height_m: float = Field(1.7, gt=0.3, le=2.5, description="Actor height for the planner's cuboid")
     drone: FlyDrone = Field(FlyDrone.SIM, description="sim (built in) or mavlink (PX4 / ArduPilot at --connect)")
     connect: str = Field("udpin:0.0.0.0:14540", description="mavlink: pymavlink connection (udpin:HOST:PORT listens, as for PX4's offboard port; tcp:HOST:PORT; /dev/ttyACM0,57600)")
     signing_key: Path | None = Field(None, description="mavlink: MAVLink 2 signing key file (64 hex digits); unsigned traffic is then refused")
@@ -109,6 +113,7 @@ class FlightParams(Params):
     geofence_m: float = Field(100.0, gt=0.0, description="Geofence: a square of this half-width around the world origin")
     min_altitude_m: float = Field(1.0, ge=0.0, description="Lowest allowed setpoint altitude")
     max_altitude_m: float = Field(20.0, gt=0.0, description="Highest allowed setpoint altitude")
+    max_speed_mps: float = Field(3.0, gt=0.0, le=15.0, description="Fastest allowed motion of the setpoint (the safety module's speed limit)")
 
     def body_shape(self) -> BodyShape:
         return BodyShape(
@@ -135,6 +140,8 @@ class FlightParams(Params):
 
 @dataclass
 class FlightSummary:
+    """What ``run_flight`` reports at the end (the recording holds the details)."""
+
     path: Path
     frames: int
     flight_s: float
@@ -215,22 +222,22 @@ def _stop_on_signals() -> Iterator[_StopFlag]:
             signal.signal(signum, old)
 
 
-def live_loop(params: FlightParams, spec: CameraSpec) -> LiveLoop:
+def live_loop(params: FlightParams) -> LiveLoop:
     """The live loop of a flight: its planner, the safety module's limits and the detector."""
     from ppacap.planning.planners import Planner
     from ppacap.safety import SafetyParams
     from ppacap.stages.perception import DetectParams
     from ppacap.stages.plan import ActorSource, PlanStageParams
 
-    limits = DroneLimits()
     plan = PlanStageParams(
-        planner=Planner(params.planner.value), actor=ActorSource.TRACK, safe_radius_m=params.safe_radius_m + PLAN_MARGIN_M,
-        min_altitude_m=params.min_altitude_m, camera_preset=params.camera_preset,
+        planner=Planner(params.planner.value), objective=params.objective, actor=ActorSource.TRACK,
+        safe_radius_m=params.safe_radius_m + PLAN_MARGIN_M, max_step_m=params.max_step_m, min_altitude_m=params.min_altitude_m,
+        actor_height_m=params.actor_height_m, camera_preset=params.camera_preset,
     )  # fmt: skip
     fence = (-params.geofence_m, params.geofence_m)
     safety = SafetyParams(
         fence_x_m=fence, fence_y_m=fence, min_altitude_m=params.min_altitude_m, max_altitude_m=params.max_altitude_m,
-        safe_radius_m=params.safe_radius_m, max_speed_mps=limits.max_speed_mps, max_step_m=1.0,
+        safe_radius_m=params.safe_radius_m, max_speed_mps=params.max_speed_mps, max_step_m=params.max_step_m,
         frame_timeout_s=params.frame_timeout_s,
     )  # fmt: skip
     detect = DetectParams(backend=params.detector, model=params.detector_model, seed=params.seed)
@@ -297,18 +304,16 @@ def run_flight(
     config = params.model_dump_json()
     generator = "ppacap fly (simulator)" if params.drone is FlyDrone.SIM and params.camera is FlyCamera.SIM else f"ppacap fly (drone {params.drone.value}, camera {params.camera.value})"
     metadata = {"generator": generator, "params": config}
-    with (
-        RecordingWriter(out, compression=params.compression, metadata=metadata) as writer, _Recorder() as recorder,
-        _stop_on_signals() as stop, ExitStack() as backends,
-    ):  # fmt: skip
-        loop = live_loop(params, params.camera_preset.spec()) if params.planner is not FlyPlanner.FOLLOW else None
+    with RecordingWriter(out, compression=params.compression, metadata=metadata) as writer, _Recorder() as recorder, ExitStack() as backends:
+        loop = live_loop(params) if params.planner is not FlyPlanner.FOLLOW else None
         if params.drone is FlyDrone.MAVLINK:
             drone = backends.enter_context(closing(_open_mavlink(params)))
             camera = backends.enter_context(closing(camera or _open_camera(params, realtime=realtime)))
         else:
             camera = backends.enter_context(closing(camera or _open_camera(params, realtime=realtime)))
             drone = backends.enter_context(closing(_sim_drone(params, camera)))
-        return _fly(params, out, writer, recorder, camera, drone, loop, stop, on_progress=on_progress)
+        with _stop_on_signals() as stop:  # before this, Ctrl-C interrupts (waiting for a vehicle, loading models)
+            return _fly(params, out, writer, recorder, camera, drone, loop, stop, on_progress=on_progress)
 
 
 def _log(stamp_ns: int, text: str, name: str = "ppacap.fly") -> Log:

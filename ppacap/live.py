@@ -16,6 +16,7 @@ from ppacap.frames import Frame
 from ppacap.messages.foxglove import Vector3
 from ppacap.messages.ppacap import ActorTrack, LoopStep, PlanStatus, TrackStatus, ViewPlan
 from ppacap.perception.track import TrackParams
+from ppacap.planning.planners import warm_up
 from ppacap.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe
 from ppacap.stage import Envelope
 from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
@@ -60,6 +61,7 @@ class LiveLoop:
             TRACK.processor(track or TrackParams()),
             PLAN.processor(plan),
         ]
+        warm_up(plan)
 
     def step(self, frame: Frame, *, current_m: np.ndarray, dt_s: float, link_alive: bool = True) -> StepResult:
         """Run the chain on a complete frame and check the planned view."""

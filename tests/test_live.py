@@ -64,3 +64,29 @@ def test_latency_is_recorded_and_reported(live_flight):
     assert summary.latency_p99_ms >= summary.latency_p50_ms > 0
     logs = [r.decode().message for r in ArtifactReader(path).messages([topics.LOG])]
     assert any("p99" in line for line in logs)
+
+
+def test_a_camera_that_stops_delivering_makes_the_loop_hold(tmp_path, body):
+    """No frame for --frame-timeout-s: the failsafe holds the drone and the turn is recorded."""
+    import time as clock
+
+    from ppacap.sim.world import SimCamera
+
+    class Stalling(SimCamera):
+        def wait(self, timeout_s):
+            if 10 <= self.index < 13 and not getattr(self, "_stalled", False):
+                self._stalled = True
+                clock.sleep(timeout_s)
+                return None
+            self._stalled = False
+            return super().wait(timeout_s)
+
+    params = FlightParams(duration_s=2.0, camera_preset=CameraPreset.D435_424, frame_timeout_s=0.05, mesh_rate_hz=0.0)
+    camera = Stalling(params.camera_preset.spec(), scenario=params.scenario, duration_s=params.duration_s, speed_mps=params.speed_mps,
+                      shape=params.body_shape(), seed=params.seed, mesh_rate_hz=0.0)  # fmt: skip
+    summary = run_flight(params, tmp_path / "stalled.mcap", camera=camera)
+    assert summary.frames == camera.frame_count
+    steps = [raw.decode() for raw in ArtifactReader(tmp_path / "stalled.mcap").messages([topics.LOOP_STEP])]
+    holds = [step for step in steps if step.reasons == ["no camera frame"]]
+    assert len(holds) == 3 and all(step.action == "hold" for step in holds)
+    assert len(steps) == summary.frames + 3 and steps[-1].action == "fly"

@@ -15,7 +15,7 @@ from ppacap.errors import PpacapError
 from ppacap.mavlink import frames
 from ppacap.mavlink.emulator import Autopilot, VehicleEmulator
 from ppacap.mavlink.link import Engage, LinkState, MavlinkDrone, load_signing_key, mavutil_module
-from ppacap.sim.drone import Setpoint
+from ppacap.sim.drone import DroneBackend, Setpoint
 
 KEY = bytes(range(32))
 
@@ -97,9 +97,10 @@ def test_setpoints_stream_engage_the_right_mode_and_are_followed_in_the_world_fr
     with VehicleEmulator(port, autopilot=autopilot, position_ned_m=(0.0, 0.0, -2.0)) as vehicle:
         with MavlinkDrone(f"udpin:127.0.0.1:{port}", heartbeat_timeout_s=5.0) as drone:
             drone.wait_for_position(2.0)
+            assert isinstance(drone, DroneBackend)
             assert np.allclose(drone.position_m, [0.0, 0.0, 2.0])
             drone.send_setpoint(Setpoint(position_m=np.array([3.0, 1.0, 2.5]), look_at_m=np.array([3.0, 11.0, 1.0])))
-            assert wait_until(lambda: drone.state_name is LinkState.COMMANDING)
+            assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
             assert vehicle.mode == vehicle.offboard_mode
             # the mode table came from the heartbeat: ArduCopter GUIDED is 4 (not PX4's OFFBOARD number)
             expected = (29.0, 6.0) if autopilot is Autopilot.PX4 else (1.0, 4.0)
@@ -119,10 +120,10 @@ def test_setpoints_stream_at_least_10_hz_before_and_while_engaged():
         drone.hold()
         time.sleep(2.0)
         before = vehicle.setpoints_accepted
-        assert drone.state_name is LinkState.STREAMING and vehicle.mode == "POSCTL" and vehicle.mode_requests == []
+        assert drone.link_state is LinkState.STREAMING and vehicle.mode == "POSCTL" and vehicle.mode_requests == []
         assert before >= 2.0 * 10
         vehicle.set_mode("OFFBOARD")  # the operator engages
-        assert wait_until(lambda: drone.state_name is LinkState.COMMANDING)
+        assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
         time.sleep(1.0)
         assert vehicle.setpoints_accepted - before >= 10
 
@@ -133,22 +134,22 @@ def test_a_dropped_link_stops_commanding_and_px4_needs_the_operator_to_resume():
         with MavlinkDrone(f"udpin:127.0.0.1:{port}", link_timeout_s=1.5) as drone:
             drone.wait_for_position(2.0)
             drone.hold()
-            assert wait_until(lambda: drone.state_name is LinkState.COMMANDING)
+            assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
             vehicle.drop_link(3.0)
-            assert wait_until(lambda: drone.state_name is LinkState.LOST, 2.0)
+            assert wait_until(lambda: drone.link_state is LinkState.LOST, 2.0)
             sent = drone.setpoints_sent
             time.sleep(1.0)
             assert drone.setpoints_sent == sent, "setpoints sent while the link was lost"
             assert wait_until(lambda: drone.link_alive, 4.0)
             time.sleep(0.5)
             # PX4 fell back to Hold (offboard loss); ppacap streams but never re-engages on its own
-            assert vehicle.mode == "LOITER" and drone.state_name is LinkState.STREAMING
+            assert vehicle.mode == "LOITER" and drone.link_state is LinkState.STREAMING
             assert len(vehicle.mode_requests) == 1
             events = " | ".join(drone.events())
             assert "heartbeat lost" in events and "waiting for the operator to select OFFBOARD" in events
             drone.send_setpoint(Setpoint(position_m=np.array([2.0, 0.0, 2.0]), look_at_m=np.array([10.0, 0.0, 1.0])))
             vehicle.set_mode("OFFBOARD")
-            assert wait_until(lambda: drone.state_name is LinkState.COMMANDING)
+            assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
             assert wait_until(lambda: np.allclose(drone.position_m, [2.0, 0.0, 2.0], atol=0.05))
 
 
@@ -158,7 +159,7 @@ def test_signing_refuses_a_spoofed_unsigned_setpoint_and_a_wrong_key():
         with MavlinkDrone(f"udpin:127.0.0.1:{port}", signing_key=KEY) as drone:
             drone.wait_for_position(2.0)
             drone.hold()
-            assert wait_until(lambda: drone.state_name is LinkState.COMMANDING)
+            assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
             accepted = vehicle.setpoints_accepted
             spoofer = mavutil_module().mavlink_connection(f"udpout:127.0.0.1:{vehicle.local_port}", source_system=255, source_component=1)
             rejected = vehicle.signing_rejected
@@ -224,3 +225,14 @@ def test_fly_over_mavlink_follows_the_actor_and_rides_out_a_dropped_link(tmp_pat
     assert "vehicle in GUIDED: commanding" in text and "heartbeat lost" in text and "link back, vehicle in GUIDED" in text
     first_silent, last_silent = steps.index("silent"), len(steps) - 1 - steps[::-1].index("silent")
     assert "fly" in steps[:first_silent] and steps[last_silent + 1 :].count("fly") >= 15, "flying did not resume after the link came back"
+
+
+def test_fly_command_errors_are_one_clean_line(tmp_path):
+    from test_cli import assert_clean_error, ppacap
+
+    out = str(tmp_path / "x.mcap")
+    assert_clean_error(ppacap("fly", "--drone", "mavlink", "--connect", f"udpin:127.0.0.1:{free_port()}", "--heartbeat-timeout-s", "0.5", "-o", out), "no heartbeat from a vehicle")
+    assert_clean_error(ppacap("fly", "--camera", "realsense", "-o", out), "needs --drone mavlink")
+    assert_clean_error(ppacap("fly", "--drone", "mavlink", "--camera", "realsense", "-o", out), "--detector onnx")
+    assert_clean_error(ppacap("fly", "--drone", "mavlink", "--signing-key", str(tmp_path / "none.key"), "-o", out), "cannot read the signing key")
+    assert_clean_error(ppacap("fly", "--drone", "mavlink", "--connect", "nonsense:1:2:3", "--heartbeat-timeout-s", "0.5", "-o", out), "nonsense")

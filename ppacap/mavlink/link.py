@@ -119,7 +119,7 @@ class MavlinkDrone:
         self.gimbal_pitch_rad = 0.0
         """The commanded camera pitch below the horizon (the gimbal's own report is not read)."""
         self.mode = ""
-        self.state_name = LinkState.STREAMING
+        self.link_state = LinkState.STREAMING
         self._engaged_once = False
         self.setpoints_sent = 0
         self._stream_start_s: float | None = None
@@ -163,7 +163,7 @@ class MavlinkDrone:
 
     @property
     def link_alive(self) -> bool:
-        return self.state_name is not LinkState.LOST
+        return self.link_state is not LinkState.LOST
 
     def world_from_drone(self) -> np.ndarray:
         """4x4 pose from the latest LOCAL_POSITION_NED and ATTITUDE."""
@@ -202,7 +202,7 @@ class MavlinkDrone:
         """Hold for ``hold_s``, hand a commanded vehicle to LOITER, stop the I/O thread and close the link."""
         if not self._stop.is_set():
             self.hold()
-            if self.state_name is LinkState.COMMANDING:
+            if self.link_state is LinkState.COMMANDING:
                 time.sleep(hold_s)
                 self._set_mode("LOITER")
                 self._note("closing: vehicle handed to LOITER")
@@ -285,7 +285,7 @@ class MavlinkDrone:
         """The link state machine: lost on missing heartbeats, commanding only in OFFBOARD / GUIDED."""
         offboard = self._offboard_mode()
         alive = now - self._last_heartbeat_s < self._link_timeout_s
-        state = self.state_name
+        state = self.link_state
         if not alive:
             if state is not LinkState.LOST:
                 self._note(f"heartbeat lost for {self._link_timeout_s:.1f} s: setpoints stopped")
@@ -299,7 +299,7 @@ class MavlinkDrone:
                 self._note(f"vehicle in {offboard}: commanding")
             elif state is LinkState.COMMANDING and new is LinkState.STREAMING:
                 self._note(f"vehicle left {offboard} for {self.mode}: streaming only until {offboard} is selected again")
-        self.state_name = new
+        self.link_state = new
         if new is LinkState.STREAMING and self.engage is Engage.AUTO and not self._engaged_once:
             if self._stream_start_s is not None and now - self._stream_start_s >= 1.0:
                 self._engaged_once = True
@@ -336,6 +336,6 @@ class MavlinkDrone:
                 next_heartbeat = now + 1.0
             self._update_link(now)
             if now >= next_setpoint:
-                if self.state_name is not LinkState.LOST:
+                if self.link_state is not LinkState.LOST:
                     self._send(now)
                 next_setpoint = max(next_setpoint + self._setpoint_period_s, now)

@@ -208,6 +208,11 @@ def fibonacci_directions(count: int) -> np.ndarray:
     return np.stack([r * np.cos(azimuth), r * np.sin(azimuth), z], axis=1)
 
 
+def warm_up(params: PlanParams) -> None:
+    """Plan once for a standing actor, so numba loads (or compiles) the kernels now, not on the first live frame (about 0.6 s)."""
+    plan_view(np.array([6.0, 0.0, 2.0]), ActorModel(ActorPose(0.0, 0.0, 0.0)), params)
+
+
 def plan_view(drone_m: np.ndarray, actor: ActorModel, params: PlanParams, *, camera: CameraSpec | None = None) -> PlanResult:
     """The next view for a camera at ``drone_m`` (3,), world frame.
 
