@@ -90,7 +90,6 @@ class LiveLoop:
         self._previous = checked.setpoint_m
         return StepResult(action, checked.setpoint_m, _look_at(plan), checked.verdict, checked.reasons, outputs)
 
-
     def idle(self, now_ns: int, *, link_alive: bool = True) -> StepResult:
         """A turn without a camera frame: silent with the link down, a hold once frames are overdue."""
         action, why = failsafe(now_ns, track_status=TrackStatus.TRACKING, last_frame_ns=self._last_frame_ns, link_alive=link_alive, params=self.safety)

@@ -1,8 +1,9 @@
 """open3d, importable also where the system library libusb-1.0 is missing.
 
-open3d's Linux wheel links against libusb-1.0.so.0 and fails to import without it. When the
-system has no such library, the copy shipped by the PyPI package ``libusb-package`` is loaded
-with RTLD_GLOBAL first, which satisfies open3d's dependency. Import open3d only through here.
+open3d's Linux wheel links against libusb-1.0.so.0 and fails to import without it (so does
+pyrealsense2's). When the system has no such library, the copy shipped by the PyPI package
+``libusb-package`` is loaded with RTLD_GLOBAL first, which satisfies the dependency. Import
+open3d only through here, and call ``ensure_libusb`` before importing pyrealsense2.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ import sys
 from types import ModuleType
 
 
-def _ensure_libusb() -> None:
+def ensure_libusb() -> None:
+    """Make libusb-1.0 loadable for the libraries imported after this call."""
     if not sys.platform.startswith("linux"):
         return
     try:
@@ -27,7 +29,7 @@ def _ensure_libusb() -> None:
 @functools.cache
 def open3d() -> ModuleType:
     """The open3d module (imported on first use: it takes about a second)."""
-    _ensure_libusb()
+    ensure_libusb()
     import open3d as o3d
 
     return o3d

@@ -23,7 +23,7 @@ from ppacap.camera import CameraEnded, Capture
 from ppacap.errors import PpacapError
 from ppacap.images import color_message, depth_message
 from ppacap.messages.foxglove import CameraCalibration, Time
-from ppacap.o3d import _ensure_libusb
+from ppacap.o3d import ensure_libusb
 
 PLAYBACK_POLL_MS = 20
 """A recording is waited on in slices this long, so its end is noticed without waiting out the timeout."""
@@ -41,8 +41,8 @@ _COLOR_CHANNELS = {
 
 
 def _pyrealsense2() -> ModuleType:
-    """The pyrealsense2 module; it links against libusb-1.0, which ``_ensure_libusb`` provides."""
-    _ensure_libusb()
+    """The pyrealsense2 module; it links against libusb-1.0, which ``ensure_libusb`` provides."""
+    ensure_libusb()
     try:
         import pyrealsense2
     except ModuleNotFoundError as error:

@@ -98,8 +98,7 @@ class VehicleEmulator:
     @property
     def signing_rejected(self) -> int:
         """Packets the parser refused for a missing or wrong signature."""
-        signing = self._connection.mav.signing
-        return signing.badsig_count + signing.reject_count
+        return self._connection.mav.signing.reject_count
 
     @property
     def local_port(self) -> int:

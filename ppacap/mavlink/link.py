@@ -62,7 +62,7 @@ def load_signing_key(path: Path) -> bytes:
 
 
 def refuse_unsigned(_mav: object, _message_id: int) -> bool:
-    """Refuse every unsigned packet (pymavlink then counts it in ``signing.reject_count``)."""
+    """Refuse every packet without a valid signature (pymavlink counts them in ``signing.reject_count``)."""
     return False
 
 
@@ -127,6 +127,7 @@ class MavlinkDrone:
         self._last_heartbeat_s = time.monotonic()
         self._request_streams()
         self._stop = threading.Event()
+        self._fresh = threading.Event()
         self._thread = threading.Thread(target=self._run, name="ppacap-mavlink", daemon=True)
         self._thread.start()
 
@@ -147,12 +148,14 @@ class MavlinkDrone:
         with self._lock:
             self._desired = (frames.ned_from_world_point(position), frames.ned_yaw_from_world(yaw), pitch)
             self.gimbal_pitch_rad = pitch
+        self._fresh.set()  # the I/O thread sends it at once (within its 5 ms poll), not at the next stream tick
 
     def hold(self) -> None:
         """Stream the vehicle's own position and heading: stay where it is."""
         with self._lock:
             if self._position_ned_m is not None:
                 self._desired = (self._position_ned_m.copy(), self._attitude_rad[2], self.gimbal_pitch_rad)
+        self._fresh.set()
 
     def advance(self, dt_s: float) -> None:
         """Nothing to integrate: a real vehicle moves on the wall clock."""
@@ -237,7 +240,7 @@ class MavlinkDrone:
             self._vehicle_type = message.type
             self.mode = self._mavutil.mode_string_v10(message)
             return
-        rejected = self._connection.mav.signing.badsig_count + self._connection.mav.signing.reject_count
+        rejected = self._connection.mav.signing.reject_count
         hint = f"; {rejected} packets had no valid signature (check --signing-key)" if signed and rejected else ""
         self._connection.close()
         raise PpacapError(f"no heartbeat from a vehicle on {self.url} within {timeout_s:g} s{hint}")
@@ -335,7 +338,8 @@ class MavlinkDrone:
                 self._connection.mav.heartbeat_send(self._mavlink.MAV_TYPE_ONBOARD_CONTROLLER, self._mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
                 next_heartbeat = now + 1.0
             self._update_link(now)
-            if now >= next_setpoint:
+            if now >= next_setpoint or self._fresh.is_set():
+                self._fresh.clear()
                 if self.link_state is not LinkState.LOST:
                     self._send(now)
-                next_setpoint = max(next_setpoint + self._setpoint_period_s, now)
+                next_setpoint = now + self._setpoint_period_s
