@@ -2,7 +2,8 @@
 
 Built from the same stage processors as the offline commands: each gets the frame (the
 messages of one instant) and adds what it produces to it for the next. The safety module then
-decides what the drone may be sent. The loop itself keeps only the last setpoint (for the safety module's speed limit).
+decides what the drone may be sent. The loop itself keeps only the last setpoint (for the safety
+module's speed limit) and the last frame's time (for the frame-timeout failsafe).
 """
 
 from __future__ import annotations

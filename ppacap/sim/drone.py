@@ -114,7 +114,11 @@ class SimDrone:
         self._setpoint = setpoint
 
     def hold(self) -> None:
-        look_at = self._setpoint.look_at_m if self._setpoint is not None else self.world_from_camera()[:3, 3] + self.world_from_camera()[:3, 2]
+        if self._setpoint is not None:
+            look_at = self._setpoint.look_at_m
+        else:  # a point straight ahead of the camera
+            world_from_camera = self.world_from_camera()
+            look_at = world_from_camera[:3, 3] + world_from_camera[:3, 2]
         self._setpoint = Setpoint(position_m=self.position_m.copy(), look_at_m=look_at)
 
     def events(self) -> list[str]:
