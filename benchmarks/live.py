@@ -28,7 +28,9 @@ def latencies_ms(planner: FlyPlanner, duration_s: float, directory: Path) -> lis
     out = []
     for seed, scenario in enumerate((Scenario.LINE, Scenario.CIRCLE, Scenario.WAYPOINTS)):
         path = directory / f"{planner.value}-{scenario.value}.mcap"
-        run_flight(FlightParams(duration_s=duration_s, scenario=scenario, seed=seed, planner=planner, mesh_rate_hz=0.0), path, realtime=True)
+        run_flight(
+            FlightParams(duration_s=duration_s, scenario=scenario, seed=seed, planner=planner, mesh_rate_hz=0.0), path, realtime=True
+        )
         out += [raw.decode().latency_ms for raw in ArtifactReader(path).messages([topics.LOOP_STEP])]
     return out
 
@@ -41,7 +43,12 @@ def main() -> None:
         for planner, name in ((FlyPlanner.PPA_CUBOID, "live.ppa_cuboid"), (FlyPlanner.NONE, "live.baseline_no_planning")):
             values = np.asarray(latencies_ms(planner, args.duration, Path(tmp)))
             p50, p99 = np.percentile(values, [50, 99])
-            for suffix, value, unit in (("p50", p50, "ms"), ("p99", p99, "ms"), ("max", values.max(), "ms"), ("frames", len(values), "frames")):
+            for suffix, value, unit in (
+                ("p50", p50, "ms"),
+                ("p99", p99, "ms"),
+                ("max", values.max(), "ms"),
+                ("frames", len(values), "frames"),
+            ):
                 print(json.dumps({"bench": f"{name}_{suffix}", "value": round(float(value), 3), "unit": unit}), flush=True)
 
 

@@ -30,7 +30,7 @@ from ppacap.messages.foxglove import CameraCalibration
 from ppacap.messages.ppacap import ActorObservation, Detection, YawSource
 from ppacap.perception.heading import HeadingModel, bearing, features
 from ppacap.perception.localize import localize_box
-from ppacap.perception.track import TrackParams, Tracker
+from ppacap.perception.track import Tracker, TrackParams
 from ppacap.runner import run_stage
 from ppacap.stage import Envelope
 from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
@@ -50,7 +50,11 @@ def main() -> None:
         detections = Path(directory) / "det.mcap"
         run_stage(DETECT, DetectParams(), [EXAMPLE], detections, cache=CacheStore(Path(directory) / "c"))
         wanted = [topics.DETECTION, topics.CALIBRATION, topics.TF, topics.DRONE_STATE]
-        envelopes = [Envelope.of(raw.topic, raw.decode(), raw.log_time_ns) for path in (EXAMPLE, detections) for raw in ArtifactReader(path).messages(wanted)]
+        envelopes = [
+            Envelope.of(raw.topic, raw.decode(), raw.log_time_ns)
+            for path in (EXAMPLE, detections)
+            for raw in ArtifactReader(path).messages(wanted)
+        ]
     envelopes.sort(key=lambda e: e.stamp_ns)
     grouper, frames = FrameGrouper(), []
     for envelope in envelopes:
@@ -61,7 +65,9 @@ def main() -> None:
 
     staged, plain = [], []
     for _ in range(args.repeats):
-        localize, heading, track = (stage.processor(p) for stage, p in ((LOCALIZE, LocalizeParams()), (HEADING, HeadingParams()), (TRACK, TrackParams())))
+        localize, heading, track = (
+            stage.processor(p) for stage, p in ((LOCALIZE, LocalizeParams()), (HEADING, HeadingParams()), (TRACK, TrackParams()))
+        )
         start = time.perf_counter()
         for envelope in envelopes:
             observed = list(localize.process(envelope))

@@ -76,10 +76,10 @@ def fixed_schedule(start: np.ndarray, patches: Patches, pose: ActorPose, objecti
 
 def measure(name: str, patches: Patches, pose: ActorPose, positions: np.ndarray, objective: Objective, unit: str) -> None:
     scale = 1e6 if unit == "us" else 1e3
-    kwargs = dict(
-        look_at_m=pose.look_at_m, anchor_m=pose.ground_m, safe_radius_m=RADIUS_M, min_altitude_m=FLOOR_M,
-        max_step_m=STEP_M, min_sub_step_m=SUB_STEP_M, objective=objective,
-    )  # fmt: skip
+    kwargs = {
+        "look_at_m": pose.look_at_m, "anchor_m": pose.ground_m, "safe_radius_m": RADIUS_M, "min_altitude_m": FLOOR_M,
+        "max_step_m": STEP_M, "min_sub_step_m": SUB_STEP_M, "objective": objective,
+    }  # fmt: skip
     local_vp_step(positions[0], patches, **kwargs)  # compile or load the kernels
     adaptive, fixed, gains, evaluations = [], [], [], []
     for start in positions:

@@ -27,10 +27,10 @@ from ppacap import topics
 from ppacap.artifact import ArtifactReader
 from ppacap.cache import CacheStore
 from ppacap.evaluation import TruthScorer, score_windows
+from ppacap.flight import FlightParams, FlyPlanner, run_flight
 from ppacap.reconstruct import ReconstructParams, Registration
 from ppacap.runner import CachePolicy, run_stage
 from ppacap.sim.camera import CameraPreset
-from ppacap.flight import FlightParams, FlyPlanner, run_flight
 from ppacap.stages.reconstruct import RECONSTRUCT
 from ppacap.stages.trim import TRIM, TrimParams
 

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ppacap.flight import FlightParams, FlyPlanner, run_flight
 from ppacap.sim.actor import Actor
 from ppacap.sim.body import BodyModel, anny_model
 from ppacap.sim.camera import CameraPreset, render
-from ppacap.flight import FlightParams, FlyPlanner, run_flight
 from ppacap.sim.path import ActorPath, Scenario
 from ppacap.transforms import look_at_rotation, make_transform
 
@@ -37,7 +37,14 @@ def render_only_ms(frames: int = 60) -> float:
     for frame in poses:
         centre = frame.world_from_actor[:3, 3]
         eye = centre + np.array([-4.0, 0.0, 2.0])
-        render(spec, make_transform(look_at_rotation(eye, centre + [0, 0, 1.0]), eye), frame.vertices_m, body.triangles, body.vertex_colors, rays_camera=rays)
+        render(
+            spec,
+            make_transform(look_at_rotation(eye, centre + [0, 0, 1.0]), eye),
+            frame.vertices_m,
+            body.triangles,
+            body.vertex_colors,
+            rays_camera=rays,
+        )
     return (time.perf_counter() - start) / frames * 1000
 
 

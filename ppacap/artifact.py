@@ -22,7 +22,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Self
 
 import lz4.frame
 import zstandard
@@ -110,7 +110,7 @@ class RecordingWriter:
     ) -> None:
         self._owns_stream = not hasattr(path, "write")
         try:
-            self._stream: BinaryIO = open(path, "wb") if self._owns_stream else path  # type: ignore[arg-type, assignment]
+            self._stream: BinaryIO = open(path, "wb") if self._owns_stream else path  # type: ignore[arg-type, assignment]  # noqa: SIM115 (the writer owns the file until close())
         except OSError as exc:
             raise ArtifactError(f"{path}: cannot write: {exc.strerror}") from None
         self._compression = Compression(compression)
@@ -136,7 +136,7 @@ class RecordingWriter:
             self._metadata_indexes.append(MetadataIndex(offset=offset, length=self._stream.tell() - offset, name=PROFILE))
         self._stream.flush()
 
-    def __enter__(self) -> RecordingWriter:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
@@ -162,9 +162,7 @@ class RecordingWriter:
             self._schemas[schema_name] = schema
         channel = self._channels.get(topic)
         if channel is None:
-            channel = Channel(
-                id=len(self._channels) + 1, topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=schema.id, metadata={}
-            )
+            channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=schema.id, metadata={})
             self._channels[topic] = channel
         elif channel.schema_id != schema.id:
             raise ValueError(f"topic {topic!r} already carries another schema than {schema_name}")
@@ -202,9 +200,7 @@ class RecordingWriter:
         channel = self._channel(topic, schema_name, schema_data)
         index = self._chunk_indexes_by_channel.setdefault(channel.id, MessageIndex(channel_id=channel.id, records=[]))
         index.records.append((log_time_ns, self._chunk.count))
-        McapMessage(channel_id=channel.id, sequence=0, log_time=log_time_ns, publish_time=log_time_ns, data=data).write(
-            self._chunk
-        )
+        McapMessage(channel_id=channel.id, sequence=0, log_time=log_time_ns, publish_time=log_time_ns, data=data).write(self._chunk)
         self.message_count += 1
         self._message_counts[channel.id] = self._message_counts.get(channel.id, 0) + 1
         self._start_ns = log_time_ns if self._start_ns is None else min(self._start_ns, log_time_ns)

@@ -98,7 +98,9 @@ def trajectories(flight: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray
     return np.array(drone).reshape(-1, 2), np.array(actor).reshape(-1, 2)
 
 
-def score_frames(flight: str | os.PathLike[str], scorer: TruthScorer, *, every_n: int = 1, on_progress: ProgressCallback | None = None) -> list[ViewScore]:
+def score_frames(
+    flight: str | os.PathLike[str], scorer: TruthScorer, *, every_n: int = 1, on_progress: ProgressCallback | None = None
+) -> list[ViewScore]:
     """Scores of the actor points of every ``every_n``-th recorded frame (depth + mask + pose)."""
     reader = ArtifactReader(flight)
     wanted = [topics.DEPTH, topics.MASK, topics.CALIBRATION, topics.TF, topics.DRONE_STATE]
@@ -171,7 +173,9 @@ class TrackingScore:
         return asdict(self)
 
 
-def _errors(truth: dict[int, tuple[float, float, float]], estimates: list[tuple[int, float, float, float | None]]) -> tuple[float, float, int]:
+def _errors(
+    truth: dict[int, tuple[float, float, float]], estimates: list[tuple[int, float, float, float | None]]
+) -> tuple[float, float, int]:
     position = [math.hypot(x - truth[t][0], y - truth[t][1]) for t, x, y, _ in estimates if t in truth]
     yaw = [abs(math.degrees(math.remainder(v - truth[t][2], 2 * math.pi))) for t, _, _, v in estimates if t in truth and v is not None]
     rmse = math.sqrt(sum(p * p for p in position) / len(position)) if position else math.nan
@@ -193,10 +197,10 @@ def evaluate_tracking(
     import tempfile
 
     from ppacap.cache import CacheStore
+    from ppacap.flight import FlightParams, FlyPlanner, run_flight
     from ppacap.messages.ppacap import YawSource
     from ppacap.perception.track import TrackParams
     from ppacap.runner import run_stage
-    from ppacap.flight import FlightParams, FlyPlanner, run_flight
     from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
     from ppacap.transforms import transform_from_pose, yaw_from_matrix
 
@@ -226,7 +230,10 @@ def evaluate_tracking(
                 (o.stamp_ns, o.x_m, o.y_m, o.yaw_rad if o.yaw_source is not YawSource.NONE else None)
                 for o in (raw.decode() for raw in ArtifactReader(head).messages([topics.ACTOR_OBSERVATION]))
             ]
-            tracks = [(t.stamp_ns, t.state[0], t.state[1], t.state[2]) for t in (raw.decode() for raw in ArtifactReader(track).messages([topics.ACTOR_TRACK]))]
+            tracks = [
+                (t.stamp_ns, t.state[0], t.state[1], t.state[2])
+                for t in (raw.decode() for raw in ArtifactReader(track).messages([topics.ACTOR_TRACK]))
+            ]
             for source, estimates in (("observation", observations), ("track", tracks)):
                 rmse, mae, yaw_frames = _errors(truth, estimates)
                 scores.append(TrackingScore(scenario, body, source, len(estimates), rmse, mae, yaw_frames))

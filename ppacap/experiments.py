@@ -99,7 +99,7 @@ class World:
             "coverage": float(covered.mean()),
             "pixels_per_triangle": float(counts[covered].mean()) if covered.any() else 0.0,
             "cd_mm": chamfer_mm(points_m, self.samples),
-            "points": int(len(points_m)),
+            "points": len(points_m),
         }
 
 
@@ -227,7 +227,8 @@ def run_cells(
             finished(index, planner_cell(cell))
     else:
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed as completed
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import as_completed as completed
 
         # Forked workers would inherit warp's and torch's threads; spawn starts them clean.
         with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
@@ -256,8 +257,12 @@ def markdown_table(summary: list[dict]) -> str:
     planners = [p.value for p in Planner if any(s["planner"] == p.value for s in summary)]
     lookup = {(s["planner"], s["noise"]): s for s in summary}
     lines = ["| metric | " + " | ".join(planners) + " |", "| --- |" + " --- |" * len(planners)]
-    for label, key, noise in (("Coverage [%]", "coverage_pct", False), ("CD [mm]", "cd_mm", False), ("Coverage (noise) [%]", "coverage_pct", True), ("CD (noise) [mm]", "cd_mm", True)):
+    for label, key, noise in (
+        ("Coverage [%]", "coverage_pct", False),
+        ("CD [mm]", "cd_mm", False),
+        ("Coverage (noise) [%]", "coverage_pct", True),
+        ("CD (noise) [mm]", "cd_mm", True),
+    ):
         values = [f"{lookup[(p, noise)][key]:.2f}" if (p, noise) in lookup else "" for p in planners]
         lines.append(f"| {label} | " + " | ".join(values) + " |")
     return "\n".join(lines) + "\n"
-

@@ -21,7 +21,7 @@ from contextlib import ExitStack, closing, contextmanager
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 from pydantic import Field
@@ -33,10 +33,9 @@ from ppacap.errors import PpacapError
 from ppacap.frames import Frame
 from ppacap.live import LiveLoop, StepResult, percentiles_ms, step_message
 from ppacap.mavlink.link import Engage
-from ppacap.planning.ppa import Objective
 from ppacap.messages import Message
 from ppacap.messages.foxglove import FrameTransforms, Log, Time
-from ppacap.stages.perception import DetectBackend
+from ppacap.planning.ppa import Objective
 from ppacap.safety import Action
 from ppacap.sim.body import BodyShape
 from ppacap.sim.camera import CameraPreset
@@ -44,6 +43,7 @@ from ppacap.sim.drone import DroneBackend, Setpoint, SimDrone, drone_from_camera
 from ppacap.sim.path import Scenario
 from ppacap.sim.world import FollowParams, SimCamera, follow_setpoint
 from ppacap.stage import Params
+from ppacap.stages.perception import DetectBackend
 from ppacap.transforms import Transform
 
 PLAN_MARGIN_M = 0.5
@@ -79,7 +79,9 @@ class FlightParams(Params):
     duration_s: float = Field(10.0, gt=0.0, le=3600.0, description="Flight time (sim camera; a real camera flies until stopped)")
     scenario: Scenario = Field(Scenario.LINE, description="Actor path: line, circle, waypoints or stop-and-turn")
     seed: int = Field(0, ge=0, description="Seed of every random process (path, noise, textures, keypoint noise)")
-    camera_preset: CameraPreset = Field(CameraPreset.D435, description="d435 (640x480), d435-424x240 (both with stereo depth noise) or paper (1920x1080, exact depth)")
+    camera_preset: CameraPreset = Field(
+        CameraPreset.D435, description="d435 (640x480), d435-424x240 (both with stereo depth noise) or paper (1920x1080, exact depth)"
+    )
     speed_mps: float = Field(1.0, ge=0.0, le=1.5, description="Actor walking speed")
     follow_distance_m: float = Field(4.0, gt=0.5, description="Start (and follow planner): horizontal distance from the actor")
     follow_height_m: float = Field(2.0, gt=0.3, description="Start (and follow planner): drone altitude")
@@ -93,27 +95,46 @@ class FlightParams(Params):
     body_height: float = Field(0.5, ge=0.0, le=1.0, description="anny phenotype: height")
     body_proportions: float = Field(0.5, ge=0.0, le=1.0, description="anny phenotype: proportions")
     compression: Compression = Field(Compression.NONE, description="Chunk compression (none is cheapest while recording)")
-    planner: FlyPlanner = Field(FlyPlanner.PPA_CUBOID, description="The live loop's planner (ppa-cuboid, greedy, none) or follow (scripted, sim camera only)")
+    planner: FlyPlanner = Field(
+        FlyPlanner.PPA_CUBOID, description="The live loop's planner (ppa-cuboid, greedy, none) or follow (scripted, sim camera only)"
+    )
     safe_radius_m: float = Field(3.5, gt=0.0, description="Safety radius around the tracked actor (the planner keeps 0.5 m more)")
     objective: Objective = Field(Objective.FRONT_COS, description="ppa-cuboid: the PPA term (front-cos, abs-cos or pixel-density)")
     max_step_m: float = Field(1.0, gt=0.0, le=5.0, description="T: the longest planned move per frame, also the safety module's step limit")
     actor_height_m: float = Field(1.7, gt=0.3, le=2.5, description="Actor height for the planner's cuboid")
     drone: FlyDrone = Field(FlyDrone.SIM, description="sim (built in) or mavlink (PX4 / ArduPilot at --connect)")
-    connect: str = Field("udpin:0.0.0.0:14540", description="mavlink: pymavlink connection (udpin:HOST:PORT listens, as for PX4's offboard port; tcp:HOST:PORT; /dev/ttyACM0,57600)")
-    signing_key: Path | None = Field(None, description="mavlink: MAVLink 2 signing key file (64 hex digits); unsigned traffic is then refused")
-    engage: Engage = Field(Engage.AUTO, description="mavlink: auto (request OFFBOARD / GUIDED once) or operator (wait for the operator's switch)")
-    link_timeout_s: float = Field(2.5, gt=1.0, description="mavlink: stop commanding when no heartbeat came for this long (vehicles send them at 1 Hz)")
-    heartbeat_timeout_s: float = Field(10.0, gt=0.0, description="mavlink: give up when no vehicle heartbeat arrives within this at the start")
+    connect: str = Field(
+        "udpin:0.0.0.0:14540",
+        description="mavlink: pymavlink connection (udpin:HOST:PORT listens, as for PX4's offboard port; tcp:HOST:PORT; /dev/ttyACM0,57600)",
+    )
+    signing_key: Path | None = Field(
+        None, description="mavlink: MAVLink 2 signing key file (64 hex digits); unsigned traffic is then refused"
+    )
+    engage: Engage = Field(
+        Engage.AUTO, description="mavlink: auto (request OFFBOARD / GUIDED once) or operator (wait for the operator's switch)"
+    )
+    link_timeout_s: float = Field(
+        2.5, gt=1.0, description="mavlink: stop commanding when no heartbeat came for this long (vehicles send them at 1 Hz)"
+    )
+    heartbeat_timeout_s: float = Field(
+        10.0, gt=0.0, description="mavlink: give up when no vehicle heartbeat arrives within this at the start"
+    )
     camera: FlyCamera = Field(FlyCamera.SIM, description="sim (the simulated actor) or realsense")
-    realsense_bag: Path | None = Field(None, description="realsense: play this recording (.bag, or .db3 from SDK 2.57+) in real time instead of a live device")
+    realsense_bag: Path | None = Field(
+        None, description="realsense: play this recording (.bag, or .db3 from SDK 2.57+) in real time instead of a live device"
+    )
     realsense_serial: str | None = Field(None, description="realsense: the device's serial number (default: the first one)")
-    detector: DetectBackend = Field(DetectBackend.TRUTH, description="truth (sim camera only) or onnx (a YOLO-pose model, --detector-model)")
+    detector: DetectBackend = Field(
+        DetectBackend.TRUTH, description="truth (sim camera only) or onnx (a YOLO-pose model, --detector-model)"
+    )
     detector_model: Path | None = Field(None, description="onnx: the YOLO-pose .onnx file")
     frame_timeout_s: float = Field(0.5, gt=0.0, description="Hold when no camera frame arrived for this long")
     geofence_m: float = Field(100.0, gt=0.0, description="Geofence: a square of this half-width around the world origin")
     min_altitude_m: float = Field(1.0, ge=0.0, description="Lowest allowed setpoint altitude")
     max_altitude_m: float = Field(20.0, gt=0.0, description="Highest allowed setpoint altitude")
-    max_speed_mps: float = Field(3.0, gt=0.0, le=15.0, description="Fastest allowed motion of the setpoint (the safety module's speed limit)")
+    max_speed_mps: float = Field(
+        3.0, gt=0.0, le=15.0, description="Fastest allowed motion of the setpoint (the safety module's speed limit)"
+    )
 
     def body_shape(self) -> BodyShape:
         return BodyShape(
@@ -174,7 +195,7 @@ class _Recorder:
         self._pending: deque[Future] = deque()
         self._max_pending = max_pending
 
-    def __enter__(self) -> _Recorder:
+    def __enter__(self) -> Self:
         return self
 
     def submit(self, function: Callable[..., object], *args: object) -> None:
@@ -249,7 +270,9 @@ def _open_camera(params: FlightParams, *, realtime: bool) -> CameraBackend:
         from ppacap.realsense import RealSenseCamera
 
         spec = params.camera_preset.spec()
-        return RealSenseCamera(params.realsense_bag, serial=params.realsense_serial, width_px=spec.width_px, height_px=spec.height_px, rate_hz=spec.rate_hz)
+        return RealSenseCamera(
+            params.realsense_bag, serial=params.realsense_serial, width_px=spec.width_px, height_px=spec.height_px, rate_hz=spec.rate_hz
+        )
     return SimCamera(
         params.camera_preset.spec(), scenario=params.scenario, duration_s=params.duration_s, speed_mps=params.speed_mps,
         shape=params.body_shape(), seed=params.seed, mesh_rate_hz=params.mesh_rate_hz,
@@ -302,9 +325,17 @@ def run_flight(
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     config = params.model_dump_json()
-    generator = "ppacap fly (simulator)" if params.drone is FlyDrone.SIM and params.camera is FlyCamera.SIM else f"ppacap fly (drone {params.drone.value}, camera {params.camera.value})"
+    generator = (
+        "ppacap fly (simulator)"
+        if params.drone is FlyDrone.SIM and params.camera is FlyCamera.SIM
+        else f"ppacap fly (drone {params.drone.value}, camera {params.camera.value})"
+    )
     metadata = {"generator": generator, "params": config}
-    with RecordingWriter(out, compression=params.compression, metadata=metadata) as writer, _Recorder() as recorder, ExitStack() as backends:
+    with (
+        RecordingWriter(out, compression=params.compression, metadata=metadata) as writer,
+        _Recorder() as recorder,
+        ExitStack() as backends,
+    ):
         loop = live_loop(params) if params.planner is not FlyPlanner.FOLLOW else None
         if params.drone is FlyDrone.MAVLINK:
             drone = backends.enter_context(closing(_open_mavlink(params)))
@@ -321,8 +352,16 @@ def _log(stamp_ns: int, text: str, name: str = "ppacap.fly") -> Log:
 
 
 def _fly(
-    params: FlightParams, out: Path, writer: RecordingWriter, recorder: _Recorder, camera: CameraBackend, drone: DroneBackend,
-    loop: LiveLoop | None, stop: _StopFlag, *, on_progress: Callable[[int, int | None], None] | None,
+    params: FlightParams,
+    out: Path,
+    writer: RecordingWriter,
+    recorder: _Recorder,
+    camera: CameraBackend,
+    drone: DroneBackend,
+    loop: LiveLoop | None,
+    stop: _StopFlag,
+    *,
+    on_progress: Callable[[int, int | None], None] | None,
 ) -> FlightSummary:
     dt_s = 1.0 / camera.rate_hz
     total = camera.frame_count
@@ -363,7 +402,12 @@ def _fly(
             transforms.append(Transform(capture.world_from_actor, dst="world", src="actor").to_message(stamp_ns))
         messages += [(topics.TF, FrameTransforms(transforms=transforms)), (topics.DRONE_STATE, drone.state(stamp_ns))]
         if loop is not None:
-            result = loop.step(Frame(stamp_ns, dict(capture.messages + messages)), current_m=world_from_camera[:3, 3], dt_s=dt_s, link_alive=drone.link_alive)
+            result = loop.step(
+                Frame(stamp_ns, dict(capture.messages + messages)),
+                current_m=world_from_camera[:3, 3],
+                dt_s=dt_s,
+                link_alive=drone.link_alive,
+            )
             look_at = _command(drone, result, world_from_camera, look_at)
             latency = time.perf_counter() - arrived
             latencies.append(latency)

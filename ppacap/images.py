@@ -50,9 +50,7 @@ def decode_mask(message: CompressedImage) -> np.ndarray:
     return image > 127
 
 
-def depth_message(
-    depth_m: np.ndarray, *, stamp_ns: int, frame_id: str, encoding: DepthEncoding = DepthEncoding.MM_16UC1
-) -> RawImage:
+def depth_message(depth_m: np.ndarray, *, stamp_ns: int, frame_id: str, encoding: DepthEncoding = DepthEncoding.MM_16UC1) -> RawImage:
     """Depth in metres (H, W) as a RawImage; non-finite or non-positive values mean no reading."""
     depth_m = np.asarray(depth_m)
     if depth_m.ndim != 2:
@@ -84,9 +82,7 @@ def decode_depth(message: RawImage) -> np.ndarray:
         raise PpacapError(f"depth encoding {message.encoding!r} is not one of {sorted(dtypes)}")
     itemsize = np.dtype(dtype).itemsize
     if message.step < message.width * itemsize or len(message.data) < message.step * message.height:
-        raise PpacapError(
-            f"depth image {message.width}x{message.height} step {message.step}: {len(message.data)} bytes is too short"
-        )
+        raise PpacapError(f"depth image {message.width}x{message.height} step {message.step}: {len(message.data)} bytes is too short")
     rows = np.frombuffer(message.data, np.uint8, count=message.step * message.height).reshape(message.height, message.step)
     pixels = rows[:, : message.width * itemsize].copy().view(dtype).reshape(message.height, message.width)
     if dtype == "<u2":

@@ -93,7 +93,9 @@ class LiveLoop:
 
     def idle(self, now_ns: int, *, link_alive: bool = True) -> StepResult:
         """A turn without a camera frame: silent with the link down, a hold once frames are overdue."""
-        action, why = failsafe(now_ns, track_status=TrackStatus.TRACKING, last_frame_ns=self._last_frame_ns, link_alive=link_alive, params=self.safety)
+        action, why = failsafe(
+            now_ns, track_status=TrackStatus.TRACKING, last_frame_ns=self._last_frame_ns, link_alive=link_alive, params=self.safety
+        )
         return StepResult(action, None, None, reasons=(why or "waiting for a camera frame",))
 
 

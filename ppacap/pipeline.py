@@ -122,9 +122,7 @@ def run_pipeline(
     for name in pipeline.order:
         node = pipeline.nodes[name]
         progress = on_start(node) if on_start else None
-        outcome = run_stage(
-            node.stage, node.params, node.inputs, node.output, cache=cache, policy=policy, on_progress=progress
-        )
+        outcome = run_stage(node.stage, node.params, node.inputs, node.output, cache=cache, policy=policy, on_progress=progress)
         outcome.stage = name
         outcomes.append(outcome)
         if on_done:

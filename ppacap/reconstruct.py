@@ -61,13 +61,20 @@ class ReconstructParams(Params):
     voxel_m: float = Field(0.01, gt=0.0, le=0.2, description="Voxel size of the merged cloud; ICP runs at 16x, 8x, 4x and 2x it")
     depth_filter_px: int = Field(5, ge=1, le=31, description="Average the actor's depth over this many pixels square (1: raw depth)")
     registration: Registration = Field(Registration.COLORED_ICP, description="colored-icp or none (the recorded poses)")
-    ground: GroundAlignment = Field(GroundAlignment.PLANE, description="plane: align the ground seen around the actor with z = 0 (docs/conventions.md) before registering; none: don't")
-    path_frames: int = Field(7, ge=0, le=60, description="Re-anchor each frame on the actor's apparent path smoothed over this many frames either side (0: off)")
+    ground: GroundAlignment = Field(
+        GroundAlignment.PLANE,
+        description="plane: align the ground seen around the actor with z = 0 (docs/conventions.md) before registering; none: don't",
+    )
+    path_frames: int = Field(
+        7, ge=0, le=60, description="Re-anchor each frame on the actor's apparent path smoothed over this many frames either side (0: off)"
+    )
     min_fitness: float = Field(0.3, ge=0.0, le=1.0, description="Reject an alignment matching fewer of its points than this")
     max_rmse_m: float = Field(0.02, gt=0.0, description="Reject an alignment whose inlier RMSE exceeds this")
     min_points: int = Field(200, ge=1, description="Skip a window with fewer actor points than this in any frame")
     max_depth_m: float = Field(10.0, gt=0.0, description="Ignore depth readings beyond this range")
-    box_depth_tolerance_m: float = Field(0.5, gt=0.0, description="Without a mask: keep box pixels this close to the depth at the box's centre")
+    box_depth_tolerance_m: float = Field(
+        0.5, gt=0.0, description="Without a mask: keep box pixels this close to the depth at the box's centre"
+    )
     pose_noise_m: float = Field(0.0, ge=0.0, description="Evaluation aid: perturb each recorded camera position by this std. dev.")
     pose_noise_deg: float = Field(0.0, ge=0.0, description="Evaluation aid: perturb each recorded camera orientation by this std. dev.")
     seed: int = Field(0, ge=0, description="Seed of the pose perturbation")
@@ -177,7 +184,9 @@ GROUND_MAX_RANGE_M = 8.0
 _GROUND_STRIDE = 4
 
 
-def ground_correction(depth_m: np.ndarray, actor_mask: np.ndarray, intrinsics: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray | None:
+def ground_correction(
+    depth_m: np.ndarray, actor_mask: np.ndarray, intrinsics: np.ndarray, world_from_camera: np.ndarray
+) -> np.ndarray | None:
     """The world-frame correction (4x4) that puts the ground seen by a camera onto z = 0.
 
     Fits a plane to the non-actor pixels within 8 m, weighting each by 1/z^4 (stereo depth

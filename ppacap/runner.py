@@ -52,10 +52,7 @@ class RunOutcome:
             return f"stage '{self.stage}' didn't change, skipping ({self.output})"
         if self.status is RunStatus.RESTORED:
             return f"stage '{self.stage}' restored from cache: {self.reason} ({self.output})"
-        return (
-            f"stage '{self.stage}' ran: {self.reason} "
-            f"({self.messages_in} messages in, {self.messages_out} out -> {self.output})"
-        )
+        return f"stage '{self.stage}' ran: {self.reason} ({self.messages_in} messages in, {self.messages_out} out -> {self.output})"
 
 
 def _replace_from(source: Path, output: Path) -> None:

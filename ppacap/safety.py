@@ -30,7 +30,9 @@ class SafetyParams(Params):
     min_altitude_m: float = Field(1.0, ge=0.0, description="Lowest allowed altitude")
     max_altitude_m: float = Field(20.0, gt=0.0, description="Highest allowed altitude")
     safe_radius_m: float = Field(3.0, ge=0.0, description="Smallest allowed distance to the actor's ground point")
-    max_speed_mps: float = Field(3.0, gt=0.0, description="Fastest allowed change of the setpoint (distance between successive setpoints over their interval)")
+    max_speed_mps: float = Field(
+        3.0, gt=0.0, description="Fastest allowed change of the setpoint (distance between successive setpoints over their interval)"
+    )
     max_step_m: float = Field(1.0, gt=0.0, description="Farthest allowed setpoint from the drone's position")
     frame_timeout_s: float = Field(0.5, gt=0.0, description="Hold when no camera frame arrived for this long")
 
@@ -63,11 +65,21 @@ class SafetyResult:
 
 def _inside_box(q: np.ndarray, params: SafetyParams) -> bool:
     (x0, x1), (y0, y1) = params.fence_x_m, params.fence_y_m
-    return x0 - _SLACK <= q[0] <= x1 + _SLACK and y0 - _SLACK <= q[1] <= y1 + _SLACK and params.min_altitude_m - _SLACK <= q[2] <= params.max_altitude_m + _SLACK
+    return (
+        x0 - _SLACK <= q[0] <= x1 + _SLACK
+        and y0 - _SLACK <= q[1] <= y1 + _SLACK
+        and params.min_altitude_m - _SLACK <= q[2] <= params.max_altitude_m + _SLACK
+    )
 
 
 def violations(
-    q: np.ndarray, *, current_m: np.ndarray, previous_m: np.ndarray | None, actor_ground_m: np.ndarray | None, dt_s: float, params: SafetyParams
+    q: np.ndarray,
+    *,
+    current_m: np.ndarray,
+    previous_m: np.ndarray | None,
+    actor_ground_m: np.ndarray | None,
+    dt_s: float,
+    params: SafetyParams,
 ) -> list[str]:
     """The limits a setpoint breaks, by name (empty when it is safe)."""
     out = []
@@ -124,7 +136,9 @@ def check_setpoint(
         if np.linalg.norm(change) > allowed:
             q = previous + change * (allowed / np.linalg.norm(change))
             reasons.append("speed limit")
-    clamped = np.array([np.clip(q[0], *params.fence_x_m), np.clip(q[1], *params.fence_y_m), np.clip(q[2], params.min_altitude_m, params.max_altitude_m)])
+    clamped = np.array(
+        [np.clip(q[0], *params.fence_x_m), np.clip(q[1], *params.fence_y_m), np.clip(q[2], params.min_altitude_m, params.max_altitude_m)]
+    )
     if not np.array_equal(clamped, q):
         q = clamped
         reasons.append("geofence or altitude limit")
@@ -158,7 +172,9 @@ class Action(str, Enum):
     """Send nothing: the link is down (the autopilot's own failsafe is in charge)."""
 
 
-def failsafe(now_ns: int, *, track_status: TrackStatus | None, last_frame_ns: int | None, link_alive: bool, params: SafetyParams) -> tuple[Action, str]:
+def failsafe(
+    now_ns: int, *, track_status: TrackStatus | None, last_frame_ns: int | None, link_alive: bool, params: SafetyParams
+) -> tuple[Action, str]:
     """What the loop may do now, and why: the link first, then the camera, then the track."""
     if not link_alive:
         return Action.SILENT, "link lost: not commanding until it is back"

@@ -37,7 +37,7 @@ P = TypeVar("P", bound=Params)
 class Envelope:
     """A message with its topic and time; decodes (or encodes) lazily, so copies stay cheap."""
 
-    __slots__ = ("topic", "stamp_ns", "_message", "_raw")
+    __slots__ = ("_message", "_raw", "stamp_ns", "topic")
 
     def __init__(self, topic: str, stamp_ns: int, *, message: Message | None = None, raw: RawMessage | None = None):
         if message is None and raw is None:

@@ -22,7 +22,7 @@ def seconds_from_ns(stamp_ns: int | np.ndarray) -> float | np.ndarray:
 
 def ns_from_seconds(time_s: float) -> int:
     """Nearest integer nanosecond of a time in seconds."""
-    return int(round(time_s * NS_PER_S))
+    return round(time_s * NS_PER_S)
 
 
 def normalize_quat(quat_xyzw: np.ndarray) -> np.ndarray:
@@ -198,8 +198,7 @@ class Transform:
             return NotImplemented
         if self.src != other.dst:
             raise ValueError(
-                f"cannot compose {self.dst}_from_{self.src} @ {other.dst}_from_{other.src}: "
-                f"frame {self.src!r} != {other.dst!r}"
+                f"cannot compose {self.dst}_from_{self.src} @ {other.dst}_from_{other.src}: frame {self.src!r} != {other.dst!r}"
             )
         return Transform(self.matrix @ other.matrix, dst=self.dst, src=other.src)
 

@@ -199,7 +199,7 @@ def test_a_huge_declared_chunk_size_is_skipped_without_allocating(tmp_path, smal
 def test_unflushed_writer_loses_only_its_open_chunk(tmp_path):
     """A writer that never closes (process died) leaves every chunk older than 1 s readable."""
     path = tmp_path / "open.mcap"
-    handle = open(path, "wb")
+    handle = open(path, "wb")  # noqa: SIM115 (left open on purpose: the writer's process "dies")
     writer = RecordingWriter(handle)
     for i in range(75):  # 5 s at 15 Hz
         writer.write("/actor/observation", observation(int(i * 1e9 / 15)))
@@ -226,9 +226,7 @@ with RecordingWriter(sys.argv[1]) as writer:
 
 def test_a_recorder_killed_with_sigkill_keeps_all_but_the_last_second(tmp_path):
     path = tmp_path / "killed.mcap"
-    process = subprocess.Popen(
-        [sys.executable, "-c", KILLED_WRITER, str(path)], stdout=subprocess.PIPE, text=True, env=os.environ.copy()
-    )
+    process = subprocess.Popen([sys.executable, "-c", KILLED_WRITER, str(path)], stdout=subprocess.PIPE, text=True, env=os.environ.copy())
     written = 0
     deadline = time.monotonic() + 60
     while written < 150 and time.monotonic() < deadline:
@@ -278,9 +276,7 @@ def test_write_refuses_messages_without_time_and_conflicting_stamps(tmp_path):
 def test_decode_reports_invalid_payload_as_artifact_error(tmp_path):
     path = tmp_path / "bad.mcap"
     with RecordingWriter(path) as writer:
-        writer.write_raw(
-            "/obs", schema_name="ppacap.ActorObservation", schema_data=b"{}", data=b'{"stamp_ns": 1}', log_time_ns=1
-        )
+        writer.write_raw("/obs", schema_name="ppacap.ActorObservation", schema_data=b"{}", data=b'{"stamp_ns": 1}', log_time_ns=1)
     (message,) = list(ArtifactReader(path))
     with pytest.raises(ArtifactError, match="not a valid ppacap.ActorObservation"):
         message.decode()

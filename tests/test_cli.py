@@ -22,7 +22,7 @@ COMMANDS = [
 
 def ppacap(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     """Run the real command in a child process, as a user would."""
-    return subprocess.run([sys.executable, "-m", "ppacap", *args], capture_output=True, text=True, cwd=cwd)
+    return subprocess.run([sys.executable, "-m", "ppacap", *args], check=False, capture_output=True, text=True, cwd=cwd)
 
 
 def invoke(*args: str):
@@ -136,8 +136,8 @@ def test_example_pipeline_runs_then_skips_then_reruns_what_changed(tmp_path):
     ("text", "fragment"),
     [
         ("[stages.a]\nstage = 'nope'\ninputs = ['x.mcap']\noutput = 'y.mcap'\n", "unknown stage 'nope'"),
-        ("[stages.a]\nstage = 'trim'\ninputs = ['b.mcap']\noutput = 'a.mcap'\n"
-         "[stages.b]\nstage = 'trim'\ninputs = ['a.mcap']\noutput = 'b.mcap'\n", "cycle"),
+        (("[stages.a]\nstage = 'trim'\ninputs = ['b.mcap']\noutput = 'a.mcap'\n"
+         "[stages.b]\nstage = 'trim'\ninputs = ['a.mcap']\noutput = 'b.mcap'\n"), "cycle"),
         ("[stages.a]\nstage = 'trim'\ninputs = ['missing.mcap']\noutput = 'a.mcap'\n", "does not exist"),
         ("[stages.a]\nstage = 'trim'\ninputs = ['x.mcap']\noutput = 'a.mcap'\nparams = { end_s = 'soon' }\n", "end_s"),
         ("[stages.a]\nstage = 'trim'\ninputs = ['x.mcap']\noutput = 'a.mcap'\nparams = { speed = 1 }\n", "speed"),

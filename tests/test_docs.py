@@ -21,7 +21,7 @@ from ppacap.messages import MESSAGE_TYPES
 
 def quick_start() -> list[str]:
     text = (REPO / "README.md").read_text()
-    block = re.search(r"## Quick start\s+```bash\n(.*?)```", text, re.S)
+    block = re.search(r"## Quick start\s+```bash\n(.*?)```", text, re.DOTALL)
     assert block, "README has a Quick start with one bash block"
     return [line for line in block.group(1).splitlines() if line.strip()]
 
@@ -56,7 +56,7 @@ def test_conventions_examples_hold():
 
 def test_conventions_topic_table_matches_the_code():
     text = (REPO / "docs" / "conventions.md").read_text()
-    rows = dict(re.findall(r"^\| `(/[^`]+)` \| (\S+) \|", text, re.M))
+    rows = dict(re.findall(r"^\| `(/[^`]+)` \| (\S+) \|", text, re.MULTILINE))
     declared = {getattr(topics, name): name for name in dir(topics) if name.isupper()}
     assert set(rows) == set(declared)
     assert all(schema in MESSAGE_TYPES for schema in rows.values())
@@ -67,7 +67,7 @@ def test_example_recording_is_what_its_readme_command_makes(tmp_path, body):
     text = (REPO / "examples" / "data" / "README.md").read_text()
     command = shlex.split(re.search(r"```bash\n(ppacap fly .*?)\n```", text).group(1))
     out = tmp_path / "flight.mcap"
-    arguments = command[1:command.index("--out")] + ["--out", str(out)]
+    arguments = command[1 : command.index("--out")] + ["--out", str(out)]
     result = CliRunner().invoke(app, arguments)
     assert result.exit_code == 0, result.output
     fresh, committed = list(ArtifactReader(out)), list(ArtifactReader(EXAMPLE))
@@ -96,7 +96,9 @@ def test_info_of_the_example_matches_the_golden_file(monkeypatch):
 def page_commands(page: str) -> list[str]:
     """The `ppacap ...` lines of a docs page's bash blocks."""
     text = (REPO / "docs" / page).read_text()
-    return [line for block in re.findall(r"```bash\n(.*?)```", text, re.S) for line in block.splitlines() if line.startswith("ppacap ")]
+    return [
+        line for block in re.findall(r"```bash\n(.*?)```", text, re.DOTALL) for line in block.splitlines() if line.startswith("ppacap ")
+    ]
 
 
 def in_example_copy(monkeypatch, tmp_path) -> None:
@@ -160,7 +162,7 @@ def test_evaluation_page_commands_name_real_options():
 def test_readme_workflow_commands_name_real_options():
     """The README's other bash blocks: every command and option exists (the runs are tested elsewhere)."""
     text = (REPO / "README.md").read_text()
-    blocks = re.findall(r"```bash\n(.*?)```", text, re.S)[1:]
+    blocks = re.findall(r"```bash\n(.*?)```", text, re.DOTALL)[1:]
     commands = [line.split("#")[0].strip() for block in blocks for line in block.splitlines() if line.startswith("ppacap ")]
     assert len(commands) >= 4
     for command in commands:

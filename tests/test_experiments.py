@@ -5,10 +5,10 @@ from __future__ import annotations
 import csv
 
 import pytest
+from test_cli import invoke
 
 from ppacap.experiments import Preset, planner_cells, run_cells, summarize_planners
 from ppacap.planning.planners import Planner
-from test_cli import invoke
 
 
 def test_cells_give_the_same_rows_on_a_process_pool_and_on_a_dask_cluster():

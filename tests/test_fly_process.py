@@ -15,11 +15,33 @@ import pytest
 from ppacap import topics
 from ppacap.artifact import ArtifactReader
 
-FRAME_TOPICS = {topics.COLOR, topics.DEPTH, topics.MASK, topics.CALIBRATION, topics.TF, topics.DRONE_STATE, topics.ACTOR_TRUTH, topics.LOOP_STEP}
+FRAME_TOPICS = {
+    topics.COLOR,
+    topics.DEPTH,
+    topics.MASK,
+    topics.CALIBRATION,
+    topics.TF,
+    topics.DRONE_STATE,
+    topics.ACTOR_TRUTH,
+    topics.LOOP_STEP,
+}
 
 
 def start_fly(path):
-    command = [sys.executable, "-m", "ppacap", "fly", "--duration", "600", "--camera-preset", "d435-424x240", "--mesh-rate-hz", "0", "-o", str(path)]
+    command = [
+        sys.executable,
+        "-m",
+        "ppacap",
+        "fly",
+        "--duration",
+        "600",
+        "--camera-preset",
+        "d435-424x240",
+        "--mesh-rate-hz",
+        "0",
+        "-o",
+        str(path),
+    ]
     return subprocess.Popen(command, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=os.environ.copy())
 
 

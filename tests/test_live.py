@@ -7,8 +7,8 @@ import pytest
 
 from ppacap import topics
 from ppacap.artifact import ArtifactReader
-from ppacap.sim.camera import CameraPreset
 from ppacap.flight import FlightParams, FlyPlanner, run_flight
+from ppacap.sim.camera import CameraPreset
 from ppacap.transforms import transform_from_pose
 
 
@@ -33,7 +33,11 @@ def test_the_loop_keeps_the_actor_in_view_and_outside_the_safety_radius(live_fli
         tf = {(t.parent_frame_id, t.child_frame_id): t for t in messages[topics.TF].transforms}
         world_from_drone = transform_from_pose(messages[topics.DRONE_STATE].pose)
         actor = transform_from_pose(messages[topics.ACTOR_TRUTH].world_from_actor)[:3, 3]
-        camera = world_from_drone[:3, :3] @ np.array([tf["drone", "camera"].translation.x, tf["drone", "camera"].translation.y, tf["drone", "camera"].translation.z]) + world_from_drone[:3, 3]
+        camera = (
+            world_from_drone[:3, :3]
+            @ np.array([tf["drone", "camera"].translation.x, tf["drone", "camera"].translation.y, tf["drone", "camera"].translation.z])
+            + world_from_drone[:3, 3]
+        )
         distances.append(np.linalg.norm(camera - np.array([actor[0], actor[1], 0.0])))
         flying += messages[topics.LOOP_STEP].action == "fly"
     assert min(distances) >= params.safe_radius_m, "R_safe is never violated (against the true actor)"
@@ -42,7 +46,7 @@ def test_the_loop_keeps_the_actor_in_view_and_outside_the_safety_radius(live_fli
 
 
 def test_the_planned_views_are_flown(live_flight):
-    params, summary, path = live_flight
+    _params, summary, path = live_flight
     plans = {r.log_time_ns: r.decode() for r in ArtifactReader(path).messages([topics.VIEW_PLAN])}
     states = {r.log_time_ns: r.decode() for r in ArtifactReader(path).messages([topics.DRONE_STATE])}
     stamps = sorted(plans)

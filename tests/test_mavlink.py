@@ -54,7 +54,9 @@ def test_world_from_drone_is_a_rotation_whose_forward_axis_has_the_world_yaw(rol
     assert np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(rotation), 1.0)
     forward = rotation[:, 0]
     if math.hypot(forward[0], forward[1]) > 1e-3:
-        assert math.isclose(math.remainder(math.atan2(forward[1], forward[0]) - frames.world_yaw_from_ned(yaw), 2 * math.pi), 0.0, abs_tol=1e-6)
+        assert math.isclose(
+            math.remainder(math.atan2(forward[1], forward[0]) - frames.world_yaw_from_ned(yaw), 2 * math.pi), 0.0, abs_tol=1e-6
+        )
 
 
 def test_ned_axes_map_to_the_documented_world_axes():
@@ -130,47 +132,48 @@ def test_setpoints_stream_at_least_10_hz_before_and_while_engaged():
 
 def test_a_dropped_link_stops_commanding_and_px4_needs_the_operator_to_resume():
     port = free_port()
-    with VehicleEmulator(port, autopilot=Autopilot.PX4, offboard_loss_s=0.5) as vehicle:
-        with MavlinkDrone(f"udpin:127.0.0.1:{port}", link_timeout_s=1.5) as drone:
-            drone.wait_for_position(2.0)
-            drone.hold()
-            assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
-            vehicle.drop_link(3.0)
-            assert wait_until(lambda: drone.link_state is LinkState.LOST, 2.0)
-            sent = drone.setpoints_sent
-            time.sleep(1.0)
-            assert drone.setpoints_sent == sent, "setpoints sent while the link was lost"
-            assert wait_until(lambda: drone.link_alive, 4.0)
-            time.sleep(0.5)
-            # PX4 fell back to Hold (offboard loss); ppacap streams but never re-engages on its own
-            assert vehicle.mode == "LOITER" and drone.link_state is LinkState.STREAMING
-            assert len(vehicle.mode_requests) == 1
-            events = " | ".join(drone.events())
-            assert "heartbeat lost" in events and "waiting for the operator to select OFFBOARD" in events
-            drone.send_setpoint(Setpoint(position_m=np.array([2.0, 0.0, 2.0]), look_at_m=np.array([10.0, 0.0, 1.0])))
-            vehicle.set_mode("OFFBOARD")
-            assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
-            assert wait_until(lambda: np.allclose(drone.position_m, [2.0, 0.0, 2.0], atol=0.05))
+    with (
+        VehicleEmulator(port, autopilot=Autopilot.PX4, offboard_loss_s=0.5) as vehicle,
+        MavlinkDrone(f"udpin:127.0.0.1:{port}", link_timeout_s=1.5) as drone,
+    ):
+        drone.wait_for_position(2.0)
+        drone.hold()
+        assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
+        vehicle.drop_link(3.0)
+        assert wait_until(lambda: drone.link_state is LinkState.LOST, 2.0)
+        sent = drone.setpoints_sent
+        time.sleep(1.0)
+        assert drone.setpoints_sent == sent, "setpoints sent while the link was lost"
+        assert wait_until(lambda: drone.link_alive, 4.0)
+        time.sleep(0.5)
+        # PX4 fell back to Hold (offboard loss); ppacap streams but never re-engages on its own
+        assert vehicle.mode == "LOITER" and drone.link_state is LinkState.STREAMING
+        assert len(vehicle.mode_requests) == 1
+        events = " | ".join(drone.events())
+        assert "heartbeat lost" in events and "waiting for the operator to select OFFBOARD" in events
+        drone.send_setpoint(Setpoint(position_m=np.array([2.0, 0.0, 2.0]), look_at_m=np.array([10.0, 0.0, 1.0])))
+        vehicle.set_mode("OFFBOARD")
+        assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
+        assert wait_until(lambda: np.allclose(drone.position_m, [2.0, 0.0, 2.0], atol=0.05))
 
 
 def test_signing_refuses_a_spoofed_unsigned_setpoint_and_a_wrong_key():
     port = free_port()
-    with VehicleEmulator(port, signing_key=KEY) as vehicle:
-        with MavlinkDrone(f"udpin:127.0.0.1:{port}", signing_key=KEY) as drone:
-            drone.wait_for_position(2.0)
-            drone.hold()
-            assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
-            accepted = vehicle.setpoints_accepted
-            spoofer = mavutil_module().mavlink_connection(f"udpout:127.0.0.1:{vehicle.local_port}", source_system=255, source_component=1)
-            rejected = vehicle.signing_rejected
-            for _ in range(20):  # fly it away to the north: must be ignored
-                spoofer.mav.set_position_target_local_ned_send(0, 1, 1, 1, 3576, 50.0, 0.0, -10.0, 0, 0, 0, 0, 0, 0, 0.0, 0)
-                time.sleep(0.02)
-            spoofer.close()
-            assert wait_until(lambda: vehicle.signing_rejected >= rejected + 20, 2.0)
-            assert vehicle.setpoints_accepted > accepted  # the signed stream still arrives
-            time.sleep(0.3)
-            assert np.allclose(vehicle.position_ned_m, [0.0, 0.0, -2.0], atol=0.05)
+    with VehicleEmulator(port, signing_key=KEY) as vehicle, MavlinkDrone(f"udpin:127.0.0.1:{port}", signing_key=KEY) as drone:
+        drone.wait_for_position(2.0)
+        drone.hold()
+        assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
+        accepted = vehicle.setpoints_accepted
+        spoofer = mavutil_module().mavlink_connection(f"udpout:127.0.0.1:{vehicle.local_port}", source_system=255, source_component=1)
+        rejected = vehicle.signing_rejected
+        for _ in range(20):  # fly it away to the north: must be ignored
+            spoofer.mav.set_position_target_local_ned_send(0, 1, 1, 1, 3576, 50.0, 0.0, -10.0, 0, 0, 0, 0, 0, 0, 0.0, 0)
+            time.sleep(0.02)
+        spoofer.close()
+        assert wait_until(lambda: vehicle.signing_rejected >= rejected + 20, 2.0)
+        assert vehicle.setpoints_accepted > accepted  # the signed stream still arrives
+        time.sleep(0.3)
+        assert np.allclose(vehicle.position_ned_m, [0.0, 0.0, -2.0], atol=0.05)
     port = free_port()
     with VehicleEmulator(port, signing_key=KEY), pytest.raises(PpacapError, match="had no valid signature"):
         MavlinkDrone(f"udpin:127.0.0.1:{port}", signing_key=bytes(32), heartbeat_timeout_s=1.5)
@@ -199,6 +202,7 @@ def test_fly_over_mavlink_follows_the_actor_and_rides_out_a_dropped_link(tmp_pat
     with VehicleEmulator(
         port, autopilot=Autopilot.ARDUPILOT, position_ned_m=tuple(frames.ned_from_world_point(start.position_m)), yaw_ned_rad=yaw_ned
     ) as vehicle:
+
         def drop_once_engaged() -> None:
             if wait_until(lambda: vehicle.mode == "GUIDED", 20.0):
                 time.sleep(1.5)
@@ -231,8 +235,15 @@ def test_fly_command_errors_are_one_clean_line(tmp_path):
     from test_cli import assert_clean_error, ppacap
 
     out = str(tmp_path / "x.mcap")
-    assert_clean_error(ppacap("fly", "--drone", "mavlink", "--connect", f"udpin:127.0.0.1:{free_port()}", "--heartbeat-timeout-s", "0.5", "-o", out), "no heartbeat from a vehicle")
+    assert_clean_error(
+        ppacap("fly", "--drone", "mavlink", "--connect", f"udpin:127.0.0.1:{free_port()}", "--heartbeat-timeout-s", "0.5", "-o", out),
+        "no heartbeat from a vehicle",
+    )
     assert_clean_error(ppacap("fly", "--camera", "realsense", "-o", out), "needs --drone mavlink")
     assert_clean_error(ppacap("fly", "--drone", "mavlink", "--camera", "realsense", "-o", out), "--detector onnx")
-    assert_clean_error(ppacap("fly", "--drone", "mavlink", "--signing-key", str(tmp_path / "none.key"), "-o", out), "cannot read the signing key")
-    assert_clean_error(ppacap("fly", "--drone", "mavlink", "--connect", "nonsense:1:2:3", "--heartbeat-timeout-s", "0.5", "-o", out), "nonsense")
+    assert_clean_error(
+        ppacap("fly", "--drone", "mavlink", "--signing-key", str(tmp_path / "none.key"), "-o", out), "cannot read the signing key"
+    )
+    assert_clean_error(
+        ppacap("fly", "--drone", "mavlink", "--connect", "nonsense:1:2:3", "--heartbeat-timeout-s", "0.5", "-o", out), "nonsense"
+    )

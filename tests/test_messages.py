@@ -85,13 +85,16 @@ def populated_examples() -> dict[str, fg.Message]:
             backend="truth",
         ),
         ActorObservation(stamp_ns=5, x_m=1.0, y_m=2.0, covariance_xy_m2=[1, 0, 0, 1], yaw_rad=0.5),
-        ActorTrack(
-            stamp_ns=5, state_names=["x_m", "y_m"], state=[1.0, 2.0], covariance=[1, 0, 0, 1], status=TrackStatus.COASTING
-        ),
+        ActorTrack(stamp_ns=5, state_names=["x_m", "y_m"], state=[1.0, 2.0], covariance=[1, 0, 0, 1], status=TrackStatus.COASTING),
         ViewPlan(
-            stamp_ns=5, planner="greedy", target_pose=POSE, active_constraints=[Constraint.SAFETY, Constraint.STEP],
-            status=PlanStatus.RECOVERY, reason="inside the safety radius: moving out", objective="front-cos",
-        ),  # fmt: skip
+            stamp_ns=5,
+            planner="greedy",
+            target_pose=POSE,
+            active_constraints=[Constraint.SAFETY, Constraint.STEP],
+            status=PlanStatus.RECOVERY,
+            reason="inside the safety radius: moving out",
+            objective="front-cos",
+        ),
         DroneState(stamp_ns=5, pose=POSE, velocity_mps=fg.Vector3(x=1.0)),
         ActorTruth(
             stamp_ns=5,

@@ -19,6 +19,6 @@ print(float(scene.cast_rays(rays)["t_hit"].numpy()[0]))
 
 
 def test_open3d_imports_in_a_fresh_process_and_raycasts():
-    result = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, timeout=120)
+    result = subprocess.run([sys.executable, "-c", SCRIPT], check=False, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert abs(float(result.stdout.strip().splitlines()[-1]) - 1.0) < 1e-6

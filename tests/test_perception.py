@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -17,7 +18,7 @@ from ppacap.errors import PpacapError
 from ppacap.messages.ppacap import ActorObservation, BoundingBox, Keypoint2D, TrackStatus, YawSource
 from ppacap.perception.heading import HeadingModel, TrainHeadingParams, features, generate_examples, shipped_model_path, train_heading
 from ppacap.perception.localize import ground_point, localize_box
-from ppacap.perception.track import TrackParams, Tracker, wrap
+from ppacap.perception.track import Tracker, TrackParams, wrap
 from ppacap.planning.planners import camera_pose
 from ppacap.runner import run_stage
 from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
@@ -56,7 +57,12 @@ def test_localize_box_places_the_foot_point_and_grows_uncertain_with_range():
         results.append(covariance)
     assert results[1][0, 0] > 4 * results[0][0, 0], "range uncertainty grows faster than linearly"
     high = camera_pose(np.array([4.0, 0.0, 2.0]), np.array([0.0, 0.0, 5.0]))  # looking up: no ground
-    assert localize_box(BoundingBox(x_min_px=300, y_min_px=0, x_max_px=340, y_max_px=10), K, high, pixel_sigma_px=2, depth_offset_m=0, floor_sigma_m=0) is None
+    assert (
+        localize_box(
+            BoundingBox(x_min_px=300, y_min_px=0, x_max_px=340, y_max_px=10), K, high, pixel_sigma_px=2, depth_offset_m=0, floor_sigma_m=0
+        )
+        is None
+    )
 
 
 def test_tracker_crosses_plus_minus_pi_without_a_jump():
@@ -67,7 +73,7 @@ def test_tracker_crosses_plus_minus_pi_without_a_jump():
         track = tracker.step(i * 66_666_667, _observation(i * 66_666_667, 0.0, 0.0, truth_yaw))
         yaws.append(track.state[2])
         assert abs(wrap(track.state[2] - truth_yaw)) < 0.15
-    steps = np.abs([wrap(b - a) for a, b in zip(yaws, yaws[1:], strict=False)])
+    steps = np.abs([wrap(b - a) for a, b in itertools.pairwise(yaws)])
     assert steps.max() < 0.1 and min(yaws) < -2.9 and max(yaws) > 2.9
 
 

@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from test_cli import assert_clean_error, invoke, ppacap
 
 from conftest import EXAMPLE, REPO
 from ppacap import topics
@@ -19,7 +20,6 @@ from ppacap.runner import run_stage
 from ppacap.stage import Envelope
 from ppacap.stages.plan import PLAN, ActorSource, PlanStageParams
 from ppacap.transforms import transform_from_pose
-from test_cli import assert_clean_error, invoke, ppacap
 
 GOLDEN = REPO / "tests" / "golden" / "plan_example.json"
 

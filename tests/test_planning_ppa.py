@@ -59,12 +59,14 @@ def test_gradients_agree_with_central_differences(objective):
         patches = _random_patches(rng, int(rng.integers(1, 40)))
         drone = _random_drone(rng)
         axis = (LOOK_AT - drone) / np.linalg.norm(LOOK_AT - drone)
-        kinks = np.abs(patches.normals @ axis) if objective is not Objective.PIXEL_DENSITY else np.abs(
-            np.einsum("ij,ij->i", drone - patches.centres_m, patches.normals)
+        kinks = (
+            np.abs(patches.normals @ axis)
+            if objective is not Objective.PIXEL_DENSITY
+            else np.abs(np.einsum("ij,ij->i", drone - patches.centres_m, patches.normals))
         )
         if kinks.min() < 1e-3:  # central differences straddling max(0, .) or |.| are not a derivative
             continue
-        value, gradient = ppa_value_and_gradient(drone, patches, look_at_m=LOOK_AT, objective=objective, focal_px=500.0)
+        _value, gradient = ppa_value_and_gradient(drone, patches, look_at_m=LOOK_AT, objective=objective, focal_px=500.0)
         h = 1e-5
         numeric = np.array(
             [

@@ -296,9 +296,7 @@ def test_a_directory_is_not_a_recording(rs, tmp_path):
 
 
 def test_live_camera_errors_are_one_line(rs):
-    with pytest.raises(
-        PpacapError, match=r"^no RealSense camera (is connected$|with serial no-such-serial \(connected: )"
-    ) as error:
+    with pytest.raises(PpacapError, match=r"^no RealSense camera (is connected$|with serial no-such-serial \(connected: )") as error:
         RealSenseCamera(serial="no-such-serial")
     assert "\n" not in str(error.value)
     with pytest.raises(PpacapError, match="whole frame rate"):

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from test_cli import assert_clean_error, invoke, ppacap
 
 from conftest import EXAMPLE
 from ppacap import topics
@@ -30,7 +31,6 @@ from ppacap.runner import run_stage
 from ppacap.stage import Envelope
 from ppacap.stages.reconstruct import RECONSTRUCT, ReconstructProcessor
 from ppacap.stages.trim import TRIM, TrimParams
-from test_cli import assert_clean_error, invoke, ppacap
 
 
 @pytest.fixture(scope="module")
@@ -93,8 +93,8 @@ def test_colored_icp_undoes_a_pose_error(example_frames):
 
 
 def test_ground_plane_restores_pitch_and_height(example_frames):
-    from ppacap.images import decode_depth, decode_mask
     from ppacap.frames import world_from_camera
+    from ppacap.images import decode_depth, decode_mask
     from ppacap.messages.foxglove import CameraCalibration
 
     frame = example_frames[5]

@@ -12,7 +12,15 @@ from hypothesis import strategies as st
 from ppacap.messages.ppacap import TrackStatus
 from ppacap.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe
 
-PARAMS = SafetyParams(fence_x_m=(-10.0, 10.0), fence_y_m=(-8.0, 8.0), min_altitude_m=1.0, max_altitude_m=6.0, safe_radius_m=3.0, max_speed_mps=2.0, max_step_m=1.0)
+PARAMS = SafetyParams(
+    fence_x_m=(-10.0, 10.0),
+    fence_y_m=(-8.0, 8.0),
+    min_altitude_m=1.0,
+    max_altitude_m=6.0,
+    safe_radius_m=3.0,
+    max_speed_mps=2.0,
+    max_step_m=1.0,
+)
 coordinate = st.floats(-15, 15)
 point = st.tuples(coordinate, coordinate, st.floats(-2, 9)).map(np.array)
 
@@ -41,20 +49,32 @@ def test_safe_setpoints_pass_and_unsafe_ones_are_clamped_with_reasons():
     assert ok.verdict is Verdict.PASS and np.allclose(ok.setpoint_m, [5.0, 0.5, 2.0])
     far = check_setpoint(np.array([9.0, 0.0, 2.0]), current_m=np.array([5.0, 0.0, 2.0]), actor_ground_m=actor, dt_s=0.2, params=PARAMS)
     assert far.verdict is Verdict.CLAMPED and far.setpoint_m[0] == pytest.approx(6.0) and "step limit" in far.reasons
-    jump = check_setpoint(np.array([6.0, 0.0, 2.0]), current_m=np.array([5.0, 0.0, 2.0]), previous_m=np.array([5.0, 0.0, 2.0]), actor_ground_m=actor, dt_s=0.2, params=PARAMS)
+    jump = check_setpoint(
+        np.array([6.0, 0.0, 2.0]),
+        current_m=np.array([5.0, 0.0, 2.0]),
+        previous_m=np.array([5.0, 0.0, 2.0]),
+        actor_ground_m=actor,
+        dt_s=0.2,
+        params=PARAMS,
+    )
     assert jump.setpoint_m[0] == pytest.approx(5.4) and "speed limit" in jump.reasons
     close = check_setpoint(np.array([3.5, 0.0, 0.5]), current_m=np.array([4.0, 0.0, 1.5]), actor_ground_m=actor, dt_s=1.0, params=PARAMS)
     assert close.verdict is Verdict.CLAMPED and close.setpoint_m[2] == pytest.approx(1.0)
     inside = check_setpoint(np.array([0.0, 0.0, 2.0]), current_m=np.array([2.0, 0.0, 2.0]), actor_ground_m=actor, dt_s=1.0, params=PARAMS)
     assert inside.setpoint_m[0] == pytest.approx(3.0) and "inside the safety radius: moving out" in inside.reasons
-    broken = check_setpoint(np.array([math.nan, 0.0, 2.0]), current_m=np.array([5.0, 0.0, 2.0]), actor_ground_m=actor, dt_s=0.1, params=PARAMS)
+    broken = check_setpoint(
+        np.array([math.nan, 0.0, 2.0]), current_m=np.array([5.0, 0.0, 2.0]), actor_ground_m=actor, dt_s=0.1, params=PARAMS
+    )
     assert broken.verdict is Verdict.HOLD and "non-finite" in broken.reasons[0]
 
 
 def test_failsafes_in_order_link_camera_track():
     now = 10_000_000_000
     assert failsafe(now, track_status=TrackStatus.TRACKING, last_frame_ns=now, link_alive=False, params=PARAMS)[0] is Action.SILENT
-    assert failsafe(now, track_status=TrackStatus.TRACKING, last_frame_ns=now - 600_000_000, link_alive=True, params=PARAMS) == (Action.HOLD, "no camera frame")
+    assert failsafe(now, track_status=TrackStatus.TRACKING, last_frame_ns=now - 600_000_000, link_alive=True, params=PARAMS) == (
+        Action.HOLD,
+        "no camera frame",
+    )
     assert failsafe(now, track_status=TrackStatus.LOST, last_frame_ns=now, link_alive=True, params=PARAMS) == (Action.HOLD, "track lost")
     assert failsafe(now, track_status=TrackStatus.COASTING, last_frame_ns=now, link_alive=True, params=PARAMS) == (Action.FLY, "")
 

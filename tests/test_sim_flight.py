@@ -13,18 +13,18 @@ from typer.testing import CliRunner
 from ppacap import topics
 from ppacap.artifact import ArtifactReader
 from ppacap.cli import app
+from ppacap.flight import run_flight
 from ppacap.images import decode_color, decode_depth
 from ppacap.info import summarize
 from ppacap.sim.actor import regenerate
 from ppacap.sim.camera import render
-from ppacap.flight import run_flight
 from ppacap.transforms import Transform
 
 FOXGLOVE = Path(__file__).parent / "data" / "foxglove"
 
 
 def test_a_flight_records_every_topic_at_its_rate(short_flight):
-    path, params, summary = short_flight
+    path, _params, summary = short_flight
     info = {t.topic: t for t in summarize(path).topics}
     frames = summary.frames
     assert frames == int(1.5 * 15) + 1
@@ -83,7 +83,9 @@ def test_the_same_seed_gives_the_same_file(tmp_path, short_flight):
 
 def test_fly_command_writes_a_flight_and_refuses_bad_options(tmp_path, body):
     out = tmp_path / "cli.mcap"
-    result = CliRunner().invoke(app, ["fly", "--duration", "0.5", "--camera-preset", "d435-424x240", "--scenario", "stop-and-turn", "-o", str(out)])
+    result = CliRunner().invoke(
+        app, ["fly", "--duration", "0.5", "--camera-preset", "d435-424x240", "--scenario", "stop-and-turn", "-o", str(out)]
+    )
     assert result.exit_code == 0, result.output
     assert "wrote" in result.output and "actor in view in 100% of frames" in result.output
     assert summarize(out).messages > 0

@@ -145,9 +145,7 @@ def test_corrupt_entry_is_detected_deleted_and_recomputed(tmp_path, small_record
 def test_cache_keys_are_pinned():
     """An accidental change of the key recipe (fields, order, encoding) fails here."""
     parts = KeyParts(stage="shift", version=1, params={"dx_m": 1.0}, inputs=("ab" * 32,))
-    assert canonical_json(parts.as_json()) == (
-        '{"inputs":["' + "ab" * 32 + '"],"params":{"dx_m":1.0},"stage":"shift","version":1}'
-    )
+    assert canonical_json(parts.as_json()) == ('{"inputs":["' + "ab" * 32 + '"],"params":{"dx_m":1.0},"stage":"shift","version":1}')
     assert parts.key == "79b08cfac6d0eef7ae8221d7f87c3d8b127509ae1c9ef22b2e080a5f0c3a739b"
     trim = KeyParts.of(TRIM, TrimParams(end_s=5.0), ["00" * 32])
     assert trim.key == "1f3a69a08aba863eb8ade583c14ecfb33d89af69fbdb348280f46af58a454021"

@@ -67,7 +67,9 @@ def test_decode_suppresses_duplicates_and_maps_back_to_the_image():
     assert actor.keypoints[4].x_px == pytest.approx(50.0) and actor.keypoints[4].y_px == pytest.approx(42.0)
     assert choose(candidates, None) is other
     assert choose(candidates, BoundingBox(x_min_px=42, y_min_px=22, x_max_px=61, y_max_px=79)) is actor, "identity kept"
-    transposed = decode(_people().transpose(0, 2, 1), scale=0.5, padding=(0.0, 8.0), score_threshold=0.25, iou_threshold=0.45, keypoint_threshold=0.5)
+    transposed = decode(
+        _people().transpose(0, 2, 1), scale=0.5, padding=(0.0, 8.0), score_threshold=0.25, iou_threshold=0.45, keypoint_threshold=0.5
+    )
     assert [c.box for c in transposed] == [c.box for c in candidates]
 
 
@@ -92,21 +94,47 @@ def test_bad_model_files_are_clear_errors(tmp_path):
 
 
 def test_detect_command_with_the_onnx_backend(tmp_path):
+    from test_cli import assert_clean_error, invoke, ppacap
+
     from conftest import EXAMPLE
     from ppacap import topics
     from ppacap.artifact import ArtifactReader
-    from test_cli import assert_clean_error, invoke, ppacap
 
     _export(tmp_path / "pose.onnx", _people())
     out = tmp_path / "det.mcap"
-    result = invoke("detect", str(EXAMPLE), "-o", str(out), "--backend", "onnx", "--model", str(tmp_path / "pose.onnx"), "--cache-dir", str(tmp_path / "c"))
+    result = invoke(
+        "detect",
+        str(EXAMPLE),
+        "-o",
+        str(out),
+        "--backend",
+        "onnx",
+        "--model",
+        str(tmp_path / "pose.onnx"),
+        "--cache-dir",
+        str(tmp_path / "c"),
+    )
     assert result.exit_code == 0, result.output
     detections = [m.decode() for m in ArtifactReader(out).messages([topics.DETECTION])]
     colors = sum(1 for _ in ArtifactReader(EXAMPLE).messages([topics.COLOR]))
     assert len(detections) == colors and all(d.backend == "onnx" for d in detections)
     garbage = tmp_path / "garbage.onnx"
     garbage.write_bytes(b"nope")
-    assert_clean_error(ppacap("detect", str(EXAMPLE), "-o", str(tmp_path / "x.mcap"), "--backend", "onnx", "--model", str(garbage), "--cache-dir", str(tmp_path / "c")), "not a loadable ONNX model")
+    assert_clean_error(
+        ppacap(
+            "detect",
+            str(EXAMPLE),
+            "-o",
+            str(tmp_path / "x.mcap"),
+            "--backend",
+            "onnx",
+            "--model",
+            str(garbage),
+            "--cache-dir",
+            str(tmp_path / "c"),
+        ),
+        "not a loadable ONNX model",
+    )
 
 
 def test_one_corrupt_image_is_skipped_with_a_warning(tmp_path):
@@ -120,7 +148,11 @@ def test_one_corrupt_image_is_skipped_with_a_warning(tmp_path):
     source = tmp_path / "one-bad-frame.mcap"
     with RecordingWriter(source) as writer:
         for index, raw in enumerate(ArtifactReader(EXAMPLE).messages([topics.COLOR, topics.CALIBRATION])):
-            data = b'{"timestamp":{"sec":0,"nsec":0},"frame_id":"camera","data":"AAAA","format":"jpeg"}' if raw.topic == topics.COLOR and index == 6 else raw.data
+            data = (
+                b'{"timestamp":{"sec":0,"nsec":0},"frame_id":"camera","data":"AAAA","format":"jpeg"}'
+                if raw.topic == topics.COLOR and index == 6
+                else raw.data
+            )
             writer.write_raw(raw.topic, schema_name=raw.schema_name, schema_data=raw.schema_data, data=data, log_time_ns=raw.log_time_ns)
     _export(tmp_path / "pose.onnx", _people())
     params = DetectParams(backend=DetectBackend.ONNX, model=tmp_path / "pose.onnx")

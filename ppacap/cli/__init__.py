@@ -75,4 +75,4 @@ def main() -> None:
     app()
 
 
-from ppacap.cli import commands  # noqa: E402,F401  (registers the commands on import)
+from ppacap.cli import commands  # noqa: F401  (registers the commands on import)

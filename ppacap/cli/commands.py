@@ -152,10 +152,7 @@ class InfoFormat(str, Enum):
 
 def _print_summary(summary: FileSummary) -> None:
     state = "complete" if summary.complete else f"recovered from truncation at byte {summary.truncated_at}"
-    typer.echo(
-        f"{summary.path}: {summary.messages} messages, {summary.duration_s:.3f} s, "
-        f"{summary.size_bytes / 1e6:.2f} MB, {state}"
-    )
+    typer.echo(f"{summary.path}: {summary.messages} messages, {summary.duration_s:.3f} s, {summary.size_bytes / 1e6:.2f} MB, {state}")
     for skipped in summary.skipped_chunks:
         typer.echo(f"  skipped {skipped}")
     for problem in summary.problems:
@@ -213,7 +210,6 @@ def run(
         progress_stack.close()
 
 
-
 for _stage in STAGES.values():
     if _stage.name == "reconstruct":
         _add_stage_command(_stage, default_out=Path("recon.mcap"), extra=[_PLY], after=_export_ply)
@@ -241,7 +237,9 @@ def fly(**values: Any) -> None:
         line += f"; actor in view in {summary.actor_in_view:.0%} of frames, closest approach {summary.min_distance_m:.2f} m"
     typer.echo(line)
     if params.planner.value != "follow":
-        typer.echo(f"live loop ({params.planner.value}): frame to setpoint p50 {summary.latency_p50_ms:.1f} ms, p99 {summary.latency_p99_ms:.1f} ms")
+        typer.echo(
+            f"live loop ({params.planner.value}): frame to setpoint p50 {summary.latency_p50_ms:.1f} ms, p99 {summary.latency_p99_ms:.1f} ms"
+        )
     if summary.stopped_by:
         typer.echo(f"stopped by {summary.stopped_by}: the drone was told to hold and the recording is closed", err=True)
         raise typer.Exit(128 + signal.Signals[summary.stopped_by].value)
@@ -291,7 +289,9 @@ def eval_flight(
     recon: Annotated[Path | None, typer.Argument(help="Its reconstruction by `ppacap reconstruct`, to score too.")] = None,
     out: Annotated[Path, typer.Option("--out", "-o", help="Directory for flight_scores.csv.")] = Path("eval-flight"),
     every_n: Annotated[int, typer.Option("--every-n", min=1, help="Score every n-th recorded frame.")] = 1,
-    samples: Annotated[int, typer.Option("--samples", min=100, help="Points sampled on the true surface for the Chamfer distance.")] = 20000,
+    samples: Annotated[
+        int, typer.Option("--samples", min=100, help="Points sampled on the true surface for the Chamfer distance.")
+    ] = 20000,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the surface samples.")] = 0,
 ) -> None:
     """Coverage and Chamfer distance of each recorded view, and of each reconstruction window.
@@ -318,6 +318,7 @@ def eval_flight(
     table = Table(box=None, pad_edge=False)
     for column in ("source", "count", "points", "coverage %", "CD mm", "forward mm", "backward mm"):
         table.add_column(column, justify="left" if column == "source" else "right")
+
     def mean(values: list[float]) -> float:
         return sum(values) / len(values)
 
@@ -338,12 +339,12 @@ def eval_flight(
     typer.echo(f"wrote {path} ({len(scores)} rows), flight_coverage.png and flight_trajectory.png")
 
 
-
-
 @eval_app.command("correlation")
 def eval_correlation(
     views: Annotated[int, typer.Option("--views", min=3, help="Views sampled uniformly in range, azimuth and elevation.")] = 100,
-    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for correlation.csv and the scatter PNGs.")] = Path("eval-correlation"),
+    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for correlation.csv and the scatter PNGs.")] = Path(
+        "eval-correlation"
+    ),
     preset: Annotated[Preset, typer.Option("--preset", help="Camera and view ranges: paper, d435 or quick.")] = Preset.D435,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the sampled views.")] = 0,
 ) -> None:
@@ -378,7 +379,9 @@ def eval_correlation(
             values = [r[f"ppa_{model}_{variant}"] for r in rows]
             coverage = float(spearmanr(values, [r["coverage"] for r in rows]).statistic)
             density = float(spearmanr(values, [r["pixels_per_triangle"] for r in rows]).statistic)
-            correlations.append({"ppa": objective.value, "model": model, "spearman_coverage": coverage, "spearman_pixels_per_triangle": density})
+            correlations.append(
+                {"ppa": objective.value, "model": model, "spearman_coverage": coverage, "spearman_pixels_per_triangle": density}
+            )
             table.add_row(objective.value, model, f"{coverage:.3f}", f"{density:.3f}")
         correlation_figure(rows, variant, out / f"correlation_{variant}.png")
     write_csv(out / "correlation_spearman.csv", correlations)
@@ -389,12 +392,23 @@ def eval_correlation(
 @eval_app.command("planners")
 def eval_planners(
     views: Annotated[int, typer.Option("--views", min=1, help="Initial views sampled around the actor.")] = 50,
-    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for planners.csv, planner_cells.csv and planners.md.")] = Path("eval-planners"),
-    preset: Annotated[Preset, typer.Option("--preset", help="paper (R_safe 8 m, 90 degree 1920x1080), d435 (R_safe 4 m) or quick.")] = Preset.D435,
-    seed: Annotated[list[int] | None, typer.Option("--seed", min=0, help="Seeds of the views and the actor-pose noise (repeat for a sweep; default 0).")] = None,
-    body: Annotated[list[str] | None, typer.Option("--body", help="Body shapes: average, tall-male, short-female (repeat for a sweep; default average).")] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for planners.csv, planner_cells.csv and planners.md.")] = Path(
+        "eval-planners"
+    ),
+    preset: Annotated[
+        Preset, typer.Option("--preset", help="paper (R_safe 8 m, 90 degree 1920x1080), d435 (R_safe 4 m) or quick.")
+    ] = Preset.D435,
+    seed: Annotated[
+        list[int] | None, typer.Option("--seed", min=0, help="Seeds of the views and the actor-pose noise (repeat for a sweep; default 0).")
+    ] = None,
+    body: Annotated[
+        list[str] | None,
+        typer.Option("--body", help="Body shapes: average, tall-male, short-female (repeat for a sweep; default average)."),
+    ] = None,
     workers: Annotated[int, typer.Option("--workers", min=1, help="Local worker processes.")] = 2,
-    scheduler: Annotated[str | None, typer.Option("--scheduler", help="Run the cells on this Dask cluster (tcp://HOST:PORT) instead.")] = None,
+    scheduler: Annotated[
+        str | None, typer.Option("--scheduler", help="Run the cells on this Dask cluster (tcp://HOST:PORT) instead.")
+    ] = None,
 ) -> None:
     """The paper's Table I: coverage and Chamfer distance after one planning step, per planner.
 
@@ -415,7 +429,9 @@ def eval_planners(
     write_csv(out / "planner_cells.csv", rows)
     write_csv(out / "planners.csv", summary)
     table = markdown_table(summary)
-    (out / "planners.md").write_text(f"# Planners, preset {preset.value}, {views} views, seeds {seeds}, bodies {sorted({c.body for c in cells})}\n\n{table}")
+    (out / "planners.md").write_text(
+        f"# Planners, preset {preset.value}, {views} views, seeds {seeds}, bodies {sorted({c.body for c in cells})}\n\n{table}"
+    )
     typer.echo(table, nl=False)
     typer.echo(f"wrote {out}/planners.csv, planner_cells.csv ({len(rows)} cells) and planners.md")
 
@@ -433,8 +449,12 @@ def _body_names(names: list[str] | None, *, default: list[str]) -> list[str]:
 @eval_app.command("tracking")
 def eval_tracking(
     out: Annotated[Path, typer.Option("--out", "-o", help="Directory for tracking.csv.")] = Path("eval-tracking"),
-    scenario: Annotated[list[Scenario] | None, typer.Option("--scenario", help="Walks to simulate (repeat the option; default: line, circle, waypoints).")] = None,
-    body: Annotated[list[str] | None, typer.Option("--body", help="Body shapes: average, tall-male, short-female (repeat; default: all).")] = None,
+    scenario: Annotated[
+        list[Scenario] | None, typer.Option("--scenario", help="Walks to simulate (repeat the option; default: line, circle, waypoints).")
+    ] = None,
+    body: Annotated[
+        list[str] | None, typer.Option("--body", help="Body shapes: average, tall-male, short-female (repeat; default: all).")
+    ] = None,
     duration_s: Annotated[float, typer.Option("--duration", min=1.0, help="Seconds simulated per walk.")] = 20.0,
     noise_px: Annotated[float, typer.Option("--noise-px", min=0.0, help="Keypoint pixel noise of the truth detector.")] = 2.0,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the walks and the detector noise.")] = 0,

@@ -16,6 +16,7 @@ import threading
 import time
 from dataclasses import dataclass
 from enum import Enum
+from typing import Self
 
 import numpy as np
 
@@ -78,7 +79,7 @@ class VehicleEmulator:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="ppacap-vehicle-emulator", daemon=True)
 
-    def __enter__(self) -> VehicleEmulator:
+    def __enter__(self) -> Self:
         self._thread.start()
         return self
 
@@ -134,8 +135,12 @@ class VehicleEmulator:
                 last = now
                 if linked and now >= next_heartbeat:
                     base = self._mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | self._mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-                    autopilot = self._mavlink.MAV_AUTOPILOT_PX4 if self.autopilot is Autopilot.PX4 else self._mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
-                    mav.heartbeat_send(self._mavlink.MAV_TYPE_QUADROTOR, autopilot, base, self._custom_mode(), self._mavlink.MAV_STATE_ACTIVE)
+                    autopilot = (
+                        self._mavlink.MAV_AUTOPILOT_PX4 if self.autopilot is Autopilot.PX4 else self._mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+                    )
+                    mav.heartbeat_send(
+                        self._mavlink.MAV_TYPE_QUADROTOR, autopilot, base, self._custom_mode(), self._mavlink.MAV_STATE_ACTIVE
+                    )
                 if now >= next_heartbeat:
                     next_heartbeat += 1.0
                 if linked and now >= next_state:

@@ -18,13 +18,14 @@ import time
 from enum import Enum
 from pathlib import Path
 from types import ModuleType
+from typing import Self
 
 import numpy as np
 
 from ppacap.errors import PpacapError
+from ppacap.mavlink import frames
 from ppacap.messages.foxglove import Vector3
 from ppacap.messages.ppacap import DroneSource, DroneState
-from ppacap.mavlink import frames
 from ppacap.sim.drone import GIMBAL_PITCH_LIMITS_RAD, Setpoint, drone_from_camera
 from ppacap.transforms import pose_from_transform
 
@@ -105,8 +106,10 @@ class MavlinkDrone:
         self._link_timeout_s = link_timeout_s
         self._setpoint_period_s = 1.0 / setpoint_rate_hz
         try:
-            self._connection = mavutil.mavlink_connection(url, source_system=255, source_component=self._mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
-        except Exception as exc:  # pymavlink raises bare OSError/ValueError/serial errors for bad URLs
+            self._connection = mavutil.mavlink_connection(
+                url, source_system=255, source_component=self._mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+            )
+        except Exception as exc:  # noqa: BLE001 (pymavlink raises bare OSError/ValueError/serial errors for bad URLs)
             raise PpacapError(f"cannot open MAVLink connection {url!r}: {exc}") from None
         if signing_key is not None:
             self._connection.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=refuse_unsigned)
@@ -131,7 +134,7 @@ class MavlinkDrone:
         self._thread = threading.Thread(target=self._run, name="ppacap-mavlink", daemon=True)
         self._thread.start()
 
-    def __enter__(self) -> MavlinkDrone:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
@@ -303,11 +306,17 @@ class MavlinkDrone:
             elif state is LinkState.COMMANDING and new is LinkState.STREAMING:
                 self._note(f"vehicle left {offboard} for {self.mode}: streaming only until {offboard} is selected again")
         self.link_state = new
-        if new is LinkState.STREAMING and self.engage is Engage.AUTO and not self._engaged_once:
-            if self._stream_start_s is not None and now - self._stream_start_s >= 1.0:
-                self._engaged_once = True
-                self._set_mode(offboard)
-                self._note(f"requested {offboard}")
+        streamed_s = None if self._stream_start_s is None else now - self._stream_start_s
+        if (
+            new is LinkState.STREAMING
+            and self.engage is Engage.AUTO
+            and not self._engaged_once
+            and streamed_s is not None
+            and streamed_s >= 1.0
+        ):
+            self._engaged_once = True
+            self._set_mode(offboard)
+            self._note(f"requested {offboard}")
 
     def _send(self, now: float) -> None:
         with self._lock:

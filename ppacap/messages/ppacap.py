@@ -73,9 +73,7 @@ class ActorObservation(Message):
     frame_id: str = Field("world", description="Frame of x, y, yaw")
     x_m: float = Field(description="Ground-plane x")
     y_m: float = Field(description="Ground-plane y")
-    covariance_xy_m2: list[float] = Field(
-        min_length=4, max_length=4, description="2x2 row-major covariance of (x, y)"
-    )
+    covariance_xy_m2: list[float] = Field(min_length=4, max_length=4, description="2x2 row-major covariance of (x, y)")
     yaw_rad: float = Field(0.0, description="Heading about +z from +x; valid unless yaw_source is NONE")
     yaw_variance_rad2: float = Field(0.0, ge=0.0, description="Variance of yaw_rad")
     yaw_source: YawSource = Field(YawSource.NONE, description="Origin of yaw_rad")
@@ -127,9 +125,7 @@ class ViewPlan(Message):
     look_at: Vector3 = Field(default_factory=Vector3, description="Point the camera aims at")
     ppa_before: float = Field(0.0, description="Objective at the current view")
     ppa_after: float = Field(0.0, description="Objective at the planned view")
-    active_constraints: list[Constraint] = Field(
-        default_factory=list, description="Constraints that bound the step"
-    )
+    active_constraints: list[Constraint] = Field(default_factory=list, description="Constraints that bound the step")
     iterations: int = Field(0, ge=0, description="Optimizer sub-steps taken")
     status: PlanStatus = Field(PlanStatus.PLANNED, description="PLANNED, HOLD or RECOVERY")
     reason: str = Field("", description="Why the plan holds, recovers or stopped where it did")
@@ -174,9 +170,7 @@ class ActorTruth(Message):
     world_from_actor: Pose = Field(description="Root pose of the actor")
     speed_mps: float = Field(0.0, ge=0.0, description="Walking speed")
     gait_phase: float = Field(0.0, ge=0.0, lt=1.0, description="Gait cycle phase in [0, 1)")
-    pose_params: list[float] = Field(
-        default_factory=list, description="Model-specific joint parameters, flattened"
-    )
+    pose_params: list[float] = Field(default_factory=list, description="Model-specific joint parameters, flattened")
 
 
 class ReconWindow(Message):

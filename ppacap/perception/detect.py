@@ -102,7 +102,12 @@ def annotations(detection: Detection) -> ImageAnnotations:
     box = PointsAnnotation(
         timestamp=time,
         type=PointsAnnotationType.LINE_LOOP,
-        points=[Point2(x=b.x_min_px, y=b.y_min_px), Point2(x=b.x_max_px, y=b.y_min_px), Point2(x=b.x_max_px, y=b.y_max_px), Point2(x=b.x_min_px, y=b.y_max_px)],
+        points=[
+            Point2(x=b.x_min_px, y=b.y_min_px),
+            Point2(x=b.x_max_px, y=b.y_min_px),
+            Point2(x=b.x_max_px, y=b.y_max_px),
+            Point2(x=b.x_min_px, y=b.y_max_px),
+        ],
         outline_color=Color(r=0.1, g=0.9, b=0.2, a=1.0),
         thickness=2.0,
     )

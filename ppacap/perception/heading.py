@@ -142,7 +142,10 @@ def generate_examples(params: TrainHeadingParams, *, on_progress=None) -> tuple[
         shape = BodyShape(**{name: float(rng.uniform(0.1, 0.9)) for name in PHENOTYPES})
         body = body_model(shape)
         strides = np.where(rng.random(params.poses_per_shape) < 0.1, 0.0, rng.uniform(0.3, 1.5, params.poses_per_shape))
-        poses = [gait_pose(float(p), stride_m=float(s), leg_m=body.leg_length_m, stepping=False) for p, s in zip(rng.random(params.poses_per_shape), strides, strict=True)]
+        poses = [
+            gait_pose(float(p), stride_m=float(s), leg_m=body.leg_length_m, stepping=False)
+            for p, s in zip(rng.random(params.poses_per_shape), strides, strict=True)
+        ]
         vertices, keypoints = body.pose(np.stack([p.rotvecs for p in poses]))
         for b, pose in enumerate(poses):
             lift = np.array([0.0, 0.0, pose.hip_drop_m])
@@ -168,7 +171,10 @@ def generate_examples(params: TrainHeadingParams, *, on_progress=None) -> tuple[
                 uv[i] = cam[:, :2] / cam[:, 2:] * [k[0, 0], k[1, 1]] + [k[0, 2], k[1, 2]]
                 outline = mesh[::15] @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
                 outline_uv = outline[:, :2] / outline[:, 2:] * [k[0, 0], k[1, 1]] + [k[0, 2], k[1, 2]]
-                boxes[i] = [*np.clip(outline_uv.min(0), 0, [spec.width_px, spec.height_px]), *np.clip(outline_uv.max(0), 0, [spec.width_px, spec.height_px])]
+                boxes[i] = [
+                    *np.clip(outline_uv.min(0), 0, [spec.width_px, spec.height_px]),
+                    *np.clip(outline_uv.max(0), 0, [spec.width_px, spec.height_px]),
+                ]
                 targets[i] = math.remainder(0.0 - bearing(eyes[i], np.zeros(2)), 2 * math.pi)
                 offsets = joints - eyes[i]
                 rays.append(np.hstack([np.broadcast_to(eyes[i], offsets.shape), offsets / np.linalg.norm(offsets, axis=1, keepdims=True)]))
@@ -220,7 +226,7 @@ def train_heading(params: TrainHeadingParams, *, on_progress=None) -> HeadingMod
     error = np.degrees(np.abs(np.vectorize(math.remainder)(model.relative_heading(x[:held]) - y[:held], 2 * math.pi)))
     report = {
         "params": params.model_dump(mode="json"),
-        "examples": int(len(x)),
+        "examples": len(x),
         "held_out": int(held),
         "held_out_mean_abs_error_deg": round(float(error.mean()), 2),
         "held_out_median_abs_error_deg": round(float(np.median(error)), 2),

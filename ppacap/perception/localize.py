@@ -13,7 +13,9 @@ import numpy as np
 from ppacap.messages.ppacap import BoundingBox
 
 
-def ground_point(pixel_uv: np.ndarray, intrinsics: np.ndarray, world_from_camera: np.ndarray, *, ground_z_m: float = 0.0) -> np.ndarray | None:
+def ground_point(
+    pixel_uv: np.ndarray, intrinsics: np.ndarray, world_from_camera: np.ndarray, *, ground_z_m: float = 0.0
+) -> np.ndarray | None:
     """World (x, y) where the ray through pixel (u, v) meets the plane z = ground_z_m, or None."""
     ray_camera = np.array([(pixel_uv[0] - intrinsics[0, 2]) / intrinsics[0, 0], (pixel_uv[1] - intrinsics[1, 2]) / intrinsics[1, 1], 1.0])
     ray = world_from_camera[:3, :3] @ ray_camera

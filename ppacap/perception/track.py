@@ -34,7 +34,9 @@ class TrackParams(Params):
     lost_after: int = Field(15, ge=1, description="Frames without an accepted update before the track is LOST")
     walking_speed_mps: float = Field(0.3, ge=0.0, description="Fuse the velocity direction as a heading above this speed")
     velocity_yaw_floor_rad: float = Field(0.1, gt=0.0, description="Smallest std. dev. of the velocity-direction heading")
-    initial_speed_sigma_mps: float = Field(1.0, gt=0.0, description="Velocity std. dev. of a new track (the actor walks at most about 1 m/s)")
+    initial_speed_sigma_mps: float = Field(
+        1.0, gt=0.0, description="Velocity std. dev. of a new track (the actor walks at most about 1 m/s)"
+    )
 
 
 @functools.cache
@@ -78,7 +80,9 @@ def mahalanobis2(x: np.ndarray, p: np.ndarray, z: np.ndarray, r: np.ndarray, h: 
     return float(y @ np.linalg.solve(s, y))
 
 
-def update_wrapped(x: np.ndarray, p: np.ndarray, z: np.ndarray, r: np.ndarray, h: np.ndarray, yaw_row: int | None) -> tuple[np.ndarray, np.ndarray]:
+def update_wrapped(
+    x: np.ndarray, p: np.ndarray, z: np.ndarray, r: np.ndarray, h: np.ndarray, yaw_row: int | None
+) -> tuple[np.ndarray, np.ndarray]:
     """filterpy's update with the yaw component of z unwrapped to within pi of the prediction."""
     z = np.array(z, dtype=float)
     if yaw_row is not None:
@@ -109,7 +113,9 @@ class Tracker:
         yaw_known = observation.yaw_source is not YawSource.NONE
         self.x = np.array([observation.x_m, observation.y_m, wrap(observation.yaw_rad) if yaw_known else 0.0, 0.0, 0.0, 0.0])
         covariance = np.asarray(observation.covariance_xy_m2, dtype=float).reshape(2, 2)
-        self.p = np.diag([0.0, 0.0, observation.yaw_variance_rad2 if yaw_known else math.pi**2, *[self.params.initial_speed_sigma_mps**2] * 2, 1.0])
+        self.p = np.diag(
+            [0.0, 0.0, observation.yaw_variance_rad2 if yaw_known else math.pi**2, *[self.params.initial_speed_sigma_mps**2] * 2, 1.0]
+        )
         self.p[:2, :2] = covariance
         self.missed = 0
 
@@ -164,7 +170,9 @@ class Tracker:
             self.x, self.p = update_wrapped(self.x, self.p, z, r, _H_YAW, yaw_row=0)
 
     def _message(self, stamp_ns: int) -> ActorTrack:
-        status = TrackStatus.TRACKING if self.missed == 0 else TrackStatus.COASTING if self.missed < self.params.lost_after else TrackStatus.LOST
+        status = (
+            TrackStatus.TRACKING if self.missed == 0 else TrackStatus.COASTING if self.missed < self.params.lost_after else TrackStatus.LOST
+        )
         return ActorTrack(
             stamp_ns=stamp_ns,
             state_names=STATE_NAMES,

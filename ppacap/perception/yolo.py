@@ -41,7 +41,7 @@ def letterbox(rgb: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, float
     resized = cv2.resize(rgb, (round(rgb.shape[1] * scale), round(rgb.shape[0] * scale)), interpolation=cv2.INTER_LINEAR)
     pad_x, pad_y = (width - resized.shape[1]) / 2, (height - resized.shape[0]) / 2
     canvas = np.full((height, width, 3), PAD_VALUE, dtype=np.uint8)
-    top, left = int(round(pad_y - 0.1)), int(round(pad_x - 0.1))
+    top, left = round(pad_y - 0.1), round(pad_x - 0.1)
     canvas[top : top + resized.shape[0], left : left + resized.shape[1]] = resized
     return (canvas.astype(np.float32) / 255.0).transpose(2, 0, 1)[None], scale, (float(left), float(top))
 
@@ -76,9 +76,11 @@ def decode(
         points = rows[i, 5:].reshape(17, 3)
         keypoints = [
             Keypoint2D(
-                x_px=float((x - pad_x) / scale), y_px=float((y - pad_y) / scale),
-                score=float(np.clip(c, 0.0, 1.0)), visible=bool(c >= keypoint_threshold),
-            )  # fmt: skip
+                x_px=float((x - pad_x) / scale),
+                y_px=float((y - pad_y) / scale),
+                score=float(np.clip(c, 0.0, 1.0)),
+                visible=bool(c >= keypoint_threshold),
+            )
             for x, y, c in points
         ]
         out.append(Candidate(box, float(rows[i, 4]), keypoints))
@@ -129,7 +131,7 @@ class YoloPose:
             raise PpacapError(f"{path}: no such model file")
         try:
             self.session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own error types for unreadable models
+        except Exception as exc:  # noqa: BLE001 (onnxruntime raises its own error types for unreadable models)
             raise PpacapError(f"{path}: not a loadable ONNX model ({str(exc).splitlines()[0]})") from None
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
         shape = inputs[0].shape if len(inputs) == 1 else None

@@ -135,11 +135,7 @@ def observed_patches(
     flat = points.reshape(-1, 3)
     a, b, c = (flat[triangles[:, i]] for i in range(3))
     limit = max_edge_m * stride
-    short = (
-        (np.linalg.norm(b - a, axis=1) <= limit)
-        & (np.linalg.norm(c - b, axis=1) <= limit)
-        & (np.linalg.norm(a - c, axis=1) <= limit)
-    )
+    short = (np.linalg.norm(b - a, axis=1) <= limit) & (np.linalg.norm(c - b, axis=1) <= limit) & (np.linalg.norm(a - c, axis=1) <= limit)
     patches = mesh_patches(flat, triangles[short])
     eye = world_from_camera[:3, 3]
     facing = np.einsum("ij,ij->i", patches.normals, eye - patches.centres_m) >= 0

@@ -63,7 +63,9 @@ class PlanParams(Params):
     enum_shells: int = Field(2, ge=1, le=10, description="enum-*: candidate shells, at radii T, T/2, ... (plus the current view)")
     cd_samples: int = Field(20000, ge=100, description="enum-cd: points sampled on the true surface for the Chamfer distance")
     seed: int = Field(0, ge=0, description="Seed of the surface samples")
-    camera_preset: CameraPreset = Field(CameraPreset.D435, description="Camera for enum-* renders and the pixel-density focal length, when the input has none")
+    camera_preset: CameraPreset = Field(
+        CameraPreset.D435, description="Camera for enum-* renders and the pixel-density focal length, when the input has none"
+    )
 
 
 @dataclass(frozen=True)
@@ -335,4 +337,3 @@ def _enumerate(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds:
         value_before=scores[0], value_after=scores[best], objective=name,
         iterations=len(candidates), active=bounds.active(q),
     )  # fmt: skip
-

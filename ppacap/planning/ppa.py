@@ -143,8 +143,7 @@ def _retract(q, anchor, radius, min_z):  # pragma: no cover - compiled
                 return False
             s = radius / de
             q[0], q[1], q[2] = anchor[0] + ex * s, anchor[1] + ey * s, anchor[2] + ez * s
-        if q[2] < min_z:
-            q[2] = min_z
+        q[2] = max(q[2], min_z)
     ex, ey, ez = q[0] - anchor[0], q[1] - anchor[1], q[2] - anchor[2]
     return math.sqrt(ex * ex + ey * ey + ez * ez) >= radius * (1.0 - 1e-12) and q[2] >= min_z - 1e-12
 
@@ -183,7 +182,9 @@ def _tangent(g, p, anchor, radius, min_z):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _local_vp(p0, centres, normals, weights, look_at, kind, scale, anchor, radius, min_z, max_step, min_sub_step, max_evaluations):  # pragma: no cover - compiled
+def _local_vp(
+    p0, centres, normals, weights, look_at, kind, scale, anchor, radius, min_z, max_step, min_sub_step, max_evaluations
+):  # pragma: no cover - compiled
     p = p0.copy()
     f, g = _value_grad(p, centres, normals, weights, look_at, kind, scale)
     f0 = f
@@ -261,9 +262,7 @@ def ppa_value_and_gradient(
     )
 
 
-def ppa_values(
-    drones_m: np.ndarray, patches: Patches, *, look_at_m: np.ndarray, objective: Objective, focal_px: float = 1.0
-) -> np.ndarray:
+def ppa_values(drones_m: np.ndarray, patches: Patches, *, look_at_m: np.ndarray, objective: Objective, focal_px: float = 1.0) -> np.ndarray:
     """Area-weighted mean PPA (K,) from each of K camera positions (K, 3)."""
     arrays = _kernel_arrays(patches)
     look_at = np.ascontiguousarray(look_at_m, dtype=np.float64)

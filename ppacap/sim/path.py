@@ -160,7 +160,9 @@ class _Builder:
     def _add(self, kind: SegmentKind, duration_s: float, speed: float, yaw_rate: float, cadence: float) -> None:
         if duration_s <= 0:
             return
-        segment = Segment(kind, self.time_s, duration_s, (float(self.xy[0]), float(self.xy[1])), self.yaw, speed, yaw_rate, cadence, self.phase)
+        segment = Segment(
+            kind, self.time_s, duration_s, (float(self.xy[0]), float(self.xy[1])), self.yaw, speed, yaw_rate, cadence, self.phase
+        )
         self.segments.append(segment)
         self.xy, self.yaw = segment.at(self.time_s + duration_s)
         self.time_s += duration_s

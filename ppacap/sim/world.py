@@ -91,7 +91,7 @@ class SimCamera:
         self.body = body_model(shape, color_seed=seed)
         path = ActorPath.build(scenario, duration_s=duration_s, speed_mps=speed_mps, seed=seed, leg_length_m=self.body.leg_length_m)
         self._actor = Actor(path, self.body)
-        self.frame_count = int(math.floor(duration_s * spec.rate_hz)) + 1
+        self.frame_count = math.floor(duration_s * spec.rate_hz) + 1
         self._stamps = [ns_from_seconds(i / spec.rate_hz) for i in range(self.frame_count)]
         self._noise = None if spec.noise is None else NoiseSampler(spec.noise, (spec.height_px, spec.width_px), seed)
         self._rays = spec.rays_camera()
@@ -130,7 +130,9 @@ class SimCamera:
         frame = self.actor_frame
         stamp_ns = frame.stamp_ns
         spec = self.spec
-        layer = render_actor(spec, world_from_camera, frame.vertices_m, self.body.triangles, self.body.vertex_colors, rays_camera=self._rays)
+        layer = render_actor(
+            spec, world_from_camera, frame.vertices_m, self.body.triangles, self.body.vertex_colors, rays_camera=self._rays
+        )
         mask = np.zeros((spec.height_px, spec.width_px), dtype=bool)
         mask[layer.rows, layer.cols] = layer.seen
         messages = [
@@ -149,8 +151,12 @@ class SimCamera:
             writer.write(topics.DEPTH, depth_message(depth, stamp_ns=stamp_ns, frame_id="camera"))
 
         return Capture(
-            stamp_ns, messages, record, actor_fraction=layer.pixels / (spec.width_px * spec.height_px),
-            actor_xy_m=frame.state.xy_m, world_from_actor=frame.world_from_actor,
+            stamp_ns,
+            messages,
+            record,
+            actor_fraction=layer.pixels / (spec.width_px * spec.height_px),
+            actor_xy_m=frame.state.xy_m,
+            world_from_actor=frame.world_from_actor,
         )
 
     def close(self) -> None:

@@ -25,7 +25,7 @@ from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, Bou
 from ppacap.perception.detect import KeypointNoise, annotations, box_from_mask, truth_keypoints
 from ppacap.perception.heading import HeadingModel, bearing, features, shipped_model_path
 from ppacap.perception.localize import localize_box
-from ppacap.perception.track import TrackParams, Tracker
+from ppacap.perception.track import Tracker, TrackParams
 from ppacap.perception.yolo import YoloPose, choose
 from ppacap.stage import Envelope, Params, Stage
 
@@ -206,7 +206,9 @@ class LocalizeProcessor:
         if found is None:
             return []
         xy, covariance = found
-        observation = ActorObservation(stamp_ns=frame.stamp_ns, x_m=float(xy[0]), y_m=float(xy[1]), covariance_xy_m2=covariance.ravel().tolist())
+        observation = ActorObservation(
+            stamp_ns=frame.stamp_ns, x_m=float(xy[0]), y_m=float(xy[1]), covariance_xy_m2=covariance.ravel().tolist()
+        )
         return [Envelope.of(topics.ACTOR_OBSERVATION, observation)]
 
 

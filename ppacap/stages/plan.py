@@ -211,9 +211,14 @@ PLAN = Stage(
     params_model=PlanStageParams,
     factory=PlanProcessor,
     input_topics=(
-        topics.DRONE_STATE, topics.TF, topics.ACTOR_TRACK, topics.ACTOR_TRUTH,
-        topics.DEPTH, topics.MASK, topics.CALIBRATION,
-    ),  # fmt: skip
+        topics.DRONE_STATE,
+        topics.TF,
+        topics.ACTOR_TRACK,
+        topics.ACTOR_TRUTH,
+        topics.DEPTH,
+        topics.MASK,
+        topics.CALIBRATION,
+    ),
     required_topics=(topics.DRONE_STATE,),
     output_topics={topics.VIEW_PLAN: ViewPlan.schema_name, topics.PLAN_SCENE: SceneUpdate.schema_name},
 )

@@ -39,7 +39,9 @@ class ReconstructProcessor:
         self.params = params
         self.warnings: list[str] = []
         self._frames = FrameGrouper()
-        self._path = PathSmoother(params if params.registration is Registration.COLORED_ICP else params.model_copy(update={"path_frames": 0}))
+        self._path = PathSmoother(
+            params if params.registration is Registration.COLORED_ICP else params.model_copy(update={"path_frames": 0})
+        )
         self._window: list[FrameCloud | None] = []
         self._skip = 0
         self._rng = np.random.default_rng(params.seed)
@@ -84,7 +86,12 @@ class ReconstructProcessor:
             mask = decode_mask(mask_message)
         elif detection is not None:
             b = detection.bbox
-            box = (max(int(math.floor(b.x_min_px)), 0), max(int(math.floor(b.y_min_px)), 0), int(math.ceil(b.x_max_px)), int(math.ceil(b.y_max_px)))
+            box = (
+                max(math.floor(b.x_min_px), 0),
+                max(math.floor(b.y_min_px), 0),
+                math.ceil(b.x_max_px),
+                math.ceil(b.y_max_px),
+            )
             mask = segment_box(depth_m, box, tolerance_m=self.params.box_depth_tolerance_m)
         else:
             return None
