@@ -24,6 +24,7 @@ import numpy as np
 from ppacap import topics
 from ppacap.artifact import ArtifactReader, Compression, RecordingWriter
 from ppacap.images import color_message, decode_color, decode_depth, depth_message
+from ppacap.messages.foxglove import CompressedImage, RawImage
 
 WIDTH, HEIGHT, RATE_HZ = 640, 480, 15.0
 
@@ -63,8 +64,10 @@ def jpeg_only(frames) -> float:
 def read_back(path: Path) -> float:
     wall = time.perf_counter()
     for message in ArtifactReader(path):
-        decoded = message.decode()
-        decode_color(decoded) if message.topic == topics.COLOR else decode_depth(decoded)
+        if message.topic == topics.COLOR:
+            decode_color(message.decode_as(CompressedImage))
+        else:
+            decode_depth(message.decode_as(RawImage))
     return time.perf_counter() - wall
 
 

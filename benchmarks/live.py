@@ -21,6 +21,7 @@ import numpy as np
 from ppacap import topics
 from ppacap.artifact import ArtifactReader
 from ppacap.flight import FlightParams, FlyPlanner, run_flight
+from ppacap.messages.ppacap import LoopStep
 from ppacap.sim.path import Scenario
 
 
@@ -31,7 +32,7 @@ def latencies_ms(planner: FlyPlanner, duration_s: float, directory: Path) -> lis
         run_flight(
             FlightParams(duration_s=duration_s, scenario=scenario, seed=seed, planner=planner, mesh_rate_hz=0.0), path, realtime=True
         )
-        out += [raw.decode().latency_ms for raw in ArtifactReader(path).messages([topics.LOOP_STEP])]
+        out += [raw.decode_as(LoopStep).latency_ms for raw in ArtifactReader(path).messages([topics.LOOP_STEP])]
     return out
 
 

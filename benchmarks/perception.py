@@ -26,6 +26,7 @@ from ppacap import topics
 from ppacap.artifact import ArtifactReader
 from ppacap.cache import CacheStore
 from ppacap.frames import FrameGrouper, world_from_camera
+from ppacap.messages import Message
 from ppacap.messages.foxglove import CameraCalibration
 from ppacap.messages.ppacap import ActorObservation, Detection, YawSource
 from ppacap.perception.heading import HeadingModel, bearing, features
@@ -51,7 +52,7 @@ def main() -> None:
         run_stage(DETECT, DetectParams(), [EXAMPLE], detections, cache=CacheStore(Path(directory) / "c"))
         wanted = [topics.DETECTION, topics.CALIBRATION, topics.TF, topics.DRONE_STATE]
         envelopes = [
-            Envelope.of(raw.topic, raw.decode(), raw.log_time_ns)
+            Envelope.of(raw.topic, raw.decode_as(Message), raw.log_time_ns)
             for path in (EXAMPLE, detections)
             for raw in ArtifactReader(path).messages(wanted)
         ]
@@ -60,14 +61,13 @@ def main() -> None:
     for envelope in envelopes:
         done = grouper.add(envelope)
         frames += [done] if done is not None else []
-    frames.append(grouper.flush())
+    last = grouper.flush()
+    frames += [last] if last is not None else []
     model = HeadingModel.load()
 
     staged, plain = [], []
     for _ in range(args.repeats):
-        localize, heading, track = (
-            stage.processor(p) for stage, p in ((LOCALIZE, LocalizeParams()), (HEADING, HeadingParams()), (TRACK, TrackParams()))
-        )
+        localize, heading, track = LOCALIZE.processor(LocalizeParams()), HEADING.processor(HeadingParams()), TRACK.processor(TrackParams())
         start = time.perf_counter()
         for envelope in envelopes:
             observed = list(localize.process(envelope))
@@ -91,8 +91,14 @@ def main() -> None:
             if detection is None or calibration is None or pose is None:
                 continue
             k = np.asarray(calibration.K).reshape(3, 3)
-            xy, covariance = localize_box(detection.bbox, k, pose, pixel_sigma_px=2.0, depth_offset_m=0.1, floor_sigma_m=0.1)
-            yaw = bearing(pose[:3, 3], xy) + float(model.relative_heading(features(detection.keypoints, detection.bbox)[None])[0])
+            found = localize_box(detection.bbox, k, pose, pixel_sigma_px=2.0, depth_offset_m=0.1, floor_sigma_m=0.1)
+            if found is None:
+                continue
+            xy, covariance = found
+            x = features(detection.keypoints, detection.bbox)
+            if x is None:
+                continue
+            yaw = bearing(pose[:3, 3], xy) + float(model.relative_heading(x[None])[0])
             observation = ActorObservation(
                 stamp_ns=frame.stamp_ns, x_m=float(xy[0]), y_m=float(xy[1]), covariance_xy_m2=covariance.ravel().tolist(),
                 yaw_rad=yaw, yaw_variance_rad2=0.1, yaw_source=YawSource.MLP,

@@ -14,6 +14,7 @@ step to that gained by the fixed schedule (1: the same improvement).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import statistics
@@ -76,15 +77,15 @@ def fixed_schedule(start: np.ndarray, patches: Patches, pose: ActorPose, objecti
 
 def measure(name: str, patches: Patches, pose: ActorPose, positions: np.ndarray, objective: Objective, unit: str) -> None:
     scale = 1e6 if unit == "us" else 1e3
-    kwargs = {
-        "look_at_m": pose.look_at_m, "anchor_m": pose.ground_m, "safe_radius_m": RADIUS_M, "min_altitude_m": FLOOR_M,
-        "max_step_m": STEP_M, "min_sub_step_m": SUB_STEP_M, "objective": objective,
-    }  # fmt: skip
-    local_vp_step(positions[0], patches, **kwargs)  # compile or load the kernels
+    step_from = functools.partial(
+        local_vp_step, look_at_m=pose.look_at_m, anchor_m=pose.ground_m, safe_radius_m=RADIUS_M, min_altitude_m=FLOOR_M,
+        max_step_m=STEP_M, min_sub_step_m=SUB_STEP_M, objective=objective,
+    )  # fmt: skip
+    step_from(positions[0], patches)  # compile or load the kernels
     adaptive, fixed, gains, evaluations = [], [], [], []
     for start in positions:
         t0 = time.perf_counter()
-        step = local_vp_step(start, patches, **kwargs)
+        step = step_from(start, patches)
         t1 = time.perf_counter()
         fixed_value = fixed_schedule(start, patches, pose, objective)
         t2 = time.perf_counter()

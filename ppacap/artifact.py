@@ -18,11 +18,11 @@ import json
 import os
 import struct
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
-from typing import Any, BinaryIO, Self
+from typing import Any, BinaryIO, Self, TypeVar
 
 import lz4.frame
 import zstandard
@@ -59,6 +59,9 @@ MAX_CHUNK_BYTES = 1 << 30
 
 _RECORD_HEADER = struct.Struct("<BQ")
 _PARSE_ERRORS = (McapError, struct.error, UnicodeDecodeError, ValueError, KeyError, EOFError)
+
+M = TypeVar("M", bound=Message)
+R = TypeVar("R")
 
 
 class ArtifactError(PpacapError):
@@ -108,9 +111,9 @@ class RecordingWriter:
         flush_interval_ns: int = 1_000_000_000,
         metadata: dict[str, str] | None = None,
     ) -> None:
-        self._owns_stream = not hasattr(path, "write")
+        self._owns_stream = isinstance(path, str | os.PathLike)
         try:
-            self._stream: BinaryIO = open(path, "wb") if self._owns_stream else path  # type: ignore[arg-type, assignment]  # noqa: SIM115 (the writer owns the file until close())
+            self._stream: BinaryIO = open(path, "wb") if isinstance(path, str | os.PathLike) else path  # noqa: SIM115 (the writer owns the file until close())
         except OSError as exc:
             raise ArtifactError(f"{path}: cannot write: {exc.strerror}") from None
         self._compression = Compression(compression)
@@ -177,7 +180,8 @@ class RecordingWriter:
     def write(self, topic: str, message: Message, *, stamp_ns: int | None = None) -> None:
         """Append one message; its log time is its own stamp (or ``stamp_ns`` for unstamped types)."""
         own = message_stamp_ns(message)
-        if own is None and stamp_ns is None:
+        log_time_ns = own if own is not None else stamp_ns
+        if log_time_ns is None:
             raise ValueError(f"{message.schema_name} carries no time: pass stamp_ns")
         if own is not None and stamp_ns is not None and own != stamp_ns:
             raise ValueError(f"stamp_ns {stamp_ns} differs from the message's own time {own}")
@@ -186,7 +190,7 @@ class RecordingWriter:
             schema_name=message.schema_name,
             schema_data=schema_bytes(type(message)),
             data=message.to_json_bytes(),
-            log_time_ns=own if own is not None else stamp_ns,  # type: ignore[arg-type]
+            log_time_ns=log_time_ns,
         )
 
     def write_raw(self, topic: str, *, schema_name: str, schema_data: bytes, data: bytes, log_time_ns: int) -> None:
@@ -334,6 +338,13 @@ class RawMessage:
                 f"topic {self.topic}: message at {self.log_time_ns} ns is not a valid {self.schema_name}: {detail}"
             ) from None
 
+    def decode_as(self, cls: type[M]) -> M:
+        """The message as ``cls``; raises ArtifactError when it is of another schema."""
+        message = self.decode()
+        if not isinstance(message, cls):
+            raise ArtifactError(f"topic {self.topic}: message at {self.log_time_ns} ns is a {self.schema_name}, expected {cls.__name__}")
+        return message
+
 
 @dataclass
 class ReadReport:
@@ -376,8 +387,9 @@ def _decompress(compression: str, data: bytes, uncompressed_size: int) -> bytes:
     return out
 
 
-def _parse(record_type: type, content: bytes, *extra: int) -> Any:
-    return record_type.read(ReadDataStream(io.BytesIO(content)), *extra)
+def _parse(read: Callable[..., R], content: bytes, *extra: int) -> R:
+    """One record from its content, by a record class's ``read`` (e.g. ``Chunk.read``)."""
+    return read(ReadDataStream(io.BytesIO(content)), *extra)
 
 
 _FOOTER = struct.Struct("<BQQQI")
@@ -404,7 +416,7 @@ def _indexed_chunk_offsets(handle: BinaryIO, size: int) -> list[int]:
             break
         if opcode == Opcode.CHUNK_INDEX:
             try:
-                offsets.append(_parse(ChunkIndex, summary[start:pos]).chunk_start_offset)
+                offsets.append(_parse(ChunkIndex.read, summary[start:pos]).chunk_start_offset)
             except _PARSE_ERRORS:
                 continue
     return sorted(offsets)
@@ -481,7 +493,7 @@ class ArtifactReader:
                 if opcode == Opcode.CHUNK:
                     report.chunks += 1
                     try:
-                        chunk = _parse(Chunk, content)
+                        chunk = _parse(Chunk.read, content)
                         data = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
                         if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
                             raise _Corrupt("CRC mismatch")
@@ -529,13 +541,13 @@ class ArtifactReader:
         wanted: set[str] | None,
     ) -> RawMessage | None:
         if opcode == Opcode.SCHEMA:
-            schema = _parse(Schema, content)
+            schema = _parse(Schema.read, content)
             schemas[schema.id] = schema
         elif opcode == Opcode.CHANNEL:
-            channel = _parse(Channel, content)
+            channel = _parse(Channel.read, content)
             channels[channel.id] = channel
         elif opcode == Opcode.MESSAGE:
-            record = _parse(McapMessage, content, len(content))
+            record = _parse(McapMessage.read, content, len(content))
             channel = channels.get(record.channel_id)
             if channel is None:
                 self.report.problems.append(f"message on unknown channel {record.channel_id} dropped")

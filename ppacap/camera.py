@@ -10,7 +10,7 @@ the next frame.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -41,7 +41,7 @@ class Capture:
     world_from_actor: np.ndarray | None = None
     """Simulator only: the actor's true pose (4x4), recorded on /tf."""
 
-    def write(self, writer: RecordingWriter, extra: list[tuple[str, Message]] = ()) -> None:
+    def write(self, writer: RecordingWriter, extra: Sequence[tuple[str, Message]] = ()) -> None:
         """Record the whole frame, plus ``extra`` messages of the same instant (transforms, the loop's outputs)."""
         self.record(writer)
         for topic, message in [*self.messages, *extra]:
@@ -54,8 +54,11 @@ class CameraBackend(Protocol):
 
     rate_hz: float
     """Nominal frame rate."""
-    frame_count: int | None
-    """How many frames the source will deliver, when known (for progress)."""
+
+    @property
+    def frame_count(self) -> int | None:
+        """How many frames the source will deliver, when known (for progress)."""
+        ...
 
     def wait(self, timeout_s: float) -> int | None:
         """Block until the next frame arrives and return its stamp (ns, flight clock).

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -20,8 +20,8 @@ from ppacap.artifact import ArtifactReader
 from ppacap.errors import PpacapError
 from ppacap.frames import FrameGrouper, world_from_camera
 from ppacap.images import decode_depth, decode_mask
-from ppacap.messages.foxglove import CameraCalibration, CompressedImage, RawImage
-from ppacap.messages.ppacap import ActorTruth
+from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCloud, RawImage
+from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, DroneState
 from ppacap.metrics import PrismIndex, chamfer_parts_mm, surface_samples
 from ppacap.pointcloud import backproject
 from ppacap.reconstruct import decode_cloud
@@ -69,7 +69,7 @@ class TruthScorer:
 
     @classmethod
     def from_flight(cls, flight: str | os.PathLike[str], **kwargs) -> TruthScorer:
-        truths = {raw.log_time_ns: raw.decode() for raw in ArtifactReader(flight).messages([topics.ACTOR_TRUTH])}
+        truths = {raw.log_time_ns: raw.decode_as(ActorTruth) for raw in ArtifactReader(flight).messages([topics.ACTOR_TRUTH])}
         if not truths:
             raise PpacapError(f"{flight}: no {topics.ACTOR_TRUTH} messages: only simulated flights can be scored")
         return cls(truths, **kwargs)
@@ -90,11 +90,13 @@ def trajectories(flight: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray
     """The drone's (from /drone/state) and the actor's (from /actor/truth) ground paths (N, 2)."""
     from ppacap.transforms import transform_from_pose
 
-    drone, actor = [], []
+    drone: list[np.ndarray] = []
+    actor: list[np.ndarray] = []
     for raw in ArtifactReader(flight).messages([topics.DRONE_STATE, topics.ACTOR_TRUTH]):
-        message = raw.decode()
-        pose = message.pose if raw.topic == topics.DRONE_STATE else message.world_from_actor
-        (drone if raw.topic == topics.DRONE_STATE else actor).append(transform_from_pose(pose)[:2, 3])
+        if raw.topic == topics.DRONE_STATE:
+            drone.append(transform_from_pose(raw.decode_as(DroneState).pose)[:2, 3])
+        else:
+            actor.append(transform_from_pose(raw.decode_as(ActorTruth).world_from_actor)[:2, 3])
     return np.array(drone).reshape(-1, 2), np.array(actor).reshape(-1, 2)
 
 
@@ -140,7 +142,7 @@ def score_windows(recon: str | os.PathLike[str], scorer: TruthScorer, *, on_prog
     reader = ArtifactReader(recon)
     scores = []
     for raw in reader.messages([topics.RECON_CLOUD]):
-        points, _ = decode_cloud(raw.decode())
+        points, _ = decode_cloud(raw.decode_as(PointCloud))
         scores.append(scorer.score("window", raw.log_time_ns, points))
         if on_progress is not None:
             on_progress(reader.position, reader.report.size_bytes)
@@ -174,7 +176,7 @@ class TrackingScore:
 
 
 def _errors(
-    truth: dict[int, tuple[float, float, float]], estimates: list[tuple[int, float, float, float | None]]
+    truth: dict[int, tuple[float, float, float]], estimates: Sequence[tuple[int, float, float, float | None]]
 ) -> tuple[float, float, int]:
     position = [math.hypot(x - truth[t][0], y - truth[t][1]) for t, x, y, _ in estimates if t in truth]
     yaw = [abs(math.degrees(math.remainder(v - truth[t][2], 2 * math.pi))) for t, _, _, v in estimates if t in truth and v is not None]
@@ -224,15 +226,15 @@ def evaluate_tracking(
             run_stage(TRACK, TrackParams(), [flight, head], track, cache=cache)
             truth = {}
             for raw in ArtifactReader(flight).messages([topics.ACTOR_TRUTH]):
-                m = transform_from_pose(raw.decode().world_from_actor)
+                m = transform_from_pose(raw.decode_as(ActorTruth).world_from_actor)
                 truth[raw.log_time_ns] = (float(m[0, 3]), float(m[1, 3]), float(yaw_from_matrix(m[:3, :3])))
             observations = [
                 (o.stamp_ns, o.x_m, o.y_m, o.yaw_rad if o.yaw_source is not YawSource.NONE else None)
-                for o in (raw.decode() for raw in ArtifactReader(head).messages([topics.ACTOR_OBSERVATION]))
+                for o in (raw.decode_as(ActorObservation) for raw in ArtifactReader(head).messages([topics.ACTOR_OBSERVATION]))
             ]
             tracks = [
                 (t.stamp_ns, t.state[0], t.state[1], t.state[2])
-                for t in (raw.decode() for raw in ArtifactReader(track).messages([topics.ACTOR_TRACK]))
+                for t in (raw.decode_as(ActorTrack) for raw in ArtifactReader(track).messages([topics.ACTOR_TRACK]))
             ]
             for source, estimates in (("observation", observations), ("track", tracks)):
                 rmse, mae, yaw_frames = _errors(truth, estimates)

@@ -124,9 +124,9 @@ def correlation_rows(views_m: np.ndarray, *, camera: CameraPreset, on_progress: 
         row = {"view": index, "x_m": float(eye[0]), "y_m": float(eye[1]), "z_m": float(eye[2]), "range_m": float(np.linalg.norm(view))}
         for objective in Objective:
             name = objective.value.replace("-", "_")
-            kwargs = {"look_at_m": w.pose.look_at_m, "objective": objective, "focal_px": w.spec.focal_px}
-            row[f"ppa_mesh_{name}"] = float(ppa_values(eye[None], seen, **kwargs)[0]) if len(visible) else 0.0
-            row[f"ppa_cuboid_{name}"] = float(ppa_values(eye[None], cuboid, **kwargs)[0])
+            ppa = functools.partial(ppa_values, look_at_m=w.pose.look_at_m, objective=objective, focal_px=w.spec.focal_px)
+            row[f"ppa_mesh_{name}"] = float(ppa(eye[None], seen)[0]) if len(visible) else 0.0
+            row[f"ppa_cuboid_{name}"] = float(ppa(eye[None], cuboid)[0])
         score = w.score(points)
         row["coverage"], row["pixels_per_triangle"] = score["coverage"], score["pixels_per_triangle"]
         rows.append(row)
@@ -193,7 +193,7 @@ def planner_cells(
     """The cells of one (seed, body) slice of a sweep: views x planners x (without, with noise)."""
     positions = sample_views(views, seed=seed, range_m=PRESETS[preset].range_m)
     return [
-        PlannerCell(preset, index, tuple(float(v) for v in position), planner, noise, seed, body)
+        PlannerCell(preset, index, (float(position[0]), float(position[1]), float(position[2])), planner, noise, seed, body)
         for index, position in enumerate(positions)
         for planner in planners
         for noise in (False, True)
@@ -204,15 +204,12 @@ def run_cells(
     cells: list[PlannerCell], *, scheduler: str | None = None, workers: int = 2, on_progress: ProgressCallback | None = None
 ) -> list[dict]:
     """Every cell's row, in cell order: on a local process pool, or on the Dask cluster at ``scheduler``."""
-    done = 0
-    rows: list[dict | None] = [None] * len(cells)
+    rows: dict[int, dict] = {}
 
     def finished(index: int, row: dict) -> None:
-        nonlocal done
         rows[index] = row
-        done += 1
         if on_progress is not None:
-            on_progress(done, len(cells))
+            on_progress(len(rows), len(cells))
 
     if scheduler is not None:
         from distributed import Client, as_completed
@@ -235,7 +232,7 @@ def run_cells(
             futures = {pool.submit(planner_cell, cell): index for index, cell in enumerate(cells)}
             for future in completed(futures):
                 finished(futures[future], future.result())
-    return rows  # type: ignore[return-value]
+    return [rows[index] for index in range(len(cells))]
 
 
 def summarize_planners(rows: list[dict]) -> list[dict]:

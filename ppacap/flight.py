@@ -37,7 +37,7 @@ from ppacap.messages import Message
 from ppacap.messages.foxglove import FrameTransforms, Log, Time
 from ppacap.planning.ppa import Objective
 from ppacap.safety import Action
-from ppacap.sim.body import BodyShape
+from ppacap.sim.body import BodyShape, anny_cache_ready
 from ppacap.sim.camera import CameraPreset
 from ppacap.sim.drone import DroneBackend, Setpoint, SimDrone, drone_from_camera
 from ppacap.sim.path import Scenario
@@ -313,13 +313,15 @@ def run_flight(
     *,
     realtime: bool = False,
     on_progress: Callable[[int, int | None], None] | None = None,
+    on_notice: Callable[[str], None] | None = None,
     camera: CameraBackend | None = None,
 ) -> FlightSummary:
     """Fly with the backends ``params`` name and record everything into ``out``.
 
     The recording is opened first, so an unwritable ``out`` fails before any model loads or any
     vehicle is contacted; then the loop's models load, the vehicle is contacted, and only then
-    does a real camera start streaming. ``camera`` replaces the camera backend (tests, custom sources).
+    does a real camera start streaming. ``on_notice`` hears about slow first-time work (building the
+    body model's cache); ``camera`` replaces the camera backend (tests, custom sources).
     """
     params.check()
     out = Path(out)
@@ -336,6 +338,8 @@ def run_flight(
         _Recorder() as recorder,
         ExitStack() as backends,
     ):
+        if camera is None and params.camera is FlyCamera.SIM and on_notice is not None and not anny_cache_ready():
+            on_notice("first use of the anny body model on this machine: building its cache (a few minutes)")
         loop = live_loop(params) if params.planner is not FlyPlanner.FOLLOW else None
         if params.drone is FlyDrone.MAVLINK:
             drone = backends.enter_context(closing(_open_mavlink(params)))
@@ -383,6 +387,8 @@ def _fly(
             _idle(loop, drone, writer, recorder, last_stamp_ns + int((time.perf_counter() - last_arrival) * 1e9))
             continue
         if params.planner is FlyPlanner.FOLLOW:
+            if not isinstance(camera, SimCamera):
+                raise PpacapError("--planner follow reads the simulated actor: it needs --camera sim")
             frame = camera.actor_frame
             setpoint = follow_setpoint(frame, stamp_ns / 1e9, params.follow())
             look_at = setpoint.look_at_m
@@ -411,7 +417,7 @@ def _fly(
             look_at = _command(drone, result, world_from_camera, look_at)
             latency = time.perf_counter() - arrived
             latencies.append(latency)
-            messages += [(envelope.topic, envelope.message) for envelope in result.outputs]
+            messages += [(envelope.topic, envelope.message_as(Message)) for envelope in result.outputs]
             messages.append((topics.LOOP_STEP, step_message(stamp_ns, result, latency)))
         messages += [(topics.LOG, _log(stamp_ns, event, "ppacap.mavlink")) for event in drone.events()]
         recorder.submit(capture.write, writer, messages)

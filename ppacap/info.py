@@ -40,7 +40,7 @@ class FileSummary:
 
     @property
     def duration_s(self) -> float:
-        return seconds_from_ns(self.end_ns - self.start_ns) if self.start_ns is not None else 0.0
+        return seconds_from_ns(self.end_ns - self.start_ns) if self.start_ns is not None and self.end_ns is not None else 0.0
 
     def as_json(self) -> dict[str, Any]:
         """Plain data for ``ppacap info --format json``."""

@@ -9,6 +9,7 @@ module's speed limit) and the last frame's time (for the frame-timeout failsafe)
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -19,10 +20,24 @@ from ppacap.messages.ppacap import ActorTrack, LoopStep, PlanStatus, TrackStatus
 from ppacap.perception.track import TrackParams
 from ppacap.planning.planners import warm_up
 from ppacap.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe
-from ppacap.stage import Envelope
+from ppacap.stage import Envelope, P, Stage
 from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
 from ppacap.stages.plan import PLAN, PlanStageParams
 from ppacap.transforms import transform_from_pose
+
+
+@runtime_checkable
+class FrameProcessor(Protocol):
+    """A stage processor that also takes a whole frame, as every stage of the live loop does."""
+
+    def on_frame(self, frame: Frame) -> list[Envelope]: ...
+
+
+def _frame_processor(stage: Stage[P], params: P) -> FrameProcessor:
+    processor = stage.processor(params)
+    if not isinstance(processor, FrameProcessor):
+        raise TypeError(f"stage {stage.name} cannot run in the live loop: its processor has no on_frame")
+    return processor
 
 
 @dataclass
@@ -56,11 +71,11 @@ class LiveLoop:
         self._previous: np.ndarray | None = None
         self._last_frame_ns: int | None = None
         self.chain = [
-            DETECT.processor(detect or DetectParams()),
-            LOCALIZE.processor(localize or LocalizeParams()),
-            HEADING.processor(heading or HeadingParams()),
-            TRACK.processor(track or TrackParams()),
-            PLAN.processor(plan),
+            _frame_processor(DETECT, detect or DetectParams()),
+            _frame_processor(LOCALIZE, localize or LocalizeParams()),
+            _frame_processor(HEADING, heading or HeadingParams()),
+            _frame_processor(TRACK, track or TrackParams()),
+            _frame_processor(PLAN, plan),
         ]
         warm_up(plan)
 
@@ -81,7 +96,7 @@ class LiveLoop:
             return StepResult(action, None, None, reasons=(why,), outputs=outputs)
         plan = frame.get(topics.VIEW_PLAN, ViewPlan)
         current = np.asarray(current_m, dtype=float)
-        if action is Action.HOLD or plan is None or plan.status is PlanStatus.HOLD:
+        if action is Action.HOLD or track is None or plan is None or plan.status is PlanStatus.HOLD:
             reason = why or ("no plan" if plan is None else f"planner holds: {plan.reason}")
             return StepResult(Action.HOLD, current, _look_at(plan), reasons=(reason,), outputs=outputs)
         target = transform_from_pose(plan.target_pose)[:3, 3]

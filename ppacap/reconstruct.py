@@ -463,7 +463,7 @@ def export_ply(recon_path: Path, directory: Path) -> list[Path]:
     directory.mkdir(parents=True, exist_ok=True)
     paths = []
     for raw in ArtifactReader(recon_path).messages([topics.RECON_CLOUD]):
-        points, colors = decode_cloud(raw.decode())
+        points, colors = decode_cloud(raw.decode_as(PointCloud))
         path = directory / f"window_{raw.log_time_ns:019d}.ply"
         write_ply(path, points, colors)
         paths.append(path)

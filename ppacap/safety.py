@@ -122,7 +122,7 @@ def check_setpoint(
     previous = None if previous_m is None else np.asarray(previous_m, dtype=float)
     reasons: list[str] = []
     inside = actor is not None and np.linalg.norm(current - actor) < params.safe_radius_m
-    if inside:
+    if actor is not None and inside:
         target = _out_of_radius(current, actor, params.safe_radius_m, reach)
         reasons.append("inside the safety radius: moving out")
     q = target.copy()

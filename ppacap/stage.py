@@ -32,6 +32,7 @@ class Params(BaseModel):
 
 
 P = TypeVar("P", bound=Params)
+M = TypeVar("M", bound=Message)
 
 
 class Envelope:
@@ -44,7 +45,7 @@ class Envelope:
             raise ValueError("an Envelope needs a message or raw data")
         self.topic = topic
         self.stamp_ns = stamp_ns
-        self._message = message
+        self._message: Message | dict[str, Any] | None = message
         self._raw = raw
 
     @classmethod
@@ -63,23 +64,34 @@ class Envelope:
     @property
     def message(self) -> Message | dict[str, Any]:
         if self._message is None:
-            self._message = self._raw.decode()  # type: ignore[union-attr, assignment]
-        return self._message  # type: ignore[return-value]
+            self._message = self.raw.decode()
+        return self._message
+
+    def message_as(self, cls: type[M]) -> M:
+        """The message as ``cls``; raises TypeError when it is of another type."""
+        message = self.message
+        if not isinstance(message, cls):
+            raise TypeError(f"topic {self.topic}: message at {self.stamp_ns} ns is a {self.schema_name}, expected {cls.__name__}")
+        return message
 
     @property
     def schema_name(self) -> str:
-        return self._raw.schema_name if self._raw is not None else self._message.schema_name  # type: ignore[union-attr]
+        if self._raw is None and isinstance(self._message, Message):
+            return self._message.schema_name
+        return self.raw.schema_name
 
     @property
     def raw(self) -> RawMessage:
         if self._raw is None:
             message = self._message
+            if not isinstance(message, Message):  # __init__ took a Message when it took no raw data
+                raise TypeError(f"topic {self.topic}: an envelope without raw data holds a {type(message).__name__}")
             self._raw = RawMessage(
                 topic=self.topic,
-                schema_name=message.schema_name,  # type: ignore[union-attr]
+                schema_name=message.schema_name,
                 log_time_ns=self.stamp_ns,
-                data=message.to_json_bytes(),  # type: ignore[union-attr]
-                schema_data=schema_bytes(type(message)),  # type: ignore[arg-type]
+                data=message.to_json_bytes(),
+                schema_data=schema_bytes(type(message)),
             )
         return self._raw
 

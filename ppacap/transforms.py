@@ -10,12 +10,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import overload
 
 import numpy as np
+import numpy.typing as npt
 
 from ppacap.messages.foxglove import NS_PER_S, FrameTransform, Pose, Quaternion, Time, Vector3
 
 
+@overload
+def seconds_from_ns(stamp_ns: int) -> float: ...
+@overload
+def seconds_from_ns(stamp_ns: np.ndarray) -> np.ndarray: ...
 def seconds_from_ns(stamp_ns: int | np.ndarray) -> float | np.ndarray:
     return stamp_ns / NS_PER_S
 
@@ -25,7 +31,7 @@ def ns_from_seconds(time_s: float) -> int:
     return round(time_s * NS_PER_S)
 
 
-def normalize_quat(quat_xyzw: np.ndarray) -> np.ndarray:
+def normalize_quat(quat_xyzw: npt.ArrayLike) -> np.ndarray:
     """Unit quaternions (..., 4) in (x, y, z, w) order."""
     quat_xyzw = np.asarray(quat_xyzw, dtype=float)
     norm = np.linalg.norm(quat_xyzw, axis=-1, keepdims=True)
@@ -34,7 +40,7 @@ def normalize_quat(quat_xyzw: np.ndarray) -> np.ndarray:
     return quat_xyzw / norm
 
 
-def matrix_from_quat(quat_xyzw: np.ndarray) -> np.ndarray:
+def matrix_from_quat(quat_xyzw: npt.ArrayLike) -> np.ndarray:
     """Rotation matrices (..., 3, 3) from quaternions (..., 4) in (x, y, z, w) order."""
     x, y, z, w = np.moveaxis(normalize_quat(quat_xyzw), -1, 0)
     return np.stack(
@@ -116,7 +122,7 @@ def rotation_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(angle) * skew + (1 - math.cos(angle)) * skew @ skew
 
 
-def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+def make_transform(rotation: npt.ArrayLike, translation: npt.ArrayLike) -> np.ndarray:
     """Homogeneous transforms (..., 4, 4) from rotations (..., 3, 3) and translations (..., 3)."""
     rotation = np.asarray(rotation, dtype=float)
     translation = np.asarray(translation, dtype=float)
@@ -141,7 +147,7 @@ def transform_points(dst_from_src: np.ndarray, points_src: np.ndarray) -> np.nda
     return points_src @ np.swapaxes(dst_from_src[..., :3, :3], -1, -2) + dst_from_src[..., None, :3, 3]
 
 
-def look_at_rotation(eye_m: np.ndarray, target_m: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at_rotation(eye_m: np.ndarray, target_m: np.ndarray, up: npt.ArrayLike = (0.0, 0.0, 1.0)) -> np.ndarray:
     """world_from_camera rotation (..., 3, 3) of an optical camera at eye looking at target.
 
     Optical frame: x right, y down, z forward. ``up`` is the world direction that should appear

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 import typer.core
@@ -12,19 +12,32 @@ import typer.core
 from ppacap import __version__
 from ppacap.errors import PpacapError
 
-try:  # typer >= 0.20 carries its own copy of click
+if TYPE_CHECKING:  # checked against the typer the dev extra pins
     from typer._click.exceptions import ClickException
-except ImportError:  # pragma: no cover
-    from click import ClickException
+else:
+    try:  # typer >= 0.20 carries its own copy of click
+        from typer._click.exceptions import ClickException
+    except ImportError:  # pragma: no cover
+        from click import ClickException
 
 
 class _Group(typer.core.TyperGroup):
     """Turns every user-facing failure into one line ``error: ...`` and exit code 2."""
 
-    def main(self, args: Sequence[str] | None = None, prog_name: str | None = None, **extra: Any) -> Any:
-        extra["standalone_mode"] = False
+    def main(
+        self,
+        args: Sequence[str] | None = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        windows_expand_args: bool = True,
+        **extra: Any,
+    ) -> Any:
+        """Click's ``main``, always with ``standalone_mode`` off: failures are reported here."""
         try:
-            code = super().main(args, prog_name, **extra)
+            code = super().main(
+                args, prog_name, complete_var=complete_var, standalone_mode=False, windows_expand_args=windows_expand_args, **extra
+            )
         except PpacapError as exc:
             typer.echo(f"error: {exc}", err=True)
             sys.exit(2)

@@ -7,13 +7,13 @@ import inspect
 import json
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.console import Console
+from rich.console import Console, JustifyMethod
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -92,7 +92,7 @@ def _add_stage_command(
     stage: Stage,
     *,
     default_out: Path | None = None,
-    extra: list[inspect.Parameter] = (),
+    extra: Sequence[inspect.Parameter] = (),
     after: Callable[[dict[str, Any], RunOutcome], None] | None = None,
 ) -> None:
     """Register ``ppacap <stage>``: inputs, --out, the stage's parameters, --force, --cache-dir.
@@ -158,7 +158,8 @@ def _print_summary(summary: FileSummary) -> None:
     for problem in summary.problems:
         typer.echo(f"  problem: {problem}")
     table = Table(box=None, pad_edge=False)
-    for column, justify in (("topic", "left"), ("schema", "left"), ("messages", "right"), ("rate Hz", "right")):
+    columns: tuple[tuple[str, JustifyMethod], ...] = (("topic", "left"), ("schema", "left"), ("messages", "right"), ("rate Hz", "right"))
+    for column, justify in columns:
         table.add_column(column, justify=justify)
     for topic in summary.topics:
         table.add_row(topic.topic, topic.schema_name, str(topic.messages), f"{topic.rate_hz:.2f}")
@@ -223,15 +224,12 @@ _FLY_NAMES = {"duration_s": "--duration"}
 def fly(**values: Any) -> None:
     import signal
 
-    from ppacap.flight import FlightParams, FlyCamera, run_flight
-    from ppacap.sim.body import anny_cache_ready
+    from ppacap.flight import FlightParams, run_flight
 
     params = build_params(FlightParams, values, names=_FLY_NAMES)
     out: Path = values["out"]
-    if params.camera is FlyCamera.SIM and not anny_cache_ready():
-        stderr.print("first use of the anny body model on this machine: building its cache (a few minutes)")
     with _count_progress("flying", "frames", plain_every_s=1.0) as on_progress:
-        summary = run_flight(params, out, realtime=values["realtime"], on_progress=on_progress)
+        summary = run_flight(params, out, realtime=values["realtime"], on_progress=on_progress, on_notice=stderr.print)
     line = f"wrote {summary.path}: {summary.frames} frames, {summary.flight_s:.1f} s of flight in {summary.wall_s:.1f} s ({summary.realtime_factor:.1f}x real time)"
     if not math.isnan(summary.actor_in_view):
         line += f"; actor in view in {summary.actor_in_view:.0%} of frames, closest approach {summary.min_distance_m:.2f} m"

@@ -12,7 +12,7 @@ import typer
 from pydantic import ValidationError
 
 from ppacap.errors import PpacapError
-from ppacap.stage import Params
+from ppacap.stage import P, Params
 
 
 def _option_type(annotation: Any) -> Any:
@@ -22,7 +22,7 @@ def _option_type(annotation: Any) -> Any:
         if len(members) == 1:
             return _option_type(members[0]) | None
     if origin is list:
-        return list[get_args(annotation)[0]]
+        return types.GenericAlias(list, (get_args(annotation)[0],))  # list[item], built at run time
     return annotation
 
 
@@ -52,7 +52,7 @@ def params_signature(model: type[Params], *, names: dict[str, str] | None = None
     return parameters
 
 
-def build_params(model: type[Params], values: dict[str, Any], *, names: dict[str, str] | None = None) -> Params:
+def build_params(model: type[P], values: dict[str, Any], *, names: dict[str, str] | None = None) -> P:
     """Validate CLI values into the model; a bad value is a user error naming its option."""
     names = names or {}
     try:

@@ -183,11 +183,11 @@ class VehicleEmulator:
     def _move(self, dt_s: float, now: float) -> None:
         if self.mode == "OFFBOARD" and now - self._last_setpoint_s > self._offboard_loss_s:
             self.mode = "LOITER"  # PX4's offboard-loss failsafe (COM_OF_LOSS_T, action Hold)
-        following = self.mode == self.offboard_mode and self._target is not None
-        if not following:
+        following = self._target if self.mode == self.offboard_mode else None
+        if following is None:
             self.velocity_ned_mps = np.zeros(3)
             return
-        target, yaw = self._target
+        target, yaw = following
         dynamics = self._dynamics
         velocity = dynamics.gain_per_s * (target - self.position_ned_m)
         speed = float(np.linalg.norm(velocity))

@@ -11,7 +11,7 @@ import binascii
 import copy
 import functools
 import json
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any, ClassVar, Self
 
 import pybase64
 from pydantic import BaseModel, BeforeValidator, ConfigDict, PlainSerializer, WithJsonSchema
@@ -75,7 +75,7 @@ class Message(Struct):
         blobs = type(self)._blob_fields()
         if not blobs:
             return self.__pydantic_serializer__.to_json(self, exclude_none=True)
-        head = self.__pydantic_serializer__.to_json(self, exclude_none=True, exclude=blobs)
+        head = self.__pydantic_serializer__.to_json(self, exclude_none=True, exclude=set(blobs))
         parts = [head[:-1]]
         for name in blobs:
             parts.append(b'"%s":"%s"' % (name.encode(), pybase64.b64encode(getattr(self, name))))
@@ -88,7 +88,7 @@ class Message(Struct):
         return frozenset(name for name, info in cls.model_fields.items() if info.annotation is bytes)
 
     @classmethod
-    def from_json_bytes(cls, data: bytes) -> Message:
+    def from_json_bytes(cls, data: bytes) -> Self:
         return cls.model_validate_json(data)
 
 

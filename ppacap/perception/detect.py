@@ -95,7 +95,7 @@ def truth_keypoints(
     ]
 
 
-def annotations(detection: Detection) -> ImageAnnotations:
+def detection_annotations(detection: Detection) -> ImageAnnotations:
     """The detection drawn for Foxglove's Image panel: its box, skeleton and visible keypoints."""
     time = Time.from_ns(detection.stamp_ns)
     b = detection.bbox

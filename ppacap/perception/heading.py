@@ -81,7 +81,8 @@ class HeadingModel:
 
     def save(self, path: str | os.PathLike[str]) -> None:
         arrays = {f"w{i}": w for i, (w, _) in enumerate(self.layers)} | {f"b{i}": b for i, (_, b) in enumerate(self.layers)}
-        np.savez(Path(path), format=np.array(FORMAT), report=np.array(json.dumps(self.report)), **arrays)
+        # allow_pickle spelled out (numpy's default) so that mypy does not match **arrays against it
+        np.savez(Path(path), allow_pickle=True, format=np.array(FORMAT), report=np.array(json.dumps(self.report)), **arrays)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str] | None = None) -> HeadingModel:

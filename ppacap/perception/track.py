@@ -119,65 +119,77 @@ class Tracker:
         self.p[:2, :2] = covariance
         self.missed = 0
 
+    def _state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The filter's mean x and covariance p, once the track has started."""
+        if self.x is None or self.p is None:
+            raise RuntimeError("the track has not started: x and p are unset")
+        return self.x, self.p
+
     def step(self, stamp_ns: int, observation: ActorObservation | None) -> ActorTrack | None:
         """Advance to ``stamp_ns`` and fuse the frame's observation, if any; None before the first."""
-        usable = observation is not None and _finite(observation)
-        if self.x is None or self.missed >= self.params.lost_after and usable:
-            if not usable:
+        usable = observation if observation is not None and _finite(observation) else None
+        if self.x is None or self.missed >= self.params.lost_after and usable is not None:
+            if usable is None:
                 return None
-            self._start(observation)
+            self._start(usable)
             self.stamp_ns = stamp_ns
             return self._message(stamp_ns)
+        if self.stamp_ns is None:
+            raise RuntimeError("the track has a state but no stamp_ns")
+        x, p = self._state()
         dt = max((stamp_ns - self.stamp_ns) / 1e9, 0.0)
         self.stamp_ns = stamp_ns
-        self.x, self.p = _filterpy()[0](self.x, self.p, transition(dt), process_noise(dt, self.params))
+        self.x, self.p = _filterpy()[0](x, p, transition(dt), process_noise(dt, self.params))
         self.x = np.asarray(self.x, dtype=float)
         self.x[2] = wrap(self.x[2])
-        accepted = usable and self._fuse(observation)
+        accepted = usable is not None and self._fuse(usable)
         self.missed = 0 if accepted else self.missed + 1
         if accepted:
             self._fuse_velocity_heading()
         return self._message(stamp_ns)
 
     def _fuse(self, observation: ActorObservation) -> bool:
+        x, p = self._state()
         position = np.array([observation.x_m, observation.y_m])
         r_position = np.asarray(observation.covariance_xy_m2, dtype=float).reshape(2, 2)
         gate2, gate3 = self._gate[2], self._gate[3]
         if observation.yaw_source is not YawSource.NONE:
             h = np.vstack([_H_POSITION, _H_YAW])
-            z = np.array([*position, self.x[2] + wrap(observation.yaw_rad - self.x[2])])
+            z = np.array([*position, x[2] + wrap(observation.yaw_rad - x[2])])
             r = np.zeros((3, 3))
             r[:2, :2] = r_position
             r[2, 2] = max(observation.yaw_variance_rad2, 1e-6)
-            if mahalanobis2(self.x, self.p, z, r, h) <= gate3:
-                self.x, self.p = update_wrapped(self.x, self.p, z, r, h, yaw_row=2)
+            if mahalanobis2(x, p, z, r, h) <= gate3:
+                self.x, self.p = update_wrapped(x, p, z, r, h, yaw_row=2)
                 return True
-        if mahalanobis2(self.x, self.p, position, r_position, _H_POSITION) <= gate2:
-            self.x, self.p = update_wrapped(self.x, self.p, position, r_position, _H_POSITION, yaw_row=None)
+        if mahalanobis2(x, p, position, r_position, _H_POSITION) <= gate2:
+            self.x, self.p = update_wrapped(x, p, position, r_position, _H_POSITION, yaw_row=None)
             return True
         return False
 
     def _fuse_velocity_heading(self) -> None:
-        vx, vy = self.x[3], self.x[4]
+        x, p = self._state()
+        vx, vy = x[3], x[4]
         speed = math.hypot(vx, vy)
         if speed < max(self.params.walking_speed_mps, 1e-6):
             return
         jacobian = np.array([-vy, vx]) / speed**2
-        variance = float(jacobian @ self.p[3:5, 3:5] @ jacobian) + self.params.velocity_yaw_floor_rad**2
+        variance = float(jacobian @ p[3:5, 3:5] @ jacobian) + self.params.velocity_yaw_floor_rad**2
         z = np.array([math.atan2(vy, vx)])
         r = np.array([[variance]])
-        if mahalanobis2(self.x, self.p, np.array([self.x[2] + wrap(z[0] - self.x[2])]), r, _H_YAW) <= self._gate[1]:
-            self.x, self.p = update_wrapped(self.x, self.p, z, r, _H_YAW, yaw_row=0)
+        if mahalanobis2(x, p, np.array([x[2] + wrap(z[0] - x[2])]), r, _H_YAW) <= self._gate[1]:
+            self.x, self.p = update_wrapped(x, p, z, r, _H_YAW, yaw_row=0)
 
     def _message(self, stamp_ns: int) -> ActorTrack:
         status = (
             TrackStatus.TRACKING if self.missed == 0 else TrackStatus.COASTING if self.missed < self.params.lost_after else TrackStatus.LOST
         )
+        x, p = self._state()
         return ActorTrack(
             stamp_ns=stamp_ns,
             state_names=STATE_NAMES,
-            state=[float(v) for v in self.x],
-            covariance=[float(v) for v in np.asarray(self.p).ravel()],
+            state=[float(v) for v in x],
+            covariance=[float(v) for v in np.asarray(p).ravel()],
             status=status,
             missed_updates=self.missed,
         )

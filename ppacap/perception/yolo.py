@@ -62,8 +62,8 @@ def decode(
         return []
     cx, cy, w, h = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3]
     boxes = np.stack([cx - w / 2, cy - h / 2, w, h], axis=1)
-    keep = cv2.dnn.NMSBoxes(boxes.tolist(), rows[:, 4].tolist(), score_threshold, iou_threshold)
-    keep = np.asarray(keep, dtype=int).reshape(-1)
+    kept = cv2.dnn.NMSBoxes(boxes.tolist(), rows[:, 4].tolist(), score_threshold, iou_threshold)
+    keep = np.asarray(kept, dtype=int).reshape(-1)
     keep = keep[np.argsort(-rows[keep, 4], kind="stable")]
     pad_x, pad_y = padding
     out = []
@@ -138,7 +138,8 @@ class YoloPose:
         if shape is None or len(shape) != 4 or shape[1] not in (3, "3"):
             raise PpacapError(f"{path}: expected one image input (1, 3, H, W), got {[i.shape for i in inputs]}")
         self.input_name = inputs[0].name
-        self.size = tuple(int(s) if isinstance(s, int) else 640 for s in shape[2:])
+        height, width = (int(s) if isinstance(s, int) else 640 for s in shape[2:])
+        self.size = (height, width)
         out_shape = outputs[0].shape
         if len(out_shape) != 3 or CHANNELS not in (out_shape[1], out_shape[2]):
             raise PpacapError(f"{path}: output {out_shape} is not a YOLO-pose layout (1, {CHANNELS}, N)")

@@ -116,7 +116,7 @@ class PlanResult:
 def camera_pose(eye_m: np.ndarray, target_m: np.ndarray) -> np.ndarray:
     """world_from_camera aimed from eye at target; straight down, the image's up is world +x."""
     forward = np.asarray(target_m, dtype=float) - np.asarray(eye_m, dtype=float)
-    norm = np.linalg.norm(forward)
+    norm = float(np.linalg.norm(forward))
     if norm == 0:
         forward, norm = np.array([1.0, 0.0, 0.0]), 1.0
     vertical = abs(forward[2]) / norm > 1 - 1e-9
@@ -252,7 +252,7 @@ def plan_view(drone_m: np.ndarray, actor: ActorModel, params: PlanParams, *, cam
 
 def _greedy(start: np.ndarray, bounds: _Bounds, look_at: np.ndarray) -> PlanResult:
     e = start - bounds.anchor_m
-    distance = np.linalg.norm(e)
+    distance = float(np.linalg.norm(e))
     move = max(min(distance - bounds.radius_m, bounds.max_step_m), 0.0)
     q = bounds.clamp(start - move * e / distance)
     reason = "on the safety sphere" if move < bounds.max_step_m else "towards the safety sphere"
@@ -264,9 +264,10 @@ def _local_vp(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: 
     if planner is Planner.PPA_CUBOID:
         patches = cuboid_patches(actor.pose)
     else:
-        patches = actor.observed
-        if patches is None or len(patches) == 0:
+        observed = actor.observed
+        if observed is None or len(observed) == 0:
             return _hold(planner, start, actor.pose.look_at_m, "no observed actor patches")
+        patches = observed
     if not patches.is_finite():
         return _hold(planner, start, actor.pose.look_at_m, "non-finite actor patches")
     step = local_vp_step(
@@ -324,7 +325,7 @@ def _enumerate(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds:
     scores = []
     for q in candidates:
         points, _ = actor_points(camera, camera_pose(q, look_at), truth.vertices_m, truth.triangles, rays_camera=rays)
-        if planner is Planner.ENUM_COVERAGE:
+        if reference is None:  # enum-coverage
             scores.append(float((truth.prisms.counts(points) > 0).mean()))
         else:
             scores.append(-chamfer_mm(points, reference))

@@ -128,10 +128,13 @@ def regenerate_many(truths: list[ActorTruth]) -> list[TruthFrame]:
     Posing costs about as much for a batch of eight as for one (``BodyModel.pose``), so callers
     with many instants should pass them together. Frames this process posed recently are reused.
     """
-    out: list[TruthFrame | None] = [_RECENT.get(truth.to_json_bytes()) for truth in truths]
+    found: dict[int, TruthFrame] = {}
     by_shape: dict[BodyShape, list[int]] = {}
     for index, truth in enumerate(truths):
-        if out[index] is None:
+        recent = _RECENT.get(truth.to_json_bytes())
+        if recent is not None:
+            found[index] = recent
+        else:
             by_shape.setdefault(BodyShape.from_named_values(truth.shape), []).append(index)
     for shape, indices in by_shape.items():
         body = body_model(shape)
@@ -139,8 +142,8 @@ def regenerate_many(truths: list[ActorTruth]) -> list[TruthFrame]:
         vertices, keypoints = body.pose(rotvecs)
         for k, i in enumerate(indices):
             world_from_actor = transform_from_pose(truths[i].world_from_actor)
-            out[i] = TruthFrame(_to_world(world_from_actor, vertices[k]), body.triangles, _to_world(world_from_actor, keypoints[k]))
-    return out  # type: ignore[return-value]
+            found[i] = TruthFrame(_to_world(world_from_actor, vertices[k]), body.triangles, _to_world(world_from_actor, keypoints[k]))
+    return [found[i] for i in range(len(truths))]
 
 
 def regenerate(truth: ActorTruth) -> tuple[np.ndarray, np.ndarray]:

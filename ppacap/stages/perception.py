@@ -22,7 +22,7 @@ from ppacap.frames import Frame, FrameGrouper, camera_position, world_from_camer
 from ppacap.images import decode_color, decode_mask
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, ImageAnnotations
 from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, BoundingBox, Detection, DroneState, YawSource
-from ppacap.perception.detect import KeypointNoise, annotations, box_from_mask, truth_keypoints
+from ppacap.perception.detect import KeypointNoise, box_from_mask, detection_annotations, truth_keypoints
 from ppacap.perception.heading import HeadingModel, bearing, features, shipped_model_path
 from ppacap.perception.localize import localize_box
 from ppacap.perception.track import Tracker, TrackParams
@@ -54,7 +54,7 @@ class DetectParams(Params):
     iou_threshold: float = Field(0.45, ge=0.0, le=1.0, description="onnx: boxes overlapping more than this are suppressed (NMS)")
     keypoint_threshold: float = Field(0.5, ge=0.0, le=1.0, description="onnx: lowest keypoint confidence counted as visible")
 
-    @computed_field(description="Content digest of the onnx model file (empty for truth), so a new model invalidates the cache")
+    @computed_field(description="Content digest of the onnx model file (empty for truth), so a new model invalidates the cache")  # type: ignore[prop-decorator]  # mypy limitation, as pydantic documents
     @property
     def model_sha256(self) -> str:
         return file_digest(self.model) if self.backend is DetectBackend.ONNX and self.model is not None else ""
@@ -73,7 +73,7 @@ class DetectProcessor:
         self._noise = KeypointNoise(sigma_px=params.noise_px, dropout=params.dropout)
         self._truths = 0
         self.warnings: list[str] = []
-        self._model = None
+        self._model: YoloPose | None = None
         self._previous: BoundingBox | None = None
         if params.backend is DetectBackend.ONNX:
             if params.model is None:
@@ -85,14 +85,14 @@ class DetectProcessor:
         if frame is None:
             return ()
         if self._model is not None:
-            return self._detect_onnx(frame)
+            return self._detect_onnx(frame, model=self._model)
         self._pending.append(frame)
         return self._detect() if len(self._pending) >= self.BATCH else ()
 
     def finish(self) -> Iterable[Envelope]:
         frame = self._frames.flush()
         if self._model is not None:
-            return self._detect_onnx(frame) if frame is not None else ()
+            return self._detect_onnx(frame, model=self._model) if frame is not None else ()
         if frame is not None:
             self._pending.append(frame)
         out = self._detect()
@@ -103,11 +103,11 @@ class DetectProcessor:
     def on_frame(self, frame: Frame) -> list[Envelope]:
         """Detect in one complete frame now (the live loop's entry; no batching)."""
         if self._model is not None:
-            return self._detect_onnx(frame)
+            return self._detect_onnx(frame, model=self._model)
         self._pending.append(frame)
         return self._detect()
 
-    def _detect_onnx(self, frame: Frame) -> list[Envelope]:
+    def _detect_onnx(self, frame: Frame, *, model: YoloPose) -> list[Envelope]:
         color = frame.get(topics.COLOR, CompressedImage)
         if color is None:
             return []
@@ -117,7 +117,7 @@ class DetectProcessor:
         except PpacapError as exc:
             self.warnings.append(f"frame at {frame.stamp_ns / 1e9:.3f} s skipped: {exc}")
             return []
-        candidates = self._model.candidates(
+        candidates = model.candidates(
             rgb, score_threshold=params.score_threshold, iou_threshold=params.iou_threshold,
             keypoint_threshold=params.keypoint_threshold,
         )  # fmt: skip
@@ -129,7 +129,10 @@ class DetectProcessor:
             stamp_ns=frame.stamp_ns, frame_id=color.frame_id or "camera", bbox=actor.box,
             score=float(np.clip(actor.score, 0.0, 1.0)), keypoints=actor.keypoints, backend="onnx",
         )  # fmt: skip
-        return [Envelope.of(topics.DETECTION, detection), Envelope.of(topics.DETECTION_OVERLAY, annotations(detection), frame.stamp_ns)]
+        return [
+            Envelope.of(topics.DETECTION, detection),
+            Envelope.of(topics.DETECTION_OVERLAY, detection_annotations(detection), frame.stamp_ns),
+        ]
 
     def _detect(self) -> list[Envelope]:
         from ppacap.sim.actor import regenerate_many
@@ -138,12 +141,12 @@ class DetectProcessor:
         usable = []
         for frame in frames:
             truth = frame.get(topics.ACTOR_TRUTH, ActorTruth)
-            mask = frame.get(topics.MASK, CompressedImage)
+            mask_image = frame.get(topics.MASK, CompressedImage)
             camera = _intrinsics(frame)
             pose = world_from_camera(frame)
-            if truth is not None and mask is not None and camera is not None and pose is not None:
+            if truth is not None and mask_image is not None and camera is not None and pose is not None:
                 try:
-                    usable.append((frame, truth, decode_mask(mask), camera, pose))
+                    usable.append((frame, truth, decode_mask(mask_image), camera, pose))
                 except PpacapError as exc:
                     self.warnings.append(f"frame at {frame.stamp_ns / 1e9:.3f} s skipped: {exc}")
         self._truths += len(usable)
@@ -158,7 +161,10 @@ class DetectProcessor:
                 noise=self._noise, rng=self._rng,
             )  # fmt: skip
             detection = Detection(stamp_ns=frame.stamp_ns, frame_id="camera", bbox=box, score=1.0, keypoints=keypoints, backend="truth")
-            out += [Envelope.of(topics.DETECTION, detection), Envelope.of(topics.DETECTION_OVERLAY, annotations(detection), frame.stamp_ns)]
+            out += [
+                Envelope.of(topics.DETECTION, detection),
+                Envelope.of(topics.DETECTION_OVERLAY, detection_annotations(detection), frame.stamp_ns),
+            ]
         return out
 
 
@@ -228,7 +234,7 @@ class HeadingParams(Params):
     model: Path | None = Field(None, description="Heading MLP weights (.npz from train-heading; default: the shipped ones)")
     yaw_sigma_deg: float = Field(20.0, gt=0.0, description="Std. dev. reported with each MLP heading")
 
-    @computed_field(description="Content digest of the weights, so that retrained weights invalidate cached results")
+    @computed_field(description="Content digest of the weights, so that retrained weights invalidate cached results")  # type: ignore[prop-decorator]  # as above
     @property
     def model_sha256(self) -> str:
         return file_digest(self.model if self.model is not None else shipped_model_path())
