@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -20,16 +21,34 @@ COMMANDS = [
 ]  # fmt: skip
 
 
-def ppacap(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    """Run the real command in a child process, as a user would."""
-    return subprocess.run([sys.executable, "-m", "ppacap", *args], check=False, capture_output=True, text=True, cwd=cwd)
+@dataclass
+class Outcome:
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def ppacap(*args: str) -> Outcome:
+    """Run the real command in a child process, as a user would: what libraries print on import
+    or from native code reaches its stderr too."""
+    result = subprocess.run([sys.executable, "-m", "ppacap", *args], check=False, capture_output=True, text=True)
+    return Outcome(result.returncode, result.stdout, result.stderr)
+
+
+def run(*args: str) -> Outcome:
+    """Run the command in this process (the same entry point, a second faster); an exception that
+    escaped the command layer fails the test here."""
+    result = CliRunner().invoke(app, list(args))
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        raise AssertionError(f"ppacap {' '.join(args)} raised {result.exception!r}") from result.exception
+    return Outcome(result.exit_code, result.stdout, result.stderr)
 
 
 def invoke(*args: str):
     return CliRunner().invoke(app, list(args))
 
 
-def assert_clean_error(result: subprocess.CompletedProcess, fragment: str) -> None:
+def assert_clean_error(result: Outcome, fragment: str) -> None:
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and fragment in lines[0], result.stderr
@@ -71,14 +90,24 @@ def test_not_mcap_missing_and_bad_option_are_one_line_errors(tmp_path):
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"this is not an mcap file at all")
     assert_clean_error(ppacap("info", str(junk)), f"{junk}: not an MCAP file")
-    assert_clean_error(ppacap("info", str(tmp_path / "missing.mcap")), "no such file")
-    assert_clean_error(ppacap("info", "--bogus"), "No such option")
-    assert_clean_error(ppacap("trim", str(EXAMPLE), "-o", str(tmp_path / "t.mcap"), "--end-s", "-1"), "--end-s")
+    assert_clean_error(run("info", str(tmp_path / "missing.mcap")), "no such file")
+    assert_clean_error(run("info", "--bogus"), "No such option")
+    assert_clean_error(run("trim", str(EXAMPLE), "-o", str(tmp_path / "t.mcap"), "--end-s", "-1"), "--end-s")
 
 
 def test_unwritable_outputs_are_one_line_errors(tmp_path):
-    assert_clean_error(ppacap("trim", str(EXAMPLE), "-o", str(tmp_path)), f"{tmp_path}: is a directory")
+    assert_clean_error(run("trim", str(EXAMPLE), "-o", str(tmp_path)), f"{tmp_path}: is a directory")
     assert_clean_error(ppacap("fly", "--duration", "0.1", "--out", str(tmp_path)), f"{tmp_path}: cannot write")
+
+
+def test_a_first_flight_on_a_fresh_machine_hears_about_the_body_cache_once_its_output_is_open(tmp_path, monkeypatch, body):
+    """Building anny's cache takes minutes, so fly says so; but not before a bad --out is refused."""
+    import ppacap.flight
+
+    monkeypatch.setattr(ppacap.flight, "anny_cache_ready", lambda: False)
+    assert_clean_error(run("fly", "--duration", "0.1", "--out", str(tmp_path)), f"{tmp_path}: cannot write")
+    flight = run("fly", "--duration", "0.1", "--planner", "follow", "--camera-preset", "d435-424x240", "-o", str(tmp_path / "f.mcap"))
+    assert flight.returncode == 0 and "building its cache" in flight.stderr
 
 
 def test_info_reports_a_recovered_truncated_file(tmp_path):
@@ -86,7 +115,7 @@ def test_info_reports_a_recovered_truncated_file(tmp_path):
     write_small(path, seconds=5.0)
     blob = path.read_bytes()
     path.write_bytes(blob[: len(blob) * 2 // 3])
-    result = ppacap("info", str(path))
+    result = run("info", str(path))
     assert result.returncode == 0, result.stderr
     assert "recovered from truncation" in result.stdout
 
@@ -97,7 +126,7 @@ def test_nan_in_an_input_is_a_clean_error_and_the_input_is_untouched(tmp_path):
     with RecordingWriter(source) as writer:
         writer.write_raw("/drone/state", schema_name="ppacap.DroneState", schema_data=b"{}", data=state, log_time_ns=1)
     before = source.read_bytes()
-    result = ppacap("drone-path", str(source), "-o", str(tmp_path / "out.mcap"))
+    result = run("drone-path", str(source), "-o", str(tmp_path / "out.mcap"))
     assert_clean_error(result, "not a valid ppacap.DroneState")
     assert source.read_bytes() == before
     assert not (tmp_path / "out.mcap").exists()
@@ -106,7 +135,7 @@ def test_nan_in_an_input_is_a_clean_error_and_the_input_is_untouched(tmp_path):
 def test_missing_topic_is_a_clean_error(tmp_path):
     source = tmp_path / "rec.mcap"
     write_small(source)
-    assert_clean_error(ppacap("drone-path", str(source), "-o", str(tmp_path / "o.mcap")), "no messages on /drone/state")
+    assert_clean_error(run("drone-path", str(source), "-o", str(tmp_path / "o.mcap")), "no messages on /drone/state")
 
 
 def example_layout(tmp_path: Path) -> Path:
@@ -120,13 +149,13 @@ def example_layout(tmp_path: Path) -> Path:
 
 def test_example_pipeline_runs_then_skips_then_reruns_what_changed(tmp_path):
     pipeline = example_layout(tmp_path)
-    first = ppacap("run", str(pipeline))
+    first = run("run", str(pipeline))
     assert first.returncode == 0, first.stderr
     assert first.stdout.count(" ran: ") == 2
-    second = ppacap("run", str(pipeline))
+    second = run("run", str(pipeline))
     assert second.stdout.count("didn't change, skipping") == 2
     pipeline.write_text(pipeline.read_text().replace("end_s = 1.0", "end_s = 0.5"))
-    third = ppacap("run", str(pipeline)).stdout.splitlines()
+    third = run("run", str(pipeline)).stdout.splitlines()
     assert "ran: param end_s changed (1.0 -> 0.5)" in third[0]
     assert "ran: input" in third[1] and "modified" in third[1]
     assert (tmp_path / "build" / "example" / "drone_trail.mcap").exists()
@@ -147,4 +176,4 @@ def test_example_pipeline_runs_then_skips_then_reruns_what_changed(tmp_path):
 def test_pipeline_mistakes_are_one_line_errors(tmp_path, text, fragment):
     (tmp_path / "x.mcap").write_bytes(EXAMPLE.read_bytes())
     (tmp_path / "p.toml").write_text(text)
-    assert_clean_error(ppacap("run", str(tmp_path / "p.toml")), fragment)
+    assert_clean_error(run("run", str(tmp_path / "p.toml")), fragment)

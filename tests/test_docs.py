@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import doctest
 import json
+import math
 import re
 import shlex
 
 import numpy as np
+from scipy.spatial import cKDTree
 from typer.testing import CliRunner
 
 from conftest import EXAMPLE, REPO
 from ppacap import topics
 from ppacap.artifact import ArtifactReader
 from ppacap.cli import app
-from ppacap.images import decode_color
+from ppacap.images import decode_color, decode_depth
 from ppacap.info import summarize
 from ppacap.messages import MESSAGE_TYPES
 
@@ -26,22 +28,30 @@ def quick_start() -> list[str]:
     return [line for line in block.group(1).splitlines() if line.strip()]
 
 
-def test_quick_start_has_install_run_and_test_commands():
-    install, main, test = quick_start()
+def quick_start_commands() -> tuple[str, str, str]:
+    """The quick start's two commands, the first split into its install and main parts."""
+    first, test = quick_start()
+    install, main = first.split(" && ")
+    return install, main, test
+
+
+def test_quick_start_is_install_and_run_then_test():
+    install, main, test = quick_start_commands()
     assert install.startswith("pip install ")
     assert main.startswith("ppacap ")
     assert test.startswith("pytest")
 
 
-def test_ci_runs_the_readme_install_and_test_commands():
-    install, _, test = quick_start()
+def test_ci_runs_the_readme_install_static_checks_and_test_commands():
+    install, _, test = quick_start_commands()
     ci_lines = [line.strip() for line in (REPO / ".ci" / "run").read_text().splitlines()]
-    assert install in ci_lines and test in ci_lines
-    assert ci_lines.index(install) < ci_lines.index(test)
+    checks = ["ruff check .", "ruff format --check .", "mypy"]
+    assert all(line in ci_lines for line in [install, *checks, test]), ci_lines
+    assert ci_lines.index(install) < min(ci_lines.index(check) for check in checks) and ci_lines.index(checks[-1]) < ci_lines.index(test)
 
 
 def test_quick_start_main_command_runs(monkeypatch, tmp_path, body):
-    _, main, _ = quick_start()
+    _, main, _ = quick_start_commands()
     monkeypatch.chdir(tmp_path)
     result = CliRunner().invoke(app, shlex.split(main)[1:])
     assert result.exit_code == 0, result.output
@@ -62,8 +72,54 @@ def test_conventions_topic_table_matches_the_code():
     assert all(schema in MESSAGE_TYPES for schema in rows.values())
 
 
+FLOAT_TOLERANCE = 1e-9
+"""Relative and absolute tolerance for regenerated floats (metres, radians, pose parameters).
+
+A regenerated flight differs from the committed one by rounding alone: sums and products that
+numpy, torch and the BLAS order differently on other CPUs and builds. Seen: 6.7e-16 m in
+position, 1.9e-14 in pose parameters; 1e-9 leaves five orders of magnitude for longer chains of
+rounding and is still a nanometre, far below anything the simulation or a stage resolves."""
+
+
+def assert_close(new, old, where: str = "") -> None:
+    """Equal structure and exact ints, strings and bytes; floats equal within FLOAT_TOLERANCE."""
+    if isinstance(old, float) or isinstance(new, float):
+        assert isinstance(new, (int, float)) and isinstance(old, (int, float)), where
+        same = math.isnan(new) and math.isnan(old) or math.isclose(new, old, rel_tol=FLOAT_TOLERANCE, abs_tol=FLOAT_TOLERANCE)
+        assert same, f"{where}: {new!r} != {old!r}"
+    elif isinstance(old, dict):
+        assert isinstance(new, dict) and new.keys() == old.keys(), where
+        for key in old:
+            assert_close(new[key], old[key], f"{where}.{key}")
+    elif isinstance(old, list | tuple):
+        assert isinstance(new, list | tuple) and len(new) == len(old), where
+        for i, (a, b) in enumerate(zip(new, old, strict=True)):
+            assert_close(a, b, f"{where}[{i}]")
+    else:
+        assert new == old, f"{where}: {new!r} != {old!r}"
+
+
+def assert_same_surface(new, old, where: str) -> None:
+    """Two previews of the posed body (foxglove.SceneUpdate triangle lists) show the same surface.
+
+    The preview is open3d's quadric decimation of the rest mesh, whose greedy collapse order turns
+    a rounding difference in the rest vertices into a few different collapses, listed in another
+    order: seen, 1508 of 1508 vertices, median distance to the nearest vertex of the other 2e-15 m
+    and the largest 4.7 cm (one decimated edge)."""
+    (new_mesh,), (old_mesh,) = new.entities[0].triangles, old.entities[0].triangles
+    new_m, old_m = (np.array([[p.x, p.y, p.z] for p in mesh.points]) for mesh in (new_mesh, old_mesh))
+    new_rgb, old_rgb = (np.array([[c.r, c.g, c.b] for c in mesh.colors]) for mesh in (new_mesh, old_mesh))
+    assert abs(len(new_mesh.indices) - len(old_mesh.indices)) <= 0.02 * len(old_mesh.indices), where
+    for a, b, a_rgb, b_rgb in ((new_m, old_m, new_rgb, old_rgb), (old_m, new_m, old_rgb, new_rgb)):
+        distance_m, nearest = cKDTree(b).query(a)
+        assert np.median(distance_m) < 1e-6 and distance_m.max() < 0.1, where
+        assert np.abs(a_rgb - b_rgb[nearest]).mean() < 0.05, f"{where}: colours"
+
+
 def test_example_recording_is_what_its_readme_command_makes(tmp_path, body):
-    """Same messages from the same command; images compared decoded (JPEG bytes vary by encoder build)."""
+    """Same messages from the same command. Images are compared decoded (JPEG bytes vary by encoder
+    build); depth within one millimetre quantum (a rounding difference can cross a quantum's edge);
+    the body preview as a surface (assert_same_surface); every other value with FLOAT_TOLERANCE."""
     text = (REPO / "examples" / "data" / "README.md").read_text()
     command = shlex.split(re.search(r"```bash\n(ppacap fly .*?)\n```", text).group(1))
     out = tmp_path / "flight.mcap"
@@ -73,13 +129,21 @@ def test_example_recording_is_what_its_readme_command_makes(tmp_path, body):
     fresh, committed = list(ArtifactReader(out)), list(ArtifactReader(EXAMPLE))
     assert [(m.topic, m.log_time_ns) for m in fresh] == [(m.topic, m.log_time_ns) for m in committed]
     for new, old in zip(fresh, committed):
+        where = f"{new.topic} at {new.log_time_ns} ns"
         if new.topic in (topics.COLOR, topics.MASK):
             difference = decode_color(new.decode()).astype(int) - decode_color(old.decode())
-            assert np.abs(difference).mean() < 1.0
+            assert np.abs(difference).mean() < 1.0, where
+        elif new.topic == topics.DEPTH:
+            fresh_m, committed_m = decode_depth(new.decode()), decode_depth(old.decode())
+            assert np.mean(np.isnan(fresh_m) != np.isnan(committed_m)) < 1e-3, where
+            both = ~np.isnan(fresh_m) & ~np.isnan(committed_m)
+            assert np.all(np.abs(fresh_m[both] - committed_m[both]) <= 0.001 + 1e-6), where
         elif new.topic == topics.LOG:
-            assert new.decode().message == old.decode().message
+            assert new.decode().message == old.decode().message, where
+        elif new.topic == topics.ACTOR_MESH:
+            assert_same_surface(new.decode(), old.decode(), where)
         else:
-            assert new.decode() == old.decode()
+            assert_close(new.decode().model_dump(), old.decode().model_dump(), where)
 
 
 def test_info_of_the_example_matches_the_golden_file(monkeypatch):

@@ -14,8 +14,9 @@ from ppacap.transforms import transform_from_pose
 
 @pytest.fixture(scope="module", params=["line", "circle", "waypoints"])
 def live_flight(request, tmp_path_factory, body):
+    """25 s walks: the circle (radius 4 m at 1 m/s) closes once; the waypoints walk turns three times."""
     params = FlightParams(
-        duration_s=60.0, scenario=request.param, camera_preset=CameraPreset.D435_424, planner=FlyPlanner.PPA_CUBOID,
+        duration_s=25.0, scenario=request.param, camera_preset=CameraPreset.D435_424, planner=FlyPlanner.PPA_CUBOID,
         safe_radius_m=3.5, seed=2, mesh_rate_hz=0.0,
     )  # fmt: skip
     path = tmp_path_factory.mktemp("live") / "flight.mcap"

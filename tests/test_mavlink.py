@@ -232,18 +232,18 @@ def test_fly_over_mavlink_follows_the_actor_and_rides_out_a_dropped_link(tmp_pat
 
 
 def test_fly_command_errors_are_one_clean_line(tmp_path):
-    from test_cli import assert_clean_error, ppacap
+    from test_cli import assert_clean_error, run
 
     out = str(tmp_path / "x.mcap")
     assert_clean_error(
-        ppacap("fly", "--drone", "mavlink", "--connect", f"udpin:127.0.0.1:{free_port()}", "--heartbeat-timeout-s", "0.5", "-o", out),
+        run("fly", "--drone", "mavlink", "--connect", f"udpin:127.0.0.1:{free_port()}", "--heartbeat-timeout-s", "0.5", "-o", out),
         "no heartbeat from a vehicle",
     )
-    assert_clean_error(ppacap("fly", "--camera", "realsense", "-o", out), "needs --drone mavlink")
-    assert_clean_error(ppacap("fly", "--drone", "mavlink", "--camera", "realsense", "-o", out), "--detector onnx")
+    assert_clean_error(run("fly", "--camera", "realsense", "-o", out), "needs --drone mavlink")
+    assert_clean_error(run("fly", "--drone", "mavlink", "--camera", "realsense", "-o", out), "--detector onnx")
     assert_clean_error(
-        ppacap("fly", "--drone", "mavlink", "--signing-key", str(tmp_path / "none.key"), "-o", out), "cannot read the signing key"
+        run("fly", "--drone", "mavlink", "--signing-key", str(tmp_path / "none.key"), "-o", out), "cannot read the signing key"
     )
     assert_clean_error(
-        ppacap("fly", "--drone", "mavlink", "--connect", "nonsense:1:2:3", "--heartbeat-timeout-s", "0.5", "-o", out), "nonsense"
+        run("fly", "--drone", "mavlink", "--connect", "nonsense:1:2:3", "--heartbeat-timeout-s", "0.5", "-o", out), "nonsense"
     )

@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from test_cli import assert_clean_error, invoke, ppacap
+from test_cli import assert_clean_error, invoke, run
 
 from conftest import EXAMPLE, REPO
 from ppacap import topics
@@ -93,7 +93,7 @@ def test_the_live_processor_gives_the_offline_plans(tmp_path):
 
 
 def test_no_track_is_one_clear_error(tmp_path):
-    assert_clean_error(ppacap("plan", str(EXAMPLE), "-o", str(tmp_path / "p.mcap"), "--cache-dir", str(tmp_path)), "ppacap track")
+    assert_clean_error(run("plan", str(EXAMPLE), "-o", str(tmp_path / "p.mcap"), "--cache-dir", str(tmp_path)), "ppacap track")
     assert not (tmp_path / "p.mcap").exists()
 
 

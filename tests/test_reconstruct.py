@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from test_cli import assert_clean_error, invoke, ppacap
+from test_cli import assert_clean_error, invoke, run
 
 from conftest import EXAMPLE
 from ppacap import topics
@@ -178,7 +178,7 @@ def test_a_flight_without_depth_calibration_color_or_mask_is_one_clear_error(tmp
     kept = [t for t in RECONSTRUCT.input_topics if t != dropped]
     partial = tmp_path / "partial.mcap"
     run_stage(TRIM, TrimParams(topics=kept), [EXAMPLE], partial, cache=CacheStore(tmp_path / "c"))
-    assert_clean_error(ppacap("reconstruct", str(partial), "-o", str(tmp_path / "r.mcap"), "--cache-dir", str(tmp_path / "c")), dropped)
+    assert_clean_error(run("reconstruct", str(partial), "-o", str(tmp_path / "r.mcap"), "--cache-dir", str(tmp_path / "c")), dropped)
     assert not (tmp_path / "r.mcap").exists()
 
 

@@ -134,3 +134,28 @@ def test_body_geometry_and_colors(body):
     assert keypoints[0, KP["nose"], 0] > keypoints[0, KP["left_ear"], 0], "the actor faces +x"
     assert keypoints[0, KP["left_hip"], 1] > keypoints[0, KP["right_hip"], 1], "its left is +y"
     assert len(np.unique(body.vertex_colors.reshape(-1, 3) // 32, axis=0)) > 10, "textured"
+
+
+def test_the_body_cache_is_built_by_one_process_at_a_time(tmp_path, monkeypatch):
+    """While anny builds its cache the lock is exclusive; once the cache exists, loads share it."""
+    import fcntl
+
+    from ppacap.sim.body import _anny, _anny_cache_lock
+
+    root = tmp_path / "anny"
+    monkeypatch.setattr(_anny().paths, "_ANNY_CACHE_DIR", [root])
+
+    def others_may(mode: int) -> bool:
+        with open(tmp_path / "anny.lock") as other:  # another open file: locks conflict as between processes
+            try:
+                fcntl.flock(other, mode | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return False
+            return True
+
+    with _anny_cache_lock():
+        assert not others_may(fcntl.LOCK_SH), "a cache being built must not be read"
+    (root / "v1").mkdir(parents=True)
+    (root / "v1" / "model.pth").write_bytes(b"cached")
+    with _anny_cache_lock():
+        assert others_may(fcntl.LOCK_SH) and not others_may(fcntl.LOCK_EX)

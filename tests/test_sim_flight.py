@@ -93,8 +93,48 @@ def test_fly_command_writes_a_flight_and_refuses_bad_options(tmp_path, body):
     assert bad.exit_code == 2 and "--duration" in bad.output
 
 
-def test_realtime_paces_the_flight_to_the_wall_clock(tmp_path, short_flight):
-    _, params, fast = short_flight
-    paced = run_flight(params.model_copy(update={"duration_s": 0.5}), tmp_path / "paced.mcap", realtime=True)
-    assert paced.wall_s >= paced.flight_s and paced.realtime_factor <= 1.02
-    assert fast.realtime_factor > 1.0
+class FakeClock:
+    """Stands in for the simulator's ``time`` module: time passes only by sleeping, plus 1 ms of
+    work per reading, so pacing is checked without depending on how fast this machine is."""
+
+    def __init__(self) -> None:
+        self.now_s = 1000.0
+        self.slept_s: list[float] = []
+
+    def perf_counter(self) -> float:
+        self.now_s += 1e-3
+        return self.now_s
+
+    def sleep(self, seconds: float) -> None:
+        self.slept_s.append(seconds)
+        self.now_s += seconds
+
+
+def test_realtime_paces_frames_to_the_wall_clock(monkeypatch, short_flight):
+    """Paced, frame i is delivered i / rate_hz after the first (and not later than the work it took)."""
+    import ppacap.sim.world
+
+    _, params, _ = short_flight
+    clock = FakeClock()
+    monkeypatch.setattr(ppacap.sim.world, "time", clock)
+    delivered_s: list[float] = []
+    camera = ppacap.flight._open_camera(params.model_copy(update={"duration_s": 0.5}), realtime=True)
+    while camera.index + 1 < camera.frame_count:
+        camera.wait(1.0)
+        delivered_s.append(clock.now_s)
+    assert len(delivered_s) == camera.frame_count == 8
+    schedule_s = delivered_s[0] + np.arange(len(delivered_s)) / camera.rate_hz
+    assert np.all(np.array(delivered_s) >= schedule_s - 1e-3) and np.all(np.array(delivered_s) <= schedule_s + 3e-3)
+
+
+def test_fly_realtime_option_paces_the_simulator(monkeypatch, tmp_path, body):
+    """``ppacap fly --realtime`` paces the simulator; without it the simulator never waits."""
+    import ppacap.sim.world
+
+    clock = FakeClock()
+    monkeypatch.setattr(ppacap.sim.world, "time", clock)
+    args = ["fly", "--duration", "0.4", "--camera-preset", "d435-424x240", "--planner", "follow", "--mesh-rate-hz", "0"]
+    assert CliRunner().invoke(app, [*args, "-o", str(tmp_path / "fast.mcap")]).exit_code == 0
+    assert clock.slept_s == []
+    assert CliRunner().invoke(app, [*args, "--realtime", "-o", str(tmp_path / "paced.mcap")]).exit_code == 0
+    assert sum(clock.slept_s) > 0.3

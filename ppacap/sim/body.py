@@ -12,6 +12,7 @@ pelvis: ``actor_from_anny`` is a yaw of +90 degrees plus the rest pelvis height.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import functools
 import io
 import os
@@ -68,7 +69,7 @@ def anny_model():
     import torch
 
     anny = _anny()
-    with warnings.catch_warnings(), _native_stderr_silenced():  # warp probes for CUDA here
+    with _anny_cache_lock(), warnings.catch_warnings(), _native_stderr_silenced():  # warp probes for CUDA here
         warnings.simplefilter("ignore")
         model = anny.Anny()
     model.requires_grad_(False)
@@ -80,6 +81,25 @@ def anny_cache_ready() -> bool:
     """Whether anny's cache exists on this machine (without it, the first load takes minutes)."""
     root = _anny().paths.get_anny_cache_path()
     return root.is_dir() and any(path.is_file() for path in root.rglob("*"))
+
+
+@contextlib.contextmanager
+def _anny_cache_lock():
+    """Held while anny loads: exclusive while it builds its cache, shared once the cache exists.
+
+    Processes that start at once on a new machine (parallel tests, two flights) then build the
+    cache once, and none reads a cache that another is still writing."""
+    root = _anny().paths.get_anny_cache_path()
+    mode = fcntl.LOCK_SH if anny_cache_ready() else fcntl.LOCK_EX
+    try:
+        root.parent.mkdir(parents=True, exist_ok=True)
+        handle = open(root.with_name(root.name + ".lock"), "a")  # noqa: SIM115 (closed below)
+    except OSError:  # a read-only cache directory: nobody builds a cache there
+        yield
+        return
+    with handle:
+        fcntl.flock(handle, mode)
+        yield
 
 
 @functools.cache
