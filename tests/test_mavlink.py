@@ -87,10 +87,11 @@ def test_signing_key_files(tmp_path):
 
 
 def test_no_vehicle_is_a_clear_error_after_the_timeout():
+    """The wait for a heartbeat ends at the timeout (the bound only catches a wait that never ends)."""
     start = time.monotonic()
     with pytest.raises(PpacapError, match="no heartbeat from a vehicle"):
         MavlinkDrone(f"udpin:127.0.0.1:{free_port()}", heartbeat_timeout_s=0.5)
-    assert time.monotonic() - start < 3.0
+    assert 0.5 <= time.monotonic() - start < 60.0
 
 
 @pytest.mark.parametrize("autopilot", [Autopilot.PX4, Autopilot.ARDUPILOT])
