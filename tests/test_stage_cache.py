@@ -151,6 +151,27 @@ def test_cache_keys_are_pinned():
     assert trim.key == "1f3a69a08aba863eb8ade583c14ecfb33d89af69fbdb348280f46af58a454021"
 
 
+STAGE_KEYS = {
+    "trim": "5ed6f0c2e370034a2c8dac9dc2d70579e50a3130324681dd3fb7f9a629c8387c",
+    "drone-path": "113c3322825ab0d9f8e1e41039f033f847e0dd0d7678bd3712a3c5f24291ccc1",
+    "detect": "e5487803d8ce6fa0f9359a09dd93c9aa2f4c16a1d3293aa5bbbc48b404b76af9",
+    "localize": "a4d202a038b3fab2373c50ffa6b52e63bfc969ca6e7f8b1b47e1ca1cd0c87693",
+    "heading": "3a56ddb7d3d98d14df0ca3c16d0f9cc56588e675c386c5681d9b21b9b4bbdc7e",
+    "track": "39d5199b635a0a72311930f43dfe3cea18f5cb3f596e9fb7c5436ceabe913258",
+    "plan": "1ca51ae5533c6183b57a5c8e4164160bbf923840e4691793e854d32d80c10c35",
+    "reconstruct": "77bc95f750f0099d5953fc682c2cb94f080c8fc0aa7f56225fc1a9511e02837b",
+}
+"""Every stage's key with its default parameters: a refactoring that changes one (a renamed or
+moved field, a new default) would silently invalidate every user's cached results."""
+
+
+def test_every_stage_keeps_its_cache_key():
+    from ppacap.stages import STAGES
+
+    keys = {name: KeyParts.of(stage, stage.params_model(), ["00" * 32]).key for name, stage in STAGES.items()}
+    assert keys == STAGE_KEYS
+
+
 def test_missing_required_topic_is_a_clean_error_and_leaves_no_output(tmp_path):
     from ppacap.artifact import RecordingWriter
     from ppacap.messages.foxglove import Time
