@@ -22,9 +22,9 @@ import cv2
 import numpy as np
 
 from ppacap import topics
-from ppacap.artifact import ArtifactReader, Compression, RecordingWriter
-from ppacap.images import color_message, decode_color, decode_depth, depth_message
+from ppacap.artifacts.container import ArtifactReader, Compression, RecordingWriter
 from ppacap.messages.foxglove import CompressedImage, RawImage
+from ppacap.messages.images import color_message, decode_color, decode_depth, depth_message
 
 WIDTH, HEIGHT, RATE_HZ = 640, 480, 15.0
 

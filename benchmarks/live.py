@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from ppacap import topics
-from ppacap.artifact import ArtifactReader
-from ppacap.flight import FlightParams, FlyPlanner, run_flight
+from ppacap.artifacts.container import ArtifactReader
+from ppacap.live.flight import FlightParams, FlyPlanner, run_flight
 from ppacap.messages.ppacap import LoopStep
 from ppacap.sim.path import Scenario
 

@@ -20,9 +20,9 @@ import time
 
 import numpy as np
 
-from ppacap.experiments import world
-from ppacap.metrics import PrismIndex, chamfer_mm, prism_counts_brute_force, surface_samples
-from ppacap.sim.camera import CameraPreset
+from ppacap.evaluation.experiments import world
+from ppacap.geometry.camera import CameraPreset
+from ppacap.geometry.metrics import PrismIndex, chamfer_mm, prism_counts_brute_force, surface_samples
 
 POINTS = 20_000
 

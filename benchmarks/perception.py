@@ -23,17 +23,17 @@ from pathlib import Path
 import numpy as np
 
 from ppacap import topics
-from ppacap.artifact import ArtifactReader
-from ppacap.cache import CacheStore
-from ppacap.frames import FrameGrouper, world_from_camera
+from ppacap.artifacts.container import ArtifactReader
 from ppacap.messages import Message
 from ppacap.messages.foxglove import CameraCalibration
 from ppacap.messages.ppacap import ActorObservation, Detection, YawSource
 from ppacap.perception.heading import HeadingModel, bearing, features
 from ppacap.perception.localize import localize_box
 from ppacap.perception.track import Tracker, TrackParams
-from ppacap.runner import run_stage
-from ppacap.stage import Envelope
+from ppacap.pipeline.cache import CacheStore
+from ppacap.pipeline.frames import FrameGrouper, world_from_camera
+from ppacap.pipeline.runner import run_stage
+from ppacap.pipeline.stage import Envelope
 from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "data" / "flight.mcap"

@@ -24,13 +24,13 @@ import time
 from pathlib import Path
 
 from ppacap import topics
-from ppacap.artifact import ArtifactReader
-from ppacap.cache import CacheStore
-from ppacap.evaluation import TruthScorer, score_windows
-from ppacap.flight import FlightParams, FlyPlanner, run_flight
-from ppacap.reconstruct import ReconstructParams, Registration
-from ppacap.runner import CachePolicy, run_stage
-from ppacap.sim.camera import CameraPreset
+from ppacap.artifacts.container import ArtifactReader
+from ppacap.evaluation.scoring import TruthScorer, score_windows
+from ppacap.geometry.camera import CameraPreset
+from ppacap.live.flight import FlightParams, FlyPlanner, run_flight
+from ppacap.pipeline.cache import CacheStore
+from ppacap.pipeline.runner import CachePolicy, run_stage
+from ppacap.reconstruction.fusion import ReconstructParams, Registration
 from ppacap.stages.reconstruct import RECONSTRUCT
 from ppacap.stages.trim import TRIM, TrimParams
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
-from ppacap.artifact import RecordingWriter
+from ppacap.artifacts.container import RecordingWriter
 from ppacap.messages.foxglove import Log, Time
 from ppacap.messages.ppacap import ActorObservation
 
@@ -59,8 +59,8 @@ def body():
 @pytest.fixture(scope="session")
 def short_flight(tmp_path_factory, body):
     """A 1.5 s simulated flight at 424x240 (the fastest preset) and its parameters."""
-    from ppacap.flight import FlightParams, FlyPlanner, run_flight
-    from ppacap.sim.camera import CameraPreset
+    from ppacap.geometry.camera import CameraPreset
+    from ppacap.live.flight import FlightParams, FlyPlanner, run_flight
 
     params = FlightParams(duration_s=1.5, camera_preset=CameraPreset.D435_424, scenario="circle", seed=4, planner=FlyPlanner.FOLLOW)
     path = tmp_path_factory.mktemp("flight") / "flight.mcap"

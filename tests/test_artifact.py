@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from conftest import observation, write_small
-from ppacap.artifact import MAGIC, ArtifactError, ArtifactReader, Compression, RecordingWriter, read_messages
+from ppacap.artifacts.container import MAGIC, ArtifactError, ArtifactReader, Compression, RecordingWriter, read_messages
 
 OPCODE_CHUNK = 0x06
 
@@ -213,7 +213,7 @@ def test_unflushed_writer_loses_only_its_open_chunk(tmp_path):
 
 KILLED_WRITER = """
 import sys, time
-from ppacap.artifact import RecordingWriter
+from ppacap.artifacts.container import RecordingWriter
 from ppacap.messages.ppacap import ActorObservation
 with RecordingWriter(sys.argv[1]) as writer:
     for i in range(100000):

@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import EXAMPLE, REPO, write_small
-from ppacap.artifact import RecordingWriter
+from ppacap.artifacts.container import RecordingWriter
 from ppacap.cli import app
 
 COMMANDS = [
@@ -102,9 +102,9 @@ def test_unwritable_outputs_are_one_line_errors(tmp_path):
 
 def test_a_first_flight_on_a_fresh_machine_hears_about_the_body_cache_once_its_output_is_open(tmp_path, monkeypatch, body):
     """Building anny's cache takes minutes, so fly says so; but not before a bad --out is refused."""
-    import ppacap.flight
+    import ppacap.live.flight
 
-    monkeypatch.setattr(ppacap.flight, "anny_cache_ready", lambda: False)
+    monkeypatch.setattr(ppacap.live.flight, "anny_cache_ready", lambda: False)
     assert_clean_error(run("fly", "--duration", "0.1", "--out", str(tmp_path)), f"{tmp_path}: cannot write")
     flight = run("fly", "--duration", "0.1", "--planner", "follow", "--camera-preset", "d435-424x240", "-o", str(tmp_path / "f.mcap"))
     assert flight.returncode == 0 and "building its cache" in flight.stderr

@@ -14,11 +14,11 @@ from typer.testing import CliRunner
 
 from conftest import EXAMPLE, REPO
 from ppacap import topics
-from ppacap.artifact import ArtifactReader
+from ppacap.artifacts.container import ArtifactReader
+from ppacap.artifacts.info import summarize
 from ppacap.cli import app
-from ppacap.images import decode_color, decode_depth
-from ppacap.info import summarize
 from ppacap.messages import MESSAGE_TYPES
+from ppacap.messages.images import decode_color, decode_depth
 
 
 def quick_start() -> list[str]:

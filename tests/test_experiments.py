@@ -7,7 +7,7 @@ import csv
 import pytest
 from test_cli import invoke
 
-from ppacap.experiments import Preset, planner_cells, run_cells, summarize_planners
+from ppacap.evaluation.experiments import Preset, planner_cells, run_cells, summarize_planners
 from ppacap.planning.planners import Planner
 
 
@@ -52,7 +52,7 @@ def test_eval_planners_writes_the_table(tmp_path):
 
 @pytest.mark.parametrize("preset", list(Preset))
 def test_presets_sample_views_outside_the_safety_radius(preset):
-    from ppacap.experiments import PRESETS, sample_views
+    from ppacap.evaluation.experiments import PRESETS, sample_views
 
     spec = PRESETS[preset]
     views = sample_views(50, seed=0, range_m=spec.range_m)

@@ -13,7 +13,7 @@ from collections import defaultdict
 import pytest
 
 from ppacap import topics
-from ppacap.artifact import ArtifactReader
+from ppacap.artifacts.container import ArtifactReader
 
 FRAME_TOPICS = {
     topics.COLOR,

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from ppacap import topics
-from ppacap.artifact import ArtifactReader
-from ppacap.flight import FlightParams, FlyPlanner, run_flight
-from ppacap.sim.camera import CameraPreset
-from ppacap.transforms import transform_from_pose
+from ppacap.artifacts.container import ArtifactReader
+from ppacap.geometry.camera import CameraPreset
+from ppacap.geometry.transforms import transform_from_pose
+from ppacap.live.flight import FlightParams, FlyPlanner, run_flight
 
 
 @pytest.fixture(scope="module", params=["line", "circle", "waypoints"])

@@ -11,11 +11,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ppacap.backends.drone import DroneBackend, Setpoint
+from ppacap.backends.mavlink import frames
+from ppacap.backends.mavlink.emulator import Autopilot, VehicleEmulator
+from ppacap.backends.mavlink.link import Engage, LinkState, MavlinkDrone, load_signing_key, mavutil_module
 from ppacap.errors import PpacapError
-from ppacap.mavlink import frames
-from ppacap.mavlink.emulator import Autopilot, VehicleEmulator
-from ppacap.mavlink.link import Engage, LinkState, MavlinkDrone, load_signing_key, mavutil_module
-from ppacap.sim.drone import DroneBackend, Setpoint
 
 KEY = bytes(range(32))
 
@@ -185,10 +185,11 @@ def test_fly_over_mavlink_follows_the_actor_and_rides_out_a_dropped_link(tmp_pat
     import threading
 
     from ppacap import topics
-    from ppacap.artifact import ArtifactReader
-    from ppacap.flight import FlightParams, FlyDrone, run_flight
-    from ppacap.sim.camera import CameraPreset
-    from ppacap.sim.world import SimCamera, follow_setpoint
+    from ppacap.artifacts.container import ArtifactReader
+    from ppacap.geometry.camera import CameraPreset
+    from ppacap.live.flight import FlightParams, FlyDrone, run_flight
+    from ppacap.planning.follow import follow_setpoint
+    from ppacap.sim.world import SimCamera
 
     port = free_port()
     params = FlightParams(
@@ -197,7 +198,8 @@ def test_fly_over_mavlink_follows_the_actor_and_rides_out_a_dropped_link(tmp_pat
     )  # fmt: skip
     camera = SimCamera(params.camera_preset.spec(), scenario=params.scenario, duration_s=params.duration_s, speed_mps=params.speed_mps,
                        shape=params.body_shape(), seed=params.seed, mesh_rate_hz=0.0, realtime=True)  # fmt: skip
-    start = follow_setpoint(camera.first_frame(), 0.0, params.follow())  # the operator brings it there, facing the actor
+    first = camera.first_frame().state
+    start = follow_setpoint(first.xy_m, first.yaw_rad, 0.0, params.follow())  # the operator brings it there, facing the actor
     view = start.look_at_m - start.position_m
     yaw_ned = frames.ned_yaw_from_world(math.atan2(view[1], view[0]))
     with VehicleEmulator(

@@ -11,7 +11,8 @@ import jsonschema
 import pytest
 from pydantic import ValidationError
 
-from ppacap.artifact import ArtifactReader, RecordingWriter
+from ppacap.artifacts.container import ArtifactReader, RecordingWriter
+from ppacap.geometry.transforms import Transform, make_transform, matrix_from_quat, pose_from_transform
 from ppacap.messages import MESSAGE_TYPES, flat_json_schema, schema_bytes, write_schema_files
 from ppacap.messages import foxglove as fg
 from ppacap.messages.ppacap import (
@@ -30,7 +31,6 @@ from ppacap.messages.ppacap import (
     TrackStatus,
     ViewPlan,
 )
-from ppacap.transforms import Transform, make_transform, matrix_from_quat, pose_from_transform
 
 REPO = Path(__file__).resolve().parents[1]
 FOXGLOVE_SCHEMAS = REPO / "tests" / "data" / "foxglove"

@@ -7,7 +7,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ppacap.metrics import PRISM_HEIGHT_M, PrismIndex, chamfer_mm, coverage, prism_counts, prism_counts_brute_force, surface_samples
+from ppacap.geometry.metrics import (
+    PRISM_HEIGHT_M,
+    PrismIndex,
+    chamfer_mm,
+    coverage,
+    prism_counts,
+    prism_counts_brute_force,
+    surface_samples,
+)
 
 
 def grid_mesh(rng: np.random.Generator, n: int = 6) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,4 @@
-"""open3d imports through ppacap.o3d on a machine with or without the system libusb-1.0."""
+"""open3d imports through ppacap.geometry.o3d on a machine with or without the system libusb-1.0."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import sys
 
 SCRIPT = """
 import numpy as np
-from ppacap.o3d import open3d
+from ppacap.geometry.o3d import open3d
 o3d = open3d()
 scene = o3d.t.geometry.RaycastingScene()
 vertices = o3d.core.Tensor([[0, 0, 1], [1, 0, 1], [0, 1, 1]], dtype=o3d.core.Dtype.Float32)

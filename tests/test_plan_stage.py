@@ -11,15 +11,15 @@ from test_cli import assert_clean_error, invoke, run
 
 from conftest import EXAMPLE, REPO
 from ppacap import topics
-from ppacap.artifact import ArtifactReader
-from ppacap.cache import CacheStore, KeyParts
+from ppacap.artifacts.container import ArtifactReader
+from ppacap.geometry.transforms import transform_from_pose
 from ppacap.messages.foxglove import SceneUpdate
 from ppacap.messages.ppacap import PlanStatus, ViewPlan
+from ppacap.pipeline.cache import CacheStore, KeyParts
+from ppacap.pipeline.runner import run_stage
+from ppacap.pipeline.stage import Envelope
 from ppacap.planning.planners import Planner
-from ppacap.runner import run_stage
-from ppacap.stage import Envelope
 from ppacap.stages.plan import PLAN, ActorSource, PlanStageParams
-from ppacap.transforms import transform_from_pose
 
 GOLDEN = REPO / "tests" / "golden" / "plan_example.json"
 

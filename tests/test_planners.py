@@ -11,11 +11,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import spearmanr
 
+from ppacap.geometry.camera import CameraPreset, CameraSpec
 from ppacap.messages.ppacap import Constraint, PlanStatus
 from ppacap.planning.models import ActorPose, Patches, cuboid_patches, mesh_patches, observed_patches
 from ppacap.planning.planners import ActorModel, Planner, PlanParams, TruthMesh, camera_pose, plan_view
 from ppacap.planning.ppa import Objective, ppa_values
-from ppacap.sim.camera import CameraPreset, CameraSpec, render
+from ppacap.sim.camera import render
 from ppacap.sim.gait import standing_pose
 
 SMALL_CAMERA = CameraSpec(48, 36, math.radians(70.0), 15.0)

@@ -17,17 +17,12 @@ import numpy as np
 import pytest
 
 from ppacap import topics
-from ppacap.artifact import RecordingWriter, read_messages
-from ppacap.camera import CameraBackend, CameraEnded
+from ppacap.artifacts.container import RecordingWriter, read_messages
+from ppacap.backends.camera import CameraBackend, CameraEnded
+from ppacap.backends.realsense import RealSenseCamera, _Clock, calibration_from_intrinsics, capture_from_arrays
 from ppacap.errors import PpacapError
-from ppacap.images import decode_color, decode_depth
 from ppacap.messages.foxglove import CameraCalibration
-from ppacap.realsense import (
-    RealSenseCamera,
-    _Clock,
-    calibration_from_intrinsics,
-    capture_from_arrays,
-)
+from ppacap.messages.images import decode_color, decode_depth
 
 WIDTH_PX, HEIGHT_PX, RATE_HZ = 32, 24, 15
 DEPTH_UNIT_M = 0.0005
@@ -132,7 +127,7 @@ def write_recording(rs, path: Path, frames: int, *, color_format: str = "rgb8", 
 
 @pytest.fixture(scope="module")
 def rs():
-    from ppacap.realsense import _pyrealsense2
+    from ppacap.backends.realsense import _pyrealsense2
 
     return _pyrealsense2()  # a dev install has the realsense extra
 
@@ -371,8 +366,8 @@ def test_fly_with_a_realsense_recording_on_the_emulated_vehicle(rs, tmp_path):
     from test_yolo import _export, _people
 
     from ppacap import topics
-    from ppacap.artifact import ArtifactReader
-    from ppacap.mavlink.emulator import VehicleEmulator
+    from ppacap.artifacts.container import ArtifactReader
+    from ppacap.backends.mavlink.emulator import VehicleEmulator
 
     recording = tmp_path / "walk.db3"
     write_recording(rs, recording, 30)

@@ -11,24 +11,16 @@ from test_cli import assert_clean_error, invoke, run
 
 from conftest import EXAMPLE
 from ppacap import topics
-from ppacap.artifact import ArtifactReader, RecordingWriter
-from ppacap.cache import CacheStore
-from ppacap.frames import FrameGrouper
+from ppacap.artifacts.container import ArtifactReader, RecordingWriter
 from ppacap.messages.foxglove import PointCloud
+from ppacap.messages.pointcloud import cloud_message, decode_cloud
 from ppacap.messages.ppacap import BoundingBox, Detection, Keypoint2D, ReconWindow
-from ppacap.reconstruct import (
-    ReconstructParams,
-    _align,
-    _o3d_cloud,
-    cloud_message,
-    decode_cloud,
-    ground_correction,
-    mean_transform,
-    perturb_pose,
-    segment_box,
-)
-from ppacap.runner import run_stage
-from ppacap.stage import Envelope
+from ppacap.pipeline.cache import CacheStore
+from ppacap.pipeline.frames import FrameGrouper
+from ppacap.pipeline.runner import run_stage
+from ppacap.pipeline.stage import Envelope
+from ppacap.geometry.o3d import o3d_cloud
+from ppacap.reconstruction.fusion import ReconstructParams, _align, ground_correction, mean_transform, perturb_pose, segment_box
 from ppacap.stages.reconstruct import RECONSTRUCT, ReconstructProcessor
 from ppacap.stages.trim import TRIM, TrimParams
 
@@ -85,7 +77,7 @@ def test_colored_icp_undoes_a_pose_error(example_frames):
         wrong = perturb_pose(cloud.world_from_camera, rng, sigma_m=0.03, sigma_rad=math.radians(2.0))
         error = wrong @ np.linalg.inv(cloud.world_from_camera)
         moved = cloud.points_m @ error[:3, :3].T + error[:3, 3]
-        correction, fitness, _ = _align(_o3d_cloud(moved, cloud.colors), _o3d_cloud(cloud.points_m, cloud.colors), ReconstructParams())
+        correction, fitness, _ = _align(o3d_cloud(moved, cloud.colors), o3d_cloud(cloud.points_m, cloud.colors), ReconstructParams())
         residual = correction @ error
         assert fitness > 0.9
         assert np.linalg.norm(residual[:3, 3] + residual[:3, :3] @ cloud.points_m.mean(0) - cloud.points_m.mean(0)) < 0.005
@@ -93,9 +85,9 @@ def test_colored_icp_undoes_a_pose_error(example_frames):
 
 
 def test_ground_plane_restores_pitch_and_height(example_frames):
-    from ppacap.frames import world_from_camera
-    from ppacap.images import decode_depth, decode_mask
     from ppacap.messages.foxglove import CameraCalibration
+    from ppacap.messages.images import decode_depth, decode_mask
+    from ppacap.pipeline.frames import world_from_camera
 
     frame = example_frames[5]
     depth = decode_depth(frame.messages[topics.DEPTH])
@@ -134,7 +126,7 @@ def test_segment_box_keeps_the_dominant_depth():
 
 def test_detection_boxes_stand_in_for_a_missing_mask(tmp_path, example_frames):
     """Real flights have no mask: the detection box and its dominant depth segment the actor."""
-    from ppacap.images import decode_mask
+    from ppacap.messages.images import decode_mask
 
     source = tmp_path / "no-mask.mcap"
     with RecordingWriter(source) as writer:
@@ -199,7 +191,7 @@ def test_eval_flight_scores_views_and_windows(tmp_path):
 
 def test_path_smoother_removes_independent_pose_errors(example_frames):
     """A cloud walking at 1 m/s with a random 10 cm horizontal error per frame comes out on its path."""
-    from ppacap.reconstruct import FrameCloud, PathSmoother
+    from ppacap.reconstruction.fusion import FrameCloud, PathSmoother
 
     base = ReconstructProcessor(ReconstructParams())._cloud(example_frames[10])
     rng = np.random.default_rng(3)

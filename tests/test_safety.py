@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ppacap.live.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe
 from ppacap.messages.ppacap import TrackStatus
-from ppacap.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe
 
 PARAMS = SafetyParams(
     fence_x_m=(-10.0, 10.0),

@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from ppacap.sim.camera import CameraPreset, CameraSpec, NoiseSampler, StereoDepthNoise, render
-from ppacap.transforms import look_at_rotation, make_transform
+from ppacap.geometry.camera import CameraPreset, CameraSpec, StereoDepthNoise
+from ppacap.geometry.transforms import look_at_rotation, make_transform
+from ppacap.sim.camera import NoiseSampler, render
 
 SPEC = CameraPreset.D435.spec()
 

@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from ppacap.sim.drone import DroneBackend, DroneLimits, Setpoint, SimDrone, drone_from_camera
-from ppacap.transforms import transform_from_pose
+from ppacap.backends.drone import DroneBackend, Setpoint, drone_from_camera
+from ppacap.geometry.transforms import transform_from_pose
+from ppacap.sim.drone import DroneLimits, SimDrone
 
 
 def fly(drone: SimDrone, setpoint: Setpoint, seconds: float, dt: float = 1 / 15):

@@ -11,14 +11,14 @@ import pytest
 from typer.testing import CliRunner
 
 from ppacap import topics
-from ppacap.artifact import ArtifactReader
+from ppacap.artifacts.container import ArtifactReader
+from ppacap.artifacts.info import summarize
 from ppacap.cli import app
-from ppacap.flight import run_flight
-from ppacap.images import decode_color, decode_depth
-from ppacap.info import summarize
+from ppacap.geometry.transforms import Transform
+from ppacap.live.flight import run_flight
+from ppacap.messages.images import decode_color, decode_depth
 from ppacap.sim.actor import regenerate
 from ppacap.sim.camera import render
-from ppacap.transforms import Transform
 
 FOXGLOVE = Path(__file__).parent / "data" / "foxglove"
 
@@ -118,7 +118,7 @@ def test_realtime_paces_frames_to_the_wall_clock(monkeypatch, short_flight):
     clock = FakeClock()
     monkeypatch.setattr(ppacap.sim.world, "time", clock)
     delivered_s: list[float] = []
-    camera = ppacap.flight._open_camera(params.model_copy(update={"duration_s": 0.5}), realtime=True)
+    camera = ppacap.live.flight._open_camera(params.model_copy(update={"duration_s": 0.5}), realtime=True)
     while camera.index + 1 < camera.frame_count:
         camera.wait(1.0)
         delivered_s.append(clock.now_s)

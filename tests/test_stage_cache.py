@@ -11,12 +11,12 @@ from pydantic import Field
 
 from conftest import EXAMPLE
 from ppacap import topics
-from ppacap.artifact import ArtifactError, ArtifactReader
-from ppacap.cache import CacheStore, KeyParts, canonical_json
+from ppacap.artifacts.container import ArtifactError, ArtifactReader
 from ppacap.messages.foxglove import Log
 from ppacap.messages.ppacap import ActorObservation
-from ppacap.runner import CachePolicy, RunStatus, run_stage
-from ppacap.stage import Envelope, Params, Stage
+from ppacap.pipeline.cache import CacheStore, KeyParts, canonical_json
+from ppacap.pipeline.runner import CachePolicy, RunStatus, run_stage
+from ppacap.pipeline.stage import Envelope, Params, Stage
 from ppacap.stages import STAGES
 from ppacap.stages.drone_path import DRONE_PATH, DronePathParams
 from ppacap.stages.trim import TRIM, TrimParams
@@ -173,7 +173,7 @@ def test_every_stage_keeps_its_cache_key():
 
 
 def test_missing_required_topic_is_a_clean_error_and_leaves_no_output(tmp_path):
-    from ppacap.artifact import RecordingWriter
+    from ppacap.artifacts.container import RecordingWriter
     from ppacap.messages.foxglove import Time
 
     source = tmp_path / "logs.mcap"

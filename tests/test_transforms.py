@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from ppacap.transforms import (
+from ppacap.geometry.transforms import (
     Transform,
     invert_transform,
     look_at_rotation,
@@ -141,7 +141,7 @@ def test_ns_seconds_round_trip(stamp_ns):
 
 @given(vectors)
 def test_rotation_from_rotvec_is_a_rotation_about_its_axis(rotvec):
-    from ppacap.transforms import rotation_from_rotvec
+    from ppacap.geometry.transforms import rotation_from_rotvec
 
     rotation = rotation_from_rotvec(np.asarray(rotvec))
     np.testing.assert_allclose(rotation @ rotation.T, np.eye(3), atol=1e-9)

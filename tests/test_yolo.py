@@ -98,7 +98,7 @@ def test_detect_command_with_the_onnx_backend(tmp_path):
 
     from conftest import EXAMPLE
     from ppacap import topics
-    from ppacap.artifact import ArtifactReader
+    from ppacap.artifacts.container import ArtifactReader
 
     _export(tmp_path / "pose.onnx", _people())
     out = tmp_path / "det.mcap"
@@ -140,9 +140,9 @@ def test_detect_command_with_the_onnx_backend(tmp_path):
 def test_one_corrupt_image_is_skipped_with_a_warning(tmp_path):
     from conftest import EXAMPLE
     from ppacap import topics
-    from ppacap.artifact import ArtifactReader, RecordingWriter
-    from ppacap.cache import CacheStore
-    from ppacap.runner import run_stage
+    from ppacap.artifacts.container import ArtifactReader, RecordingWriter
+    from ppacap.pipeline.cache import CacheStore
+    from ppacap.pipeline.runner import run_stage
     from ppacap.stages.perception import DETECT, DetectBackend, DetectParams
 
     source = tmp_path / "one-bad-frame.mcap"

@@ -17,16 +17,16 @@ from rich.console import Console, JustifyMethod
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from ppacap.cache import CacheStore
+from ppacap.artifacts.info import FileSummary, summarize
 from ppacap.cli import app
 from ppacap.cli.params import INPUTS, OUT, build_params, params_signature, with_signature
 from ppacap.errors import PpacapError
-from ppacap.experiments import Preset
-from ppacap.info import FileSummary, summarize
-from ppacap.pipeline import load_pipeline, run_pipeline
-from ppacap.runner import CachePolicy, RunOutcome, run_stage
+from ppacap.evaluation.experiments import Preset
+from ppacap.pipeline.cache import CacheStore
+from ppacap.pipeline.graph import load_pipeline, run_pipeline
+from ppacap.pipeline.runner import CachePolicy, RunOutcome, run_stage
+from ppacap.pipeline.stage import Stage
 from ppacap.sim.path import Scenario
-from ppacap.stage import Stage
 from ppacap.stages import STAGES
 
 stderr = Console(stderr=True)
@@ -131,7 +131,7 @@ def _add_stage_command(
 def _export_ply(values: dict[str, Any], outcome: RunOutcome) -> None:
     if values["ply"] is None:
         return
-    from ppacap.reconstruct import export_ply
+    from ppacap.reconstruction.export import export_ply
 
     paths = export_ply(outcome.output, values["ply"])
     typer.echo(f"wrote {len(paths)} PLY files to {values['ply']}")
@@ -224,7 +224,7 @@ _FLY_NAMES = {"duration_s": "--duration"}
 def fly(**values: Any) -> None:
     import signal
 
-    from ppacap.flight import FlightParams, run_flight
+    from ppacap.live.flight import FlightParams, run_flight
 
     params = build_params(FlightParams, values, names=_FLY_NAMES)
     out: Path = values["out"]
@@ -244,7 +244,7 @@ def fly(**values: Any) -> None:
 
 
 def _fly_parameters() -> list[inspect.Parameter]:
-    from ppacap.flight import FlightParams
+    from ppacap.live.flight import FlightParams
 
     out = inspect.Parameter(
         "out",
@@ -299,8 +299,8 @@ def eval_flight(
     coverage of its triangles (prism test, 1 cm) and the Chamfer distance (mean of the forward
     and backward mean nearest distances, mm) to points sampled on its surface.
     """
-    from ppacap.evaluation import TruthScorer, score_frames, score_windows, trajectories, write_csv
-    from ppacap.plots import coverage_over_time_figure, trajectory_figure
+    from ppacap.evaluation.plots import coverage_over_time_figure, trajectory_figure
+    from ppacap.evaluation.scoring import TruthScorer, score_frames, score_windows, trajectories, write_csv
 
     scorer = TruthScorer.from_flight(flight, samples=samples, seed=seed)
     with _progress("scoring views") as on_progress:
@@ -355,10 +355,10 @@ def eval_correlation(
     """
     from scipy.stats import spearmanr
 
-    from ppacap.evaluation import write_csv
-    from ppacap.experiments import PRESETS, correlation_rows, sample_views
+    from ppacap.evaluation.experiments import PRESETS, correlation_rows, sample_views
+    from ppacap.evaluation.plots import correlation_figure
+    from ppacap.evaluation.scoring import write_csv
     from ppacap.planning.ppa import Objective
-    from ppacap.plots import correlation_figure
 
     spec = PRESETS[preset]
     with _count_progress("rendering views", "") as on_progress:
@@ -416,8 +416,8 @@ def eval_planners(
     Cells run on a local process pool, or on a Dask cluster with --scheduler; either way the
     results are the same. Writes planners.csv (means), planner_cells.csv and planners.md.
     """
-    from ppacap.evaluation import write_csv
-    from ppacap.experiments import markdown_table, planner_cells, run_cells, summarize_planners
+    from ppacap.evaluation.experiments import markdown_table, planner_cells, run_cells, summarize_planners
+    from ppacap.evaluation.scoring import write_csv
 
     seeds = seed or [0]
     cells = [c for s in seeds for b in _body_names(body, default=["average"]) for c in planner_cells(preset, views, seed=s, body=b)]
@@ -463,7 +463,7 @@ def eval_tracking(
     backend: keypoints with pixel noise, dropout and occlusion) -> localize -> heading -> track,
     and compares against the simulation's ActorTruth. Prints a table; writes tracking.csv.
     """
-    from ppacap.evaluation import evaluate_tracking, write_csv
+    from ppacap.evaluation.scoring import evaluate_tracking, write_csv
     from ppacap.sim.body import NAMED_SHAPES
 
     scenarios = [s.value for s in (scenario or [Scenario.LINE, Scenario.CIRCLE, Scenario.WAYPOINTS])]

@@ -12,7 +12,7 @@ import typer
 from pydantic import ValidationError
 
 from ppacap.errors import PpacapError
-from ppacap.stage import P, Params
+from ppacap.pipeline.stage import P, Params
 
 
 def _option_type(annotation: Any) -> Any:

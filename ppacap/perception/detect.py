@@ -11,18 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ppacap.messages.foxglove import (
-    CircleAnnotation,
-    Color,
-    ImageAnnotations,
-    Point2,
-    PointsAnnotation,
-    PointsAnnotationType,
-    Time,
-)
+from ppacap.geometry.o3d import open3d
+from ppacap.geometry.transforms import invert_transform
+from ppacap.messages.foxglove import CircleAnnotation, Color, ImageAnnotations, Point2, PointsAnnotation, PointsAnnotationType, Time
 from ppacap.messages.ppacap import BoundingBox, Detection, Keypoint2D
-from ppacap.o3d import open3d
-from ppacap.transforms import invert_transform
 
 COCO_SKELETON: tuple[tuple[int, int], ...] = (
     (15, 13), (13, 11), (16, 14), (14, 12), (11, 12), (5, 11), (6, 12), (5, 6), (5, 7),

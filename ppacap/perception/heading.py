@@ -25,7 +25,7 @@ from pydantic import Field
 
 from ppacap.errors import PpacapError
 from ppacap.messages.ppacap import BoundingBox, Keypoint2D
-from ppacap.stage import Params
+from ppacap.pipeline.stage import Params
 
 FEATURES = 51
 HIDDEN = 64
@@ -126,11 +126,11 @@ def generate_examples(params: TrainHeadingParams, *, on_progress=None) -> tuple[
     against the posed mesh, as the truth detector does. Examples the detector would not give a
     heading for (too few keypoints visible) are left out, as inference leaves them out.
     """
-    from ppacap.o3d import open3d
+    from ppacap.geometry.camera import CameraPreset
+    from ppacap.geometry.o3d import open3d
     from ppacap.perception.detect import OCCLUSION_MARGIN_M
     from ppacap.planning.planners import camera_pose
     from ppacap.sim.body import PHENOTYPES, BodyShape, body_model
-    from ppacap.sim.camera import CameraPreset
     from ppacap.sim.gait import gait_pose
 
     rng = np.random.default_rng(params.seed)

@@ -18,7 +18,7 @@ import numpy as np
 from pydantic import Field
 
 from ppacap.messages.ppacap import ActorObservation, ActorTrack, TrackStatus, YawSource
-from ppacap.stage import Params
+from ppacap.pipeline.stage import Params
 
 STATE_NAMES = ["x_m", "y_m", "yaw_rad", "vx_mps", "vy_mps", "yaw_rate_radps"]
 _H_POSITION = np.array([[1.0, 0, 0, 0, 0, 0], [0, 1.0, 0, 0, 0, 0]])

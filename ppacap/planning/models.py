@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ppacap.pointcloud import backproject_grid
+from ppacap.geometry.pointcloud import backproject_grid
 
 # The default anny body's standing bounding box (1.625 m tall): 0.45 m across the shoulders and
 # arms, 0.31 m from heels to toes; the cuboid keeps these proportions for any height.

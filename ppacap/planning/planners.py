@@ -17,13 +17,14 @@ from functools import cached_property
 import numpy as np
 from pydantic import Field
 
+from ppacap.geometry.camera import CameraPreset, CameraSpec
+from ppacap.geometry.metrics import PrismIndex, chamfer_mm, surface_samples
+from ppacap.geometry.transforms import look_at_rotation, make_transform
 from ppacap.messages.ppacap import Constraint, PlanStatus
-from ppacap.metrics import PrismIndex, chamfer_mm, surface_samples
+from ppacap.pipeline.stage import Params
 from ppacap.planning.models import ActorPose, Patches, cuboid_patches
 from ppacap.planning.ppa import ACTIVE_ALTITUDE, ACTIVE_SAFETY, Objective, StopReason, local_vp_step
-from ppacap.sim.camera import CameraPreset, CameraSpec, actor_points
-from ppacap.stage import Params
-from ppacap.transforms import look_at_rotation, make_transform
+from ppacap.sim.camera import actor_points
 
 _TOLERANCE = 1e-9
 """Relative slack of the constraint checks (floating-point rounding of the projections)."""

@@ -12,12 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ppacap.geometry.transforms import make_transform, matrix_from_quat, pose_from_transform, quat_from_yaw, transform_from_pose
 from ppacap.messages.foxglove import Pose
 from ppacap.messages.ppacap import ActorTruth
 from ppacap.sim.body import BodyModel, BodyShape, anny_version, body_model, triangle_normals
 from ppacap.sim.gait import gait_pose
 from ppacap.sim.path import ActorPath, ActorState, SegmentKind
-from ppacap.transforms import make_transform, matrix_from_quat, pose_from_transform, quat_from_yaw, transform_from_pose
 
 
 @dataclass

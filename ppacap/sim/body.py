@@ -179,7 +179,7 @@ class BodyModel:
 
         Decimating once at rest and reusing the topology makes a posed preview a plain gather.
         """
-        from ppacap.o3d import open3d
+        from ppacap.geometry.o3d import open3d
 
         o3d = open3d()
         mesh = o3d.geometry.TriangleMesh(

@@ -1,4 +1,4 @@
-"""A kinematic multirotor with a pitch gimbal, behind the drone interface every backend implements.
+"""A kinematic multirotor with a pitch gimbal, behind the drone interface (ppacap.backends.drone).
 
 Setpoints in (a position and a point for the camera to look at), state out. The simulated drone
 tracks the position with velocity and acceleration limits, yaws towards the look-at point at a
@@ -9,71 +9,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from ppacap.backends.drone import CAMERA_OFFSET_M, GIMBAL_PITCH_LIMITS_RAD, Setpoint, drone_from_camera
+from ppacap.geometry.transforms import make_transform, matrix_from_quat, pose_from_transform, quat_from_yaw, wrap_angle
 from ppacap.messages.foxglove import Vector3
 from ppacap.messages.ppacap import DroneSource, DroneState
-from ppacap.transforms import make_transform, matrix_from_quat, pose_from_transform, quat_from_yaw, wrap_angle
-
-CAMERA_OFFSET_M = np.array([0.10, 0.0, -0.05])
-"""Gimbal position in the drone body frame (FLU)."""
-GIMBAL_PITCH_LIMITS_RAD = (math.radians(-30.0), math.radians(90.0))
-"""Camera pitch below the horizon: from 30 degrees up to straight down."""
-
-# Optical frame (x right, y down, z forward) of a level camera looking along body +x.
-_BODY_FROM_LEVEL_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-
-
-@dataclass(frozen=True)
-class Setpoint:
-    """Where the drone should be and what its camera should look at, world frame."""
-
-    position_m: np.ndarray
-    look_at_m: np.ndarray
-
-
-@runtime_checkable
-class DroneBackend(Protocol):
-    """What the flight loop needs from any drone: the simulator here, MAVLink for real vehicles."""
-
-    gimbal_pitch_rad: float
-
-    @property
-    def position_m(self) -> np.ndarray: ...
-
-    @property
-    def link_alive(self) -> bool: ...
-
-    def send_setpoint(self, setpoint: Setpoint) -> None: ...
-
-    def hold(self) -> None:
-        """Stay where it is."""
-        ...
-
-    def advance(self, dt_s: float) -> None:
-        """Let ``dt_s`` of flight pass (the simulator integrates; a real vehicle needs nothing)."""
-        ...
-
-    def world_from_drone(self) -> np.ndarray: ...
-
-    def world_from_camera(self) -> np.ndarray: ...
-
-    def state(self, stamp_ns: int) -> DroneState: ...
-
-    def events(self) -> list[str]:
-        """What happened on the link since the last call, for the recording."""
-        ...
-
-    def close(self) -> None: ...
-
-
-def drone_from_camera(gimbal_pitch_rad: float) -> np.ndarray:
-    """4x4 transform of the optical camera frame in the body frame for a gimbal pitch (down > 0)."""
-    c, s = math.cos(gimbal_pitch_rad), math.sin(gimbal_pitch_rad)
-    pitch_down = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # about body +y
-    return make_transform(pitch_down @ _BODY_FROM_LEVEL_OPTICAL, CAMERA_OFFSET_M)
 
 
 @dataclass(frozen=True)

@@ -10,44 +10,21 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from ppacap import topics
-from ppacap.artifact import RecordingWriter
-from ppacap.camera import CameraEnded, Capture
-from ppacap.images import color_message, depth_message
+from ppacap.artifacts.container import RecordingWriter
+from ppacap.backends.camera import CameraEnded, Capture
+from ppacap.geometry.camera import CameraSpec
+from ppacap.geometry.transforms import ns_from_seconds
 from ppacap.messages.foxglove import Color, CompressedImage, Point3, SceneEntity, SceneUpdate, Time, TriangleListPrimitive
+from ppacap.messages.images import color_message, depth_message
 from ppacap.sim.actor import Actor, ActorFrame
 from ppacap.sim.body import POSE_BATCH, BodyModel, BodyShape, body_model
-from ppacap.sim.camera import CameraSpec, NoiseSampler, compose, render_actor
-from ppacap.sim.drone import Setpoint
+from ppacap.sim.camera import NoiseSampler, compose, render_actor
 from ppacap.sim.path import ActorPath, Scenario
-from ppacap.transforms import ns_from_seconds
-
-LOOK_AT_HEIGHT_M = 1.0
-"""The follow behaviour aims the camera at this height above the actor's root (the torso)."""
-
-
-@dataclass(frozen=True)
-class FollowParams:
-    """The scripted follow behaviour: behind the actor at a distance and height, slowly circling."""
-
-    distance_m: float
-    height_m: float
-    orbit_rate_radps: float
-
-
-def follow_setpoint(frame: ActorFrame, time_s: float, follow: FollowParams) -> Setpoint:
-    """Behind the true actor, slowly circling, camera on the torso."""
-    state = frame.state
-    bearing = state.yaw_rad + math.pi + follow.orbit_rate_radps * time_s
-    offset = follow.distance_m * np.array([math.cos(bearing), math.sin(bearing)])
-    target_xy = state.xy_m + offset
-    look_at = np.array([state.xy_m[0], state.xy_m[1], LOOK_AT_HEIGHT_M])
-    return Setpoint(position_m=np.array([target_xy[0], target_xy[1], follow.height_m]), look_at_m=look_at)
 
 
 def mask_message(mask: np.ndarray, stamp_ns: int) -> CompressedImage:

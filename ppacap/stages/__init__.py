@@ -1,6 +1,6 @@
 """The registry of stages that ``ppacap run`` pipelines and the stage commands can name."""
 
-from ppacap.stage import Stage
+from ppacap.pipeline.stage import Stage
 from ppacap.stages.drone_path import DRONE_PATH
 from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK
 from ppacap.stages.plan import PLAN

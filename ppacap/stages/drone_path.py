@@ -8,10 +8,10 @@ import numpy as np
 from pydantic import Field
 
 from ppacap import topics
+from ppacap.geometry.transforms import ns_from_seconds
 from ppacap.messages.foxglove import Pose, PosesInFrame, Time
 from ppacap.messages.ppacap import DroneState
-from ppacap.stage import Envelope, Params, Stage
-from ppacap.transforms import ns_from_seconds
+from ppacap.pipeline.stage import Envelope, Params, Stage
 
 
 class DronePathParams(Params):

@@ -16,18 +16,18 @@ import numpy as np
 from pydantic import Field, computed_field
 
 from ppacap import topics
-from ppacap.cache import file_digest
 from ppacap.errors import PpacapError
-from ppacap.frames import Frame, FrameGrouper, camera_position, world_from_camera
-from ppacap.images import decode_color, decode_mask
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, ImageAnnotations
+from ppacap.messages.images import decode_color, decode_mask
 from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, BoundingBox, Detection, DroneState, YawSource
 from ppacap.perception.detect import KeypointNoise, box_from_mask, detection_annotations, truth_keypoints
 from ppacap.perception.heading import HeadingModel, bearing, features, shipped_model_path
 from ppacap.perception.localize import localize_box
 from ppacap.perception.track import Tracker, TrackParams
 from ppacap.perception.yolo import YoloPose, choose
-from ppacap.stage import Envelope, Params, Stage
+from ppacap.pipeline.cache import file_digest
+from ppacap.pipeline.frames import Frame, FrameGrouper, camera_position, world_from_camera
+from ppacap.pipeline.stage import Envelope, Params, Stage
 
 
 def _intrinsics(frame: Frame) -> tuple[np.ndarray, CameraCalibration] | None:

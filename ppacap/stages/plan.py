@@ -17,8 +17,8 @@ from pydantic import Field
 
 from ppacap import topics
 from ppacap.errors import PpacapError
-from ppacap.frames import Frame, FrameGrouper, camera_position, world_from_camera
-from ppacap.images import decode_depth, decode_mask
+from ppacap.geometry.camera import CameraSpec
+from ppacap.geometry.transforms import make_transform, matrix_from_quat, pose_from_transform, transform_from_pose, yaw_from_matrix
 from ppacap.messages.foxglove import (
     ArrowPrimitive,
     CameraCalibration,
@@ -33,12 +33,12 @@ from ppacap.messages.foxglove import (
     Time,
     Vector3,
 )
+from ppacap.messages.images import decode_depth, decode_mask
 from ppacap.messages.ppacap import ActorTrack, ActorTruth, DroneState, ViewPlan
+from ppacap.pipeline.frames import Frame, FrameGrouper, camera_position, world_from_camera
+from ppacap.pipeline.stage import Envelope, Stage
 from ppacap.planning.models import DEPTH_PER_HEIGHT, WIDTH_PER_HEIGHT, ActorPose, observed_patches
 from ppacap.planning.planners import ActorModel, Planner, PlanParams, PlanResult, TruthMesh, plan_view
-from ppacap.sim.camera import CameraSpec
-from ppacap.stage import Envelope, Stage
-from ppacap.transforms import make_transform, matrix_from_quat, pose_from_transform, transform_from_pose, yaw_from_matrix
 
 
 class ActorSource(str, Enum):

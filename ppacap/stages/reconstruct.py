@@ -13,25 +13,25 @@ import numpy as np
 
 from ppacap import topics
 from ppacap.errors import PpacapError
-from ppacap.frames import Frame, FrameGrouper, world_from_camera
-from ppacap.images import decode_color, decode_depth, decode_mask
+from ppacap.geometry.transforms import pose_from_transform
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCloud, PosesInFrame, RawImage, Time
+from ppacap.messages.images import decode_color, decode_depth, decode_mask
+from ppacap.messages.pointcloud import cloud_message
 from ppacap.messages.ppacap import Detection, ReconWindow
-from ppacap.reconstruct import (
+from ppacap.pipeline.frames import Frame, FrameGrouper, world_from_camera
+from ppacap.pipeline.stage import Envelope, Stage
+from ppacap.reconstruction.fusion import (
     FrameCloud,
     GroundAlignment,
     PathSmoother,
     ReconstructParams,
     Registration,
-    cloud_message,
     frame_cloud,
     fuse_window,
     ground_correction,
     perturb_pose,
     segment_box,
 )
-from ppacap.stage import Envelope, Stage
-from ppacap.transforms import pose_from_transform
 
 
 class ReconstructProcessor:

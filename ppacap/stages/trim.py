@@ -6,8 +6,8 @@ from collections.abc import Iterable
 
 from pydantic import Field, model_validator
 
-from ppacap.stage import Envelope, Params, Stage
-from ppacap.transforms import ns_from_seconds
+from ppacap.geometry.transforms import ns_from_seconds
+from ppacap.pipeline.stage import Envelope, Params, Stage
 
 
 class TrimParams(Params):

@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ppacap.messages.ppacap import TrackStatus
-from ppacap.stage import Params
+from ppacap.pipeline.stage import Params
 
 _SLACK = 1e-9
 

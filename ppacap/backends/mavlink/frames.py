@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ppacap.transforms import make_transform, wrap_angle
+from ppacap.geometry.transforms import make_transform, wrap_angle
 
 WORLD_FROM_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 """Rotation taking NED coordinates to world (ENU); it is its own inverse."""

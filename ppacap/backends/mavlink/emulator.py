@@ -20,7 +20,7 @@ from typing import Self
 
 import numpy as np
 
-from ppacap.mavlink.link import mavutil_module, refuse_unsigned
+from ppacap.backends.mavlink.link import mavutil_module, refuse_unsigned
 
 
 class Autopilot(str, Enum):

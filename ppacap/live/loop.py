@@ -14,16 +14,16 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from ppacap import topics
-from ppacap.frames import Frame
+from ppacap.geometry.transforms import transform_from_pose
+from ppacap.live.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe
 from ppacap.messages.foxglove import Vector3
 from ppacap.messages.ppacap import ActorTrack, LoopStep, PlanStatus, TrackStatus, ViewPlan
 from ppacap.perception.track import TrackParams
+from ppacap.pipeline.frames import Frame
+from ppacap.pipeline.stage import Envelope, P, Stage
 from ppacap.planning.planners import warm_up
-from ppacap.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe
-from ppacap.stage import Envelope, P, Stage
 from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
 from ppacap.stages.plan import PLAN, PlanStageParams
-from ppacap.transforms import transform_from_pose
 
 
 @runtime_checkable

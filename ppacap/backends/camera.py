@@ -16,7 +16,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ppacap.artifact import RecordingWriter
+from ppacap.artifacts.container import RecordingWriter
 from ppacap.errors import PpacapError
 from ppacap.messages import Message
 

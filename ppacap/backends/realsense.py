@@ -18,12 +18,12 @@ from typing import Any, Self
 import numpy as np
 
 from ppacap import topics
-from ppacap.artifact import RecordingWriter
-from ppacap.camera import CameraEnded, Capture
+from ppacap.artifacts.container import RecordingWriter
+from ppacap.backends.camera import CameraEnded, Capture
 from ppacap.errors import PpacapError
-from ppacap.images import color_message, depth_message
+from ppacap.geometry.o3d import ensure_libusb
 from ppacap.messages.foxglove import CameraCalibration, Time
-from ppacap.o3d import ensure_libusb
+from ppacap.messages.images import color_message, depth_message
 
 PLAYBACK_POLL_MS = 20
 """A recording is waited on in slices this long, so its end is noticed without waiting out the timeout."""

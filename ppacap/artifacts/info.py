@@ -7,8 +7,8 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from ppacap.artifact import ArtifactReader
-from ppacap.transforms import seconds_from_ns
+from ppacap.artifacts.container import ArtifactReader
+from ppacap.geometry.transforms import seconds_from_ns
 
 
 @dataclass

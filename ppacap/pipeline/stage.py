@@ -1,7 +1,7 @@
 """The stage abstraction: a named, versioned, parameterized streaming transform over messages.
 
 A stage's processor is fed one ``Envelope`` at a time and returns the envelopes it produces.
-The same processor object serves offline runs (file to file, ``ppacap.runner.run_stage``) and
+The same processor object serves offline runs (file to file, ``ppacap.pipeline.runner.run_stage``) and
 live use in process (``processor.process(envelope)`` per message), so there is one
 implementation for both modes.
 """
@@ -14,7 +14,7 @@ from typing import Any, Generic, Protocol, TypeVar
 
 from pydantic import BaseModel, ConfigDict
 
-from ppacap.artifact import RawMessage, message_stamp_ns
+from ppacap.artifacts.container import RawMessage, message_stamp_ns
 from ppacap.messages import Message, schema_bytes
 
 

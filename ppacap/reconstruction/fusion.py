@@ -19,18 +19,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from pathlib import Path
 
 import cv2
 import numpy as np
 from pydantic import Field
 
-from ppacap.errors import PpacapError
-from ppacap.messages.foxglove import NumericType, PackedElementField, PointCloud, Time
-from ppacap.o3d import open3d
-from ppacap.pointcloud import backproject_grid
-from ppacap.stage import Params
-from ppacap.transforms import rotation_from_rotvec
+from ppacap.geometry.o3d import o3d_cloud, open3d
+from ppacap.geometry.pointcloud import backproject_grid
+from ppacap.geometry.transforms import rotation_from_rotvec
+from ppacap.pipeline.stage import Params
 
 ICP_SCALES = (16.0, 8.0, 4.0, 2.0)
 """Voxel sizes of the colored-ICP pyramid, in multiples of the output voxel (coarse to fine);
@@ -229,13 +226,6 @@ def perturb_pose(world_from_camera: np.ndarray, rng: np.random.Generator, *, sig
     return out
 
 
-def _o3d_cloud(points: np.ndarray, colors: np.ndarray):
-    o3d = open3d()
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    cloud.colors = o3d.utility.Vector3dVector(colors)
-    return cloud
-
-
 def _align(source, target, params: ReconstructParams) -> tuple[np.ndarray, float, float]:
     """Multi-scale colored ICP of source onto target (world frame): correction, fitness, RMSE."""
     o3d = open3d()
@@ -324,7 +314,7 @@ class PathSmoother:
             self._path[index] = (self._segment, time_s, np.zeros(2))
             return
         correction, fitness, rmse = _align(
-            _o3d_cloud(cloud.points_m, cloud.colors), _o3d_cloud(self._previous.points_m, self._previous.colors), self.params
+            o3d_cloud(cloud.points_m, cloud.colors), o3d_cloud(self._previous.points_m, self._previous.colors), self.params
         )
         if fitness < self.params.min_fitness or rmse > self.params.max_rmse_m:
             self._segment += 1
@@ -363,12 +353,12 @@ def fuse_window(frames: list[FrameCloud], params: ReconstructParams) -> WindowCl
     to it.
     """
     reference = len(frames) // 2
-    target = _o3d_cloud(frames[reference].points_m, frames[reference].colors)
+    target = o3d_cloud(frames[reference].points_m, frames[reference].colors)
     alignments = []
     for index, frame in enumerate(frames):
         alignment = Alignment(frame.stamp_ns, np.eye(4), 1.0, 0.0, True)
         if index != reference and params.registration is Registration.COLORED_ICP:
-            correction, fitness, rmse = _align(_o3d_cloud(frame.points_m, frame.colors), target, params)
+            correction, fitness, rmse = _align(o3d_cloud(frame.points_m, frame.colors), target, params)
             alignment = Alignment(frame.stamp_ns, correction, fitness, rmse, True)
             if fitness < params.min_fitness or rmse > params.max_rmse_m:
                 alignment.accepted = False
@@ -377,11 +367,11 @@ def fuse_window(frames: list[FrameCloud], params: ReconstructParams) -> WindowCl
                 alignment.reason = f"{found}: kept the recorded pose"
         alignments.append(alignment)
     anchor = np.linalg.inv(mean_transform([a.correction for a in alignments]))
-    merged = _o3d_cloud(np.zeros((0, 3)), np.zeros((0, 3)))
+    merged = o3d_cloud(np.zeros((0, 3)), np.zeros((0, 3)))
     poses = []
     for frame, alignment in zip(frames, alignments, strict=True):
         world_from_aligned = anchor @ alignment.correction
-        cloud = _o3d_cloud(frame.points_m, frame.colors)
+        cloud = o3d_cloud(frame.points_m, frame.colors)
         cloud.transform(world_from_aligned)
         merged += cloud
         poses.append(world_from_aligned @ frame.world_from_camera)
@@ -394,77 +384,3 @@ def fuse_window(frames: list[FrameCloud], params: ReconstructParams) -> WindowCl
         world_from_cameras=poses,
         alignments=[a for i, a in enumerate(alignments) if i != reference],
     )
-
-
-_CLOUD_FIELDS = [
-    PackedElementField(name="x", offset=0, type=NumericType.FLOAT32),
-    PackedElementField(name="y", offset=4, type=NumericType.FLOAT32),
-    PackedElementField(name="z", offset=8, type=NumericType.FLOAT32),
-    PackedElementField(name="red", offset=12, type=NumericType.UINT8),
-    PackedElementField(name="green", offset=13, type=NumericType.UINT8),
-    PackedElementField(name="blue", offset=14, type=NumericType.UINT8),
-    PackedElementField(name="alpha", offset=15, type=NumericType.UINT8),
-]
-_CLOUD_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")])
-
-
-def cloud_message(points_m: np.ndarray, colors: np.ndarray, *, stamp_ns: int, frame_id: str = "world") -> PointCloud:
-    """A foxglove.PointCloud of float32 x, y, z and uint8 red, green, blue, alpha (16-byte points)."""
-    packed = np.zeros(len(points_m), dtype=_CLOUD_DTYPE)
-    for i, axis in enumerate("xyz"):
-        packed[axis] = points_m[:, i]
-    rgb = np.clip(np.rint(np.asarray(colors) * 255), 0, 255).astype(np.uint8)
-    for i, channel in enumerate(("red", "green", "blue")):
-        packed[channel] = rgb[:, i]
-    packed["alpha"] = 255
-    return PointCloud(
-        timestamp=Time.from_ns(stamp_ns), frame_id=frame_id, point_stride=_CLOUD_DTYPE.itemsize,
-        fields=_CLOUD_FIELDS, data=packed.tobytes(),
-    )  # fmt: skip
-
-
-def decode_cloud(message: PointCloud) -> tuple[np.ndarray, np.ndarray]:
-    """Points (N, 3) float64 and colors (N, 3) in [0, 1] of a PointCloud with x, y, z float32 fields.
-
-    Colors are the red, green, blue uint8 fields when present, else gray.
-    """
-    fields = {f.name: f for f in message.fields}
-    if not {"x", "y", "z"} <= fields.keys() or any(fields[a].type != NumericType.FLOAT32 for a in "xyz"):
-        raise PpacapError(f"point cloud {message.frame_id!r} has no float32 x, y, z fields")
-    stride = message.point_stride
-    if stride <= 0 or len(message.data) % stride:
-        raise PpacapError(f"point cloud data of {len(message.data)} bytes is not a whole number of {stride}-byte points")
-    raw = np.frombuffer(message.data, np.uint8).reshape(-1, stride)
-
-    def column(name: str, dtype: str) -> np.ndarray:
-        offset = fields[name].offset
-        return raw[:, offset : offset + np.dtype(dtype).itemsize].copy().view(dtype)[:, 0]
-
-    points = np.stack([column(a, "<f4") for a in "xyz"], axis=1).astype(np.float64)
-    if all(c in fields and fields[c].type == NumericType.UINT8 for c in ("red", "green", "blue")):
-        colors = np.stack([column(c, "u1") for c in ("red", "green", "blue")], axis=1) / 255.0
-    else:
-        colors = np.full_like(points, 0.5)
-    return points, colors
-
-
-def write_ply(path: Path, points_m: np.ndarray, colors: np.ndarray) -> None:
-    """A binary PLY of the colored points."""
-    if not open3d().io.write_point_cloud(str(path), _o3d_cloud(points_m, colors)):
-        raise PpacapError(f"{path}: could not write the PLY file")
-
-
-def export_ply(recon_path: Path, directory: Path) -> list[Path]:
-    """One PLY per window cloud of a reconstruction, named by its time: window_<stamp_ns>.ply."""
-    from ppacap import topics
-    from ppacap.artifact import ArtifactReader
-
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for raw in ArtifactReader(recon_path).messages([topics.RECON_CLOUD]):
-        points, colors = decode_cloud(raw.decode_as(PointCloud))
-        path = directory / f"window_{raw.log_time_ns:019d}.ply"
-        write_ply(path, points, colors)
-        paths.append(path)
-    return paths

@@ -13,6 +13,8 @@ import functools
 import sys
 from types import ModuleType
 
+import numpy as np
+
 
 def ensure_libusb() -> None:
     """Make libusb-1.0 loadable for the libraries imported after this call."""
@@ -33,3 +35,11 @@ def open3d() -> ModuleType:
     import open3d as o3d
 
     return o3d
+
+
+def o3d_cloud(points_m: np.ndarray, colors: np.ndarray):
+    """An open3d PointCloud of points (N, 3) with colours (N, 3) in [0, 1]."""
+    o3d = open3d()
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m))
+    cloud.colors = o3d.utility.Vector3dVector(colors)
+    return cloud

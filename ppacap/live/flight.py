@@ -27,24 +27,26 @@ import numpy as np
 from pydantic import Field
 
 from ppacap import topics
-from ppacap.artifact import Compression, RecordingWriter
-from ppacap.camera import CameraBackend, CameraEnded
+from ppacap.artifacts.container import Compression, RecordingWriter
+from ppacap.backends.camera import CameraBackend, CameraEnded
+from ppacap.backends.drone import DroneBackend, Setpoint, drone_from_camera
+from ppacap.backends.mavlink.link import Engage
 from ppacap.errors import PpacapError
-from ppacap.frames import Frame
-from ppacap.live import LiveLoop, StepResult, percentiles_ms, step_message
-from ppacap.mavlink.link import Engage
+from ppacap.geometry.camera import CameraPreset
+from ppacap.geometry.transforms import Transform
+from ppacap.live.loop import LiveLoop, StepResult, percentiles_ms, step_message
+from ppacap.live.safety import Action
 from ppacap.messages import Message
 from ppacap.messages.foxglove import FrameTransforms, Log, Time
+from ppacap.pipeline.frames import Frame
+from ppacap.pipeline.stage import Params
+from ppacap.planning.follow import FollowParams, follow_setpoint
 from ppacap.planning.ppa import Objective
-from ppacap.safety import Action
 from ppacap.sim.body import BodyShape, anny_cache_ready
-from ppacap.sim.camera import CameraPreset
-from ppacap.sim.drone import DroneBackend, Setpoint, SimDrone, drone_from_camera
+from ppacap.sim.drone import SimDrone
 from ppacap.sim.path import Scenario
-from ppacap.sim.world import FollowParams, SimCamera, follow_setpoint
-from ppacap.stage import Params
+from ppacap.sim.world import SimCamera
 from ppacap.stages.perception import DetectBackend
-from ppacap.transforms import Transform
 
 PLAN_MARGIN_M = 0.5
 """The planner keeps this much more than the safety radius, so tracking error stays outside it."""
@@ -245,8 +247,8 @@ def _stop_on_signals() -> Iterator[_StopFlag]:
 
 def live_loop(params: FlightParams) -> LiveLoop:
     """The live loop of a flight: its planner, the safety module's limits and the detector."""
+    from ppacap.live.safety import SafetyParams
     from ppacap.planning.planners import Planner
-    from ppacap.safety import SafetyParams
     from ppacap.stages.perception import DetectParams
     from ppacap.stages.plan import ActorSource, PlanStageParams
 
@@ -267,7 +269,7 @@ def live_loop(params: FlightParams) -> LiveLoop:
 
 def _open_camera(params: FlightParams, *, realtime: bool) -> CameraBackend:
     if params.camera is FlyCamera.REALSENSE:
-        from ppacap.realsense import RealSenseCamera
+        from ppacap.backends.realsense import RealSenseCamera
 
         spec = params.camera_preset.spec()
         return RealSenseCamera(
@@ -281,7 +283,7 @@ def _open_camera(params: FlightParams, *, realtime: bool) -> CameraBackend:
 
 
 def _open_mavlink(params: FlightParams) -> DroneBackend:
-    from ppacap.mavlink.link import MavlinkDrone, load_signing_key
+    from ppacap.backends.mavlink.link import MavlinkDrone, load_signing_key
 
     key = load_signing_key(params.signing_key) if params.signing_key is not None else None
     drone = MavlinkDrone(
@@ -300,7 +302,8 @@ def _sim_drone(params: FlightParams, camera: CameraBackend) -> DroneBackend:
     """The kinematic drone placed behind the simulated actor, camera settled on it."""
     if not isinstance(camera, SimCamera):
         raise PpacapError("the sim drone flies in the simulated world: it needs --camera sim")
-    start = follow_setpoint(camera.first_frame(), 0.0, params.follow())
+    first = camera.first_frame().state
+    start = follow_setpoint(first.xy_m, first.yaw_rad, 0.0, params.follow())
     drone = SimDrone(position_m=start.position_m, localization_sigma_m=params.localization_noise_m, seed=params.seed + 1)
     drone.send_setpoint(start)
     drone.advance(1e-3)  # settle yaw and gimbal on the actor before the first frame
@@ -390,7 +393,7 @@ def _fly(
             if not isinstance(camera, SimCamera):
                 raise PpacapError("--planner follow reads the simulated actor: it needs --camera sim")
             frame = camera.actor_frame
-            setpoint = follow_setpoint(frame, stamp_ns / 1e9, params.follow())
+            setpoint = follow_setpoint(frame.state.xy_m, frame.state.yaw_rad, stamp_ns / 1e9, params.follow())
             look_at = setpoint.look_at_m
             if frames > 0:
                 drone.send_setpoint(setpoint)
@@ -419,7 +422,7 @@ def _fly(
             latencies.append(latency)
             messages += [(envelope.topic, envelope.message_as(Message)) for envelope in result.outputs]
             messages.append((topics.LOOP_STEP, step_message(stamp_ns, result, latency)))
-        messages += [(topics.LOG, _log(stamp_ns, event, "ppacap.mavlink")) for event in drone.events()]
+        messages += [(topics.LOG, _log(stamp_ns, event, "ppacap.backends.mavlink")) for event in drone.events()]
         recorder.submit(capture.write, writer, messages)
         frames += 1
         last_stamp_ns = stamp_ns
@@ -436,7 +439,7 @@ def _fly(
     p50, p99 = percentiles_ms(latencies)
     if loop is not None:
         summary = f"live loop ({params.planner.value}): frame to setpoint p50 {p50:.1f} ms, p99 {p99:.1f} ms over {len(latencies)} frames"
-        recorder.submit(writer.write, topics.LOG, _log(last_stamp_ns, summary, "ppacap.live"))
+        recorder.submit(writer.write, topics.LOG, _log(last_stamp_ns, summary, "ppacap.live.loop"))
     recorder.drain()
     ground_truth = frames > 0 and math.isfinite(min_distance)
     return FlightSummary(

@@ -1,6 +1,6 @@
 """Scoring recorded simulated flights and their reconstructions against the ground truth.
 
-Every score comes from ``ppacap.metrics`` (the same code the planners' upper bounds use): the
+Every score comes from ``ppacap.geometry.metrics`` (the same code the planners' upper bounds use): the
 coverage of the true mesh's triangles by the points (prism test) and the Chamfer distance to
 points sampled on the true surface, at the instant the points show the actor.
 """
@@ -16,16 +16,16 @@ from pathlib import Path
 import numpy as np
 
 from ppacap import topics
-from ppacap.artifact import ArtifactReader
+from ppacap.artifacts.container import ArtifactReader
 from ppacap.errors import PpacapError
-from ppacap.frames import FrameGrouper, world_from_camera
-from ppacap.images import decode_depth, decode_mask
+from ppacap.geometry.metrics import PrismIndex, chamfer_parts_mm, surface_samples
+from ppacap.geometry.pointcloud import backproject
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCloud, RawImage
+from ppacap.messages.images import decode_depth, decode_mask
+from ppacap.messages.pointcloud import decode_cloud
 from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, DroneState
-from ppacap.metrics import PrismIndex, chamfer_parts_mm, surface_samples
-from ppacap.pointcloud import backproject
-from ppacap.reconstruct import decode_cloud
-from ppacap.stage import Envelope
+from ppacap.pipeline.frames import FrameGrouper, world_from_camera
+from ppacap.pipeline.stage import Envelope
 
 ProgressCallback = Callable[[int, int], None]
 
@@ -88,7 +88,7 @@ class TruthScorer:
 
 def trajectories(flight: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
     """The drone's (from /drone/state) and the actor's (from /actor/truth) ground paths (N, 2)."""
-    from ppacap.transforms import transform_from_pose
+    from ppacap.geometry.transforms import transform_from_pose
 
     drone: list[np.ndarray] = []
     actor: list[np.ndarray] = []
@@ -198,13 +198,13 @@ def evaluate_tracking(
     score the per-frame observations and the track against the truth."""
     import tempfile
 
-    from ppacap.cache import CacheStore
-    from ppacap.flight import FlightParams, FlyPlanner, run_flight
+    from ppacap.geometry.transforms import transform_from_pose, yaw_from_matrix
+    from ppacap.live.flight import FlightParams, FlyPlanner, run_flight
     from ppacap.messages.ppacap import YawSource
     from ppacap.perception.track import TrackParams
-    from ppacap.runner import run_stage
+    from ppacap.pipeline.cache import CacheStore
+    from ppacap.pipeline.runner import run_stage
     from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
-    from ppacap.transforms import transform_from_pose, yaw_from_matrix
 
     scores: list[TrackingScore] = []
     runs = [(s, b) for s in scenarios for b in bodies]

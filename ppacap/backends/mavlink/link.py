@@ -6,7 +6,7 @@ OFFBOARD / GUIDED, which PX4 requires to enter it), sends its own heartbeat at 1
 tracks the link: when the vehicle's heartbeat is missing for ``link_timeout_s`` it stops
 commanding, and it resumes only once heartbeats are back and the vehicle is in OFFBOARD /
 GUIDED again, a mode the operator (or ``Engage.AUTO`` once, at the start) selects. Every change
-is reported by ``events`` for the recording. NED is converted in ``ppacap.mavlink.frames`` only.
+is reported by ``events`` for the recording. NED is converted in ``ppacap.backends.mavlink.frames`` only.
 """
 
 from __future__ import annotations
@@ -22,12 +22,12 @@ from typing import Self
 
 import numpy as np
 
+from ppacap.backends.drone import GIMBAL_PITCH_LIMITS_RAD, Setpoint, drone_from_camera
+from ppacap.backends.mavlink import frames
 from ppacap.errors import PpacapError
-from ppacap.mavlink import frames
+from ppacap.geometry.transforms import pose_from_transform
 from ppacap.messages.foxglove import Vector3
 from ppacap.messages.ppacap import DroneSource, DroneState
-from ppacap.sim.drone import GIMBAL_PITCH_LIMITS_RAD, Setpoint, drone_from_camera
-from ppacap.transforms import pose_from_transform
 
 POSITION_ONLY_MASK = 8 | 16 | 32 | 64 | 128 | 256 | 2048
 """SET_POSITION_TARGET type_mask: use x, y, z and yaw; ignore velocity, acceleration and yaw rate."""

@@ -8,10 +8,10 @@ from typing import Any, TypeVar
 import numpy as np
 
 from ppacap import topics
+from ppacap.geometry.transforms import Transform, transform_from_pose
 from ppacap.messages.foxglove import FrameTransforms
 from ppacap.messages.ppacap import DroneState
-from ppacap.stage import Envelope
-from ppacap.transforms import Transform, transform_from_pose
+from ppacap.pipeline.stage import Envelope
 
 M = TypeVar("M")
 

@@ -23,10 +23,10 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from ppacap.cache import CacheStore
 from ppacap.errors import PpacapError
-from ppacap.runner import CachePolicy, ProgressCallback, RunOutcome, run_stage
-from ppacap.stage import Params, Stage
+from ppacap.pipeline.cache import CacheStore
+from ppacap.pipeline.runner import CachePolicy, ProgressCallback, RunOutcome, run_stage
+from ppacap.pipeline.stage import Params, Stage
 from ppacap.stages import STAGES
 
 _KEYS = {"stage", "inputs", "output", "params"}

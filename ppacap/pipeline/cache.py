@@ -20,7 +20,7 @@ from typing import Any
 
 import platformdirs
 
-from ppacap.stage import Params, Stage
+from ppacap.pipeline.stage import Params, Stage
 
 OUTPUT_NAME = "output.mcap"
 ENTRY_NAME = "entry.json"

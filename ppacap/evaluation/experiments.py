@@ -2,7 +2,7 @@
 
 The world is a standing anny actor at the origin (yaw 0) and a camera aimed at its centre from
 views sampled uniformly in range, azimuth and elevation. Every view is rendered with exact depth
-and scored with ``ppacap.metrics``: coverage of the true triangles, average points per covered
+and scored with ``ppacap.geometry.metrics``: coverage of the true triangles, average points per covered
 triangle, and the Chamfer distance to points sampled on the true surface. A planner experiment
 is a grid of cells (view x planner x noise), each a pure function of its parameters, so cells
 run the same on a local process pool or on a Dask cluster.
@@ -18,11 +18,12 @@ from enum import Enum
 
 import numpy as np
 
-from ppacap.metrics import PrismIndex, chamfer_mm, surface_samples
+from ppacap.geometry.camera import CameraPreset
+from ppacap.geometry.metrics import PrismIndex, chamfer_mm, surface_samples
 from ppacap.planning.models import ActorPose, cuboid_patches, mesh_patches, observed_patches
 from ppacap.planning.planners import ActorModel, Planner, PlanParams, TruthMesh, camera_pose, plan_view
 from ppacap.planning.ppa import Objective, ppa_values
-from ppacap.sim.camera import CameraPreset, actor_points, render
+from ppacap.sim.camera import actor_points, render
 
 ProgressCallback = Callable[[int, int], None]
 NOISE_SIGMA = 0.5

@@ -11,10 +11,10 @@ from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 
-from ppacap.artifact import ArtifactError, RecordingWriter, merged, open_readers
-from ppacap.cache import CacheStore, KeyParts, explain_change, file_digest
+from ppacap.artifacts.container import ArtifactError, RecordingWriter, merged, open_readers
 from ppacap.errors import PpacapError
-from ppacap.stage import Envelope, Params, Stage
+from ppacap.pipeline.cache import CacheStore, KeyParts, explain_change, file_digest
+from ppacap.pipeline.stage import Envelope, Params, Stage
 
 ProgressCallback = Callable[[int, int], None]
 """Called with (bytes read so far, total input bytes)."""

@@ -1,0 +1,1 @@
+"""Recordings on disk: the MCAP container writer and reader with damage recovery, and file summaries (docs/artifacts.md)."""

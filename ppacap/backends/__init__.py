@@ -1,0 +1,1 @@
+"""Where frames come from and setpoints go: the drone and camera interfaces and their real backends (MAVLink, RealSense)."""

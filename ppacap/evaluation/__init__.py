@@ -1,0 +1,1 @@
+"""Scoring against the simulation's truth: flights, tracking, the paper's experiments and their figures (docs/evaluation.md)."""

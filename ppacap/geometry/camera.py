@@ -1,0 +1,109 @@
+"""The camera model: pinhole intrinsics from an image size and field of view, the calibration
+message, per-pixel rays, the active-stereo depth noise model and the presets (D435, the paper's).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from ppacap.messages.foxglove import CameraCalibration, Time
+
+
+@dataclass(frozen=True)
+class StereoDepthNoise:
+    """Active-stereo depth error: RMS sigma_z = z^2 * subpixel / (f_px * baseline_m).
+
+    Defaults are the Intel RealSense D435's: 50 mm baseline and a subpixel RMS of 0.08, the
+    figure Intel gives for a well-textured scene ("Best-Known-Methods for Tuning Intel RealSense
+    D400 Depth Cameras", depth RMS error formula). Readings beyond ``max_range_m`` or closer than
+    ``min_range_m`` are dropped, and ``dropout`` of the remaining pixels at random.
+    """
+
+    baseline_m: float = 0.050
+    subpixel: float = 0.08
+    min_range_m: float = 0.2
+    max_range_m: float = 10.0
+    dropout: float = 0.01
+
+    def sigma_m(self, depth_m: np.ndarray, focal_px: float) -> np.ndarray:
+        return depth_m * depth_m * np.float32(self.subpixel / (focal_px * self.baseline_m))
+
+    def apply(self, depth_m: np.ndarray, focal_px: float, normal: np.ndarray, uniform: np.ndarray) -> np.ndarray:
+        """Noisy depth (float32, 0 = dropped) from standard-normal and uniform samples shaped like it."""
+        depth = np.asarray(depth_m, dtype=np.float32)
+        keep = (depth >= self.min_range_m) & (depth <= self.max_range_m) & (uniform >= self.dropout)
+        return np.where(keep, depth + normal * self.sigma_m(depth, focal_px), np.float32(0.0))
+
+    def sample(self, depth_m: np.ndarray, focal_px: float, rng: np.random.Generator) -> np.ndarray:
+        """Noisy depth with fresh samples from ``rng``."""
+        shape = np.shape(depth_m)
+        return self.apply(depth_m, focal_px, rng.standard_normal(shape, dtype=np.float32), rng.random(shape, dtype=np.float32))
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A pinhole camera: image size, horizontal field of view (square pixels) and frame rate."""
+
+    width_px: int
+    height_px: int
+    hfov_rad: float
+    rate_hz: float
+    noise: StereoDepthNoise | None = None
+
+    @property
+    def focal_px(self) -> float:
+        return (self.width_px / 2) / math.tan(self.hfov_rad / 2)
+
+    @property
+    def vfov_rad(self) -> float:
+        return 2 * math.atan((self.height_px / 2) / self.focal_px)
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        """K (3, 3); the principal point is the image centre."""
+        f = self.focal_px
+        return np.array([[f, 0.0, self.width_px / 2], [0.0, f, self.height_px / 2], [0.0, 0.0, 1.0]])
+
+    def calibration(self, stamp_ns: int, frame_id: str = "camera") -> CameraCalibration:
+        k = self.intrinsics
+        return CameraCalibration(
+            timestamp=Time.from_ns(stamp_ns),
+            frame_id=frame_id,
+            width=self.width_px,
+            height=self.height_px,
+            D=[0.0] * 5,
+            K=k.ravel().tolist(),
+            P=np.hstack([k, np.zeros((3, 1))]).ravel().tolist(),
+        )
+
+    def rays_camera(self) -> np.ndarray:
+        """Unit ray directions (3, H, W), float32, in the optical frame through every pixel centre.
+
+        Component-major, so each of x, y, z is one contiguous image for vectorized arithmetic.
+        """
+        u, v = np.meshgrid(np.arange(self.width_px) + 0.5, np.arange(self.height_px) + 0.5)
+        k = self.intrinsics
+        rays = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)])
+        return np.ascontiguousarray(rays / np.linalg.norm(rays, axis=0), dtype=np.float32)
+
+
+class CameraPreset(str, Enum):
+    D435 = "d435"
+    """RealSense D435 at 640x480, 15 Hz (the paper's onboard setting), stereo depth noise."""
+    D435_424 = "d435-424x240"
+    """The D435's 424x240 mode: same optics and noise, a quarter of the pixels."""
+    PAPER = "paper"
+    """The paper's simulator: 1920x1080, 90 degree field of view, exact depth."""
+
+    def spec(self) -> CameraSpec:
+        # 69.4 degrees is the D435 color sensor's horizontal field of view; at 4:3 with square
+        # pixels the vertical one is about 54.9 degrees (42.5 is the 16:9 modes').
+        if self is CameraPreset.D435:
+            return CameraSpec(640, 480, math.radians(69.4), 15.0, noise=StereoDepthNoise())
+        if self is CameraPreset.D435_424:
+            return CameraSpec(424, 240, math.radians(69.4), 15.0, noise=StereoDepthNoise())
+        return CameraSpec(1920, 1080, math.radians(90.0), 15.0, noise=None)
