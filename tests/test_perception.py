@@ -14,14 +14,13 @@ from conftest import EXAMPLE
 from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader
 from ppacap.errors import PpacapError
-from ppacap.geometry.transforms import transform_from_pose, yaw_from_matrix
+from ppacap.geometry.transforms import camera_pose, transform_from_pose, yaw_from_matrix
 from ppacap.messages.ppacap import ActorObservation, BoundingBox, Keypoint2D, TrackStatus, YawSource
 from ppacap.perception.heading import HeadingModel, TrainHeadingParams, features, generate_examples, shipped_model_path, train_heading
 from ppacap.perception.localize import ground_point, localize_box
 from ppacap.perception.track import Tracker, TrackParams, wrap
 from ppacap.pipeline.cache import CacheStore
 from ppacap.pipeline.runner import run_stage
-from ppacap.planning.planners import camera_pose
 from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
 
 K = np.array([[460.0, 0.0, 320.0], [0.0, 460.0, 240.0], [0.0, 0.0, 1.0]])

@@ -12,9 +12,10 @@ from hypothesis import strategies as st
 from scipy.stats import spearmanr
 
 from ppacap.geometry.camera import CameraPreset, CameraSpec
+from ppacap.geometry.transforms import camera_pose
 from ppacap.messages.ppacap import Constraint, PlanStatus
 from ppacap.planning.models import ActorPose, Patches, cuboid_patches, mesh_patches, observed_patches
-from ppacap.planning.planners import ActorModel, Planner, PlanParams, TruthMesh, camera_pose, plan_view
+from ppacap.planning.planners import ActorModel, Planner, PlanParams, TruthMesh, plan_view
 from ppacap.planning.ppa import Objective, ppa_values
 from ppacap.sim.camera import render
 from ppacap.sim.gait import standing_pose

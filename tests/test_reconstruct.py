@@ -12,6 +12,7 @@ from test_cli import assert_clean_error, invoke, run
 from conftest import EXAMPLE
 from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader, RecordingWriter
+from ppacap.geometry.o3d import o3d_cloud
 from ppacap.messages.foxglove import PointCloud
 from ppacap.messages.pointcloud import cloud_message, decode_cloud
 from ppacap.messages.ppacap import BoundingBox, Detection, Keypoint2D, ReconWindow
@@ -19,7 +20,6 @@ from ppacap.pipeline.cache import CacheStore
 from ppacap.pipeline.frames import FrameGrouper
 from ppacap.pipeline.runner import run_stage
 from ppacap.pipeline.stage import Envelope
-from ppacap.geometry.o3d import o3d_cloud
 from ppacap.reconstruction.fusion import ReconstructParams, _align, ground_correction, mean_transform, perturb_pose, segment_box
 from ppacap.stages.reconstruct import RECONSTRUCT, ReconstructProcessor
 from ppacap.stages.trim import TRIM, TrimParams

@@ -194,7 +194,7 @@ def run(
     cache_dir: CacheDir = None,
 ) -> None:
     """Run a declared pipeline of stages, skipping the ones whose cached result is up to date."""
-    loaded = load_pipeline(pipeline)
+    loaded = load_pipeline(pipeline, stages=STAGES)
     progress_stack = contextlib.ExitStack()
 
     def on_start(node):

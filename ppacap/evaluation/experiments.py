@@ -20,8 +20,9 @@ import numpy as np
 
 from ppacap.geometry.camera import CameraPreset
 from ppacap.geometry.metrics import PrismIndex, chamfer_mm, surface_samples
+from ppacap.geometry.transforms import camera_pose
 from ppacap.planning.models import ActorPose, cuboid_patches, mesh_patches, observed_patches
-from ppacap.planning.planners import ActorModel, Planner, PlanParams, TruthMesh, camera_pose, plan_view
+from ppacap.planning.planners import ActorModel, Planner, PlanParams, TruthMesh, plan_view
 from ppacap.planning.ppa import Objective, ppa_values
 from ppacap.sim.camera import actor_points, render
 

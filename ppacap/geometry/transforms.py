@@ -230,3 +230,14 @@ class Transform:
     def from_message(cls, message: FrameTransform) -> Transform:
         pose = Pose(position=message.translation, orientation=message.rotation)
         return cls(transform_from_pose(pose), dst=message.parent_frame_id, src=message.child_frame_id)
+
+
+def camera_pose(eye_m: np.ndarray, target_m: np.ndarray) -> np.ndarray:
+    """world_from_camera aimed from eye at target; straight down, the image's up is world +x."""
+    forward = np.asarray(target_m, dtype=float) - np.asarray(eye_m, dtype=float)
+    norm = float(np.linalg.norm(forward))
+    if norm == 0:
+        forward, norm = np.array([1.0, 0.0, 0.0]), 1.0
+    vertical = abs(forward[2]) / norm > 1 - 1e-9
+    up = (1.0, 0.0, 0.0) if vertical else (0.0, 0.0, 1.0)
+    return make_transform(look_at_rotation(eye_m, np.asarray(eye_m, dtype=float) + forward, up=up), eye_m)

@@ -128,8 +128,8 @@ def generate_examples(params: TrainHeadingParams, *, on_progress=None) -> tuple[
     """
     from ppacap.geometry.camera import CameraPreset
     from ppacap.geometry.o3d import open3d
+    from ppacap.geometry.transforms import camera_pose
     from ppacap.perception.detect import OCCLUSION_MARGIN_M
-    from ppacap.planning.planners import camera_pose
     from ppacap.sim.body import PHENOTYPES, BodyShape, body_model
     from ppacap.sim.gait import gait_pose
 

@@ -4,7 +4,7 @@ Format (paths relative to ``workdir``, itself relative to the pipeline file)::
 
     workdir = ".."
     [stages.trimmed]
-    stage = "trim"                               # a name from ppacap.stages.STAGES
+    stage = "trim"                               # a name from the stage registry (ppacap.stages.STAGES)
     inputs = ["examples/data/flight.mcap"]
     output = "build/example/trimmed.mcap"
     params = { end_s = 5.0 }
@@ -16,7 +16,7 @@ dependency order and each is skipped when its cached result is up to date.
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
@@ -27,7 +27,6 @@ from ppacap.errors import PpacapError
 from ppacap.pipeline.cache import CacheStore
 from ppacap.pipeline.runner import CachePolicy, ProgressCallback, RunOutcome, run_stage
 from ppacap.pipeline.stage import Params, Stage
-from ppacap.stages import STAGES
 
 _KEYS = {"stage", "inputs", "output", "params"}
 
@@ -52,8 +51,9 @@ def _validation_message(exc: ValidationError) -> str:
     return "; ".join(f"{'.'.join(str(p) for p in err['loc']) or 'params'}: {err['msg']}" for err in exc.errors())
 
 
-def load_pipeline(path: str | Path) -> Pipeline:
-    """Parse and check a pipeline file: stage names, params, paths and the dependency graph."""
+def load_pipeline(path: str | Path, *, stages: Mapping[str, Stage]) -> Pipeline:
+    """Parse and check a pipeline file against the known ``stages`` (by name): stage names, params,
+    paths and the dependency graph."""
     path = Path(path)
     try:
         document = tomllib.loads(path.read_text())
@@ -73,9 +73,9 @@ def load_pipeline(path: str | Path) -> Pipeline:
         unknown = set(table) - _KEYS
         if unknown:
             raise PpacapError(f"{where}: unknown keys {sorted(unknown)} (allowed: {sorted(_KEYS)})")
-        stage = STAGES.get(table.get("stage", ""))
+        stage = stages.get(table.get("stage", ""))
         if stage is None:
-            raise PpacapError(f"{where}: unknown stage {table.get('stage')!r} (known: {', '.join(sorted(STAGES))})")
+            raise PpacapError(f"{where}: unknown stage {table.get('stage')!r} (known: {', '.join(sorted(stages))})")
         try:
             params = stage.params_model.model_validate(table.get("params", {}))
         except ValidationError as exc:

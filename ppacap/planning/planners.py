@@ -19,7 +19,7 @@ from pydantic import Field
 
 from ppacap.geometry.camera import CameraPreset, CameraSpec
 from ppacap.geometry.metrics import PrismIndex, chamfer_mm, surface_samples
-from ppacap.geometry.transforms import look_at_rotation, make_transform
+from ppacap.geometry.transforms import camera_pose
 from ppacap.messages.ppacap import Constraint, PlanStatus
 from ppacap.pipeline.stage import Params
 from ppacap.planning.models import ActorPose, Patches, cuboid_patches
@@ -112,17 +112,6 @@ class PlanResult:
     def world_from_camera(self) -> np.ndarray:
         """4x4 pose of the optical camera at the planned position, aimed at the look-at point."""
         return camera_pose(self.position_m, self.look_at_m)
-
-
-def camera_pose(eye_m: np.ndarray, target_m: np.ndarray) -> np.ndarray:
-    """world_from_camera aimed from eye at target; straight down, the image's up is world +x."""
-    forward = np.asarray(target_m, dtype=float) - np.asarray(eye_m, dtype=float)
-    norm = float(np.linalg.norm(forward))
-    if norm == 0:
-        forward, norm = np.array([1.0, 0.0, 0.0]), 1.0
-    vertical = abs(forward[2]) / norm > 1 - 1e-9
-    up = (1.0, 0.0, 0.0) if vertical else (0.0, 0.0, 1.0)
-    return make_transform(look_at_rotation(eye_m, np.asarray(eye_m, dtype=float) + forward, up=up), eye_m)
 
 
 @dataclass(frozen=True)
