@@ -15,10 +15,11 @@ from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader
 from ppacap.errors import PpacapError
 from ppacap.geometry.transforms import camera_pose, transform_from_pose, yaw_from_matrix
+from ppacap.geometry.transforms import wrap_angle as wrap
 from ppacap.messages.ppacap import ActorObservation, BoundingBox, Keypoint2D, TrackStatus, YawSource
 from ppacap.perception.heading import HeadingModel, TrainHeadingParams, features, generate_examples, shipped_model_path, train_heading
 from ppacap.perception.localize import ground_point, localize_box
-from ppacap.perception.track import Tracker, TrackParams, wrap
+from ppacap.perception.track import Tracker, TrackParams
 from ppacap.pipeline.cache import CacheStore
 from ppacap.pipeline.runner import run_stage
 from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams

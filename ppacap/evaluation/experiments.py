@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 from enum import Enum
 
@@ -21,12 +21,12 @@ import numpy as np
 from ppacap.geometry.camera import CameraPreset
 from ppacap.geometry.metrics import PrismIndex, chamfer_mm, surface_samples
 from ppacap.geometry.transforms import camera_pose
+from ppacap.pipeline.runner import ProgressCallback
 from ppacap.planning.models import ActorPose, cuboid_patches, mesh_patches, observed_patches
 from ppacap.planning.planners import ActorModel, Planner, PlanParams, TruthMesh, plan_view
 from ppacap.planning.ppa import Objective, ppa_values
 from ppacap.sim.camera import actor_points, render
 
-ProgressCallback = Callable[[int, int], None]
 NOISE_SIGMA = 0.5
 """The paper's sensitivity test: Gaussian noise on the actor position (m) and yaw (rad)."""
 CD_SAMPLES = 20000

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -18,6 +18,7 @@ import numpy as np
 from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader
 from ppacap.errors import PpacapError
+from ppacap.geometry.camera import intrinsics
 from ppacap.geometry.metrics import PrismIndex, chamfer_parts_mm, surface_samples
 from ppacap.geometry.pointcloud import backproject
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCloud, RawImage
@@ -25,9 +26,8 @@ from ppacap.messages.images import decode_depth, decode_mask
 from ppacap.messages.pointcloud import decode_cloud
 from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, DroneState
 from ppacap.pipeline.frames import FrameGrouper, world_from_camera
+from ppacap.pipeline.runner import ProgressCallback
 from ppacap.pipeline.stage import Envelope
-
-ProgressCallback = Callable[[int, int], None]
 
 
 def write_csv(path: Path, rows: list[dict]) -> Path:
@@ -121,7 +121,7 @@ def score_frames(
         index += 1
         if (index - 1) % every_n:
             return
-        k = np.asarray(calibration.K, dtype=float).reshape(3, 3)
+        k = intrinsics(calibration)
         points = backproject(np.nan_to_num(decode_depth(depth)), k, pose, mask=decode_mask(mask))
         scores.append(scorer.score("frame", frame.stamp_ns, points))
 

@@ -107,3 +107,8 @@ class CameraPreset(str, Enum):
         if self is CameraPreset.D435_424:
             return CameraSpec(424, 240, math.radians(69.4), 15.0, noise=StereoDepthNoise())
         return CameraSpec(1920, 1080, math.radians(90.0), 15.0, noise=None)
+
+
+def intrinsics(calibration: CameraCalibration) -> np.ndarray:
+    """K (3, 3) of a recorded calibration (its row-major K field)."""
+    return np.asarray(calibration.K, dtype=float).reshape(3, 3)

@@ -106,9 +106,15 @@ def yaw_from_matrix(rotation: np.ndarray) -> np.ndarray:
     return np.arctan2(r[..., 1, 0], r[..., 0, 0])
 
 
+@overload
+def wrap_angle(angle_rad: float) -> float: ...
+@overload
+def wrap_angle(angle_rad: np.ndarray) -> np.ndarray: ...
 def wrap_angle(angle_rad: float | np.ndarray) -> float | np.ndarray:
-    """Angle wrapped into [-pi, pi)."""
-    return (np.asarray(angle_rad) + np.pi) % (2 * np.pi) - np.pi
+    """Angle(s) wrapped into [-pi, pi): a float for a float, an array for an array (the same arithmetic)."""
+    if isinstance(angle_rad, np.ndarray):
+        return (angle_rad + np.pi) % (2 * np.pi) - np.pi
+    return (float(angle_rad) + math.pi) % (2 * math.pi) - math.pi
 
 
 def rotation_from_rotvec(rotvec: np.ndarray) -> np.ndarray:

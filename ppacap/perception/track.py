@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import Field
 
+from ppacap.geometry.transforms import wrap_angle
 from ppacap.messages.ppacap import ActorObservation, ActorTrack, TrackStatus, YawSource
 from ppacap.pipeline.stage import Params
 
@@ -46,11 +47,6 @@ def _filterpy():
     from filterpy.kalman import predict, update
 
     return predict, update
-
-
-def wrap(angle_rad: float) -> float:
-    """The angle in [-pi, pi)."""
-    return (angle_rad + math.pi) % (2 * math.pi) - math.pi
 
 
 def transition(dt_s: float) -> np.ndarray:
@@ -86,10 +82,10 @@ def update_wrapped(
     """filterpy's update with the yaw component of z unwrapped to within pi of the prediction."""
     z = np.array(z, dtype=float)
     if yaw_row is not None:
-        z[yaw_row] = x[2] + wrap(z[yaw_row] - x[2])
+        z[yaw_row] = x[2] + wrap_angle(z[yaw_row] - x[2])
     x, p = _filterpy()[1](x, p, z, r, h)
     x = np.array(x, dtype=float)
-    x[2] = wrap(x[2])
+    x[2] = wrap_angle(x[2])
     return x, p
 
 
@@ -111,7 +107,7 @@ class Tracker:
 
     def _start(self, observation: ActorObservation) -> None:
         yaw_known = observation.yaw_source is not YawSource.NONE
-        self.x = np.array([observation.x_m, observation.y_m, wrap(observation.yaw_rad) if yaw_known else 0.0, 0.0, 0.0, 0.0])
+        self.x = np.array([observation.x_m, observation.y_m, wrap_angle(observation.yaw_rad) if yaw_known else 0.0, 0.0, 0.0, 0.0])
         covariance = np.asarray(observation.covariance_xy_m2, dtype=float).reshape(2, 2)
         self.p = np.diag(
             [0.0, 0.0, observation.yaw_variance_rad2 if yaw_known else math.pi**2, *[self.params.initial_speed_sigma_mps**2] * 2, 1.0]
@@ -141,7 +137,7 @@ class Tracker:
         self.stamp_ns = stamp_ns
         self.x, self.p = _filterpy()[0](x, p, transition(dt), process_noise(dt, self.params))
         self.x = np.asarray(self.x, dtype=float)
-        self.x[2] = wrap(self.x[2])
+        self.x[2] = wrap_angle(self.x[2])
         accepted = usable is not None and self._fuse(usable)
         self.missed = 0 if accepted else self.missed + 1
         if accepted:
@@ -155,7 +151,7 @@ class Tracker:
         gate2, gate3 = self._gate[2], self._gate[3]
         if observation.yaw_source is not YawSource.NONE:
             h = np.vstack([_H_POSITION, _H_YAW])
-            z = np.array([*position, x[2] + wrap(observation.yaw_rad - x[2])])
+            z = np.array([*position, x[2] + wrap_angle(observation.yaw_rad - x[2])])
             r = np.zeros((3, 3))
             r[:2, :2] = r_position
             r[2, 2] = max(observation.yaw_variance_rad2, 1e-6)
@@ -177,7 +173,7 @@ class Tracker:
         variance = float(jacobian @ p[3:5, 3:5] @ jacobian) + self.params.velocity_yaw_floor_rad**2
         z = np.array([math.atan2(vy, vx)])
         r = np.array([[variance]])
-        if mahalanobis2(x, p, np.array([x[2] + wrap(z[0] - x[2])]), r, _H_YAW) <= self._gate[1]:
+        if mahalanobis2(x, p, np.array([x[2] + wrap_angle(z[0] - x[2])]), r, _H_YAW) <= self._gate[1]:
             self.x, self.p = update_wrapped(x, p, z, r, _H_YAW, yaw_row=0)
 
     def _message(self, stamp_ns: int) -> ActorTrack:

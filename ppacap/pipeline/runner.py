@@ -17,6 +17,7 @@ from ppacap.pipeline.cache import CacheStore, KeyParts, explain_change, file_dig
 from ppacap.pipeline.stage import Envelope, Params, Stage
 
 ProgressCallback = Callable[[int, int], None]
+"""Called with (done, total) as long work advances; the one progress type of the library."""
 """Called with (bytes read so far, total input bytes)."""
 
 

@@ -88,9 +88,9 @@ class SimDrone:
         self.position_m = np.clip(moved, limits.min_position_m, limits.max_position_m)
         view = self._setpoint.look_at_m - self.position_m
         if np.hypot(view[0], view[1]) > 1e-6:
-            yaw_error = float(wrap_angle(math.atan2(view[1], view[0]) - self.yaw_rad))
+            yaw_error = wrap_angle(math.atan2(view[1], view[0]) - self.yaw_rad)
             max_turn = limits.max_yaw_rate_radps * dt_s
-            self.yaw_rad = float(wrap_angle(self.yaw_rad + max(-max_turn, min(max_turn, yaw_error))))
+            self.yaw_rad = wrap_angle(self.yaw_rad + max(-max_turn, min(max_turn, yaw_error)))
         self.gimbal_pitch_rad = self.pitch_towards(self._setpoint.look_at_m)
 
     def pitch_towards(self, target_m: np.ndarray) -> float:

@@ -12,6 +12,8 @@ from enum import Enum
 
 import numpy as np
 
+from ppacap.geometry.transforms import wrap_angle
+
 MAX_SPEED_MPS = 1.5
 TURN_RATE_RADPS = 1.2
 STEPPING_CADENCE_HZ = 0.8
@@ -178,5 +180,5 @@ class _Builder:
         self._add(SegmentKind.STAND, duration_s, 0.0, 0.0, 0.0)
 
     def turn_to(self, yaw_rad: float) -> None:
-        delta = (yaw_rad - self.yaw + math.pi) % (2 * math.pi) - math.pi
+        delta = wrap_angle(yaw_rad - self.yaw)
         self._add(SegmentKind.TURN, abs(delta) / TURN_RATE_RADPS, 0.0, math.copysign(TURN_RATE_RADPS, delta), STEPPING_CADENCE_HZ)

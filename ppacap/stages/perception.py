@@ -17,6 +17,7 @@ from pydantic import Field, computed_field
 
 from ppacap import topics
 from ppacap.errors import PpacapError
+from ppacap.geometry.camera import intrinsics
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, ImageAnnotations
 from ppacap.messages.images import decode_color, decode_mask
 from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, BoundingBox, Detection, DroneState, YawSource
@@ -34,7 +35,7 @@ def _intrinsics(frame: Frame) -> tuple[np.ndarray, CameraCalibration] | None:
     calibration = frame.get(topics.CALIBRATION, CameraCalibration)
     if calibration is None:
         return None
-    return np.asarray(calibration.K, dtype=float).reshape(3, 3), calibration
+    return intrinsics(calibration), calibration
 
 
 class DetectBackend(str, Enum):

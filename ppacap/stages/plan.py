@@ -17,7 +17,7 @@ from pydantic import Field
 
 from ppacap import topics
 from ppacap.errors import PpacapError
-from ppacap.geometry.camera import CameraSpec
+from ppacap.geometry.camera import CameraSpec, intrinsics
 from ppacap.geometry.transforms import make_transform, matrix_from_quat, pose_from_transform, transform_from_pose, yaw_from_matrix
 from ppacap.messages.foxglove import (
     ArrowPrimitive,
@@ -164,7 +164,7 @@ class PlanProcessor:
                 depth_m, mask_px = decode_depth(depth), decode_mask(mask)
                 if mask_px.shape != depth_m.shape:
                     raise PpacapError(f"mask {mask_px.shape} and depth {depth_m.shape} at {frame.stamp_ns} ns differ in size")
-                k = np.asarray(calibration.K, dtype=float).reshape(3, 3)
+                k = intrinsics(calibration)
                 observed = observed_patches(np.nan_to_num(depth_m), mask_px, k, camera_pose, stride=self.params.mesh_stride)
         if planner in (Planner.ENUM_COVERAGE, Planner.ENUM_CD) and self._truth is not None:
             if self._truth_mesh is None or self._truth_mesh[0] != self._truth.stamp_ns:

@@ -13,6 +13,7 @@ import numpy as np
 
 from ppacap import topics
 from ppacap.errors import PpacapError
+from ppacap.geometry.camera import intrinsics
 from ppacap.geometry.transforms import pose_from_transform
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCloud, PosesInFrame, RawImage, Time
 from ppacap.messages.images import decode_color, decode_depth, decode_mask
@@ -98,7 +99,7 @@ class ReconstructProcessor:
         if mask.shape != depth_m.shape:
             raise PpacapError(f"mask {mask.shape} and depth {depth_m.shape} at {frame.stamp_ns} ns differ in size")
         self._segmented += 1
-        k = np.asarray(calibration.K, dtype=float).reshape(3, 3)
+        k = intrinsics(calibration)
         if self.params.pose_noise_m > 0 or self.params.pose_noise_deg > 0:
             camera_pose = perturb_pose(
                 camera_pose, self._rng, sigma_m=self.params.pose_noise_m, sigma_rad=math.radians(self.params.pose_noise_deg)

@@ -29,12 +29,12 @@ def ned_from_world_point(world_m: np.ndarray) -> np.ndarray:
 
 def world_yaw_from_ned(yaw_ned_rad: float) -> float:
     """World yaw (counter-clockwise from +x = east) of a NED heading (clockwise from north)."""
-    return float(wrap_angle(np.pi / 2 - yaw_ned_rad))
+    return wrap_angle(np.pi / 2 - yaw_ned_rad)
 
 
 def ned_yaw_from_world(yaw_rad: float) -> float:
     """NED heading of a world yaw; the inverse of ``world_yaw_from_ned``."""
-    return float(wrap_angle(np.pi / 2 - yaw_rad))
+    return wrap_angle(np.pi / 2 - yaw_rad)
 
 
 def ned_from_frd(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
