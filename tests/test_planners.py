@@ -15,7 +15,7 @@ from ppacap.geometry.camera import CameraPreset, CameraSpec
 from ppacap.geometry.transforms import camera_pose
 from ppacap.messages.ppacap import Constraint, PlanStatus
 from ppacap.planning.models import ActorPose, Patches, cuboid_patches, mesh_patches, observed_patches
-from ppacap.planning.planners import ActorModel, Planner, PlanParams, TruthMesh, plan_view
+from ppacap.planning.planners import PLANNERS, SHARED_PARAMS, ActorModel, Planner, PlanParams, TruthMesh, plan_view
 from ppacap.planning.ppa import Objective, ppa_values
 from ppacap.sim.camera import render
 from ppacap.sim.gait import standing_pose
@@ -163,3 +163,17 @@ def test_cuboid_ranks_views_like_the_true_mesh(body, objective):
     on_mesh = ppa_values(views, mesh, look_at_m=pose.look_at_m, objective=objective)
     on_cuboid = ppa_values(views, cuboid_patches(pose), look_at_m=pose.look_at_m, objective=objective)
     assert spearmanr(on_mesh, on_cuboid).statistic > 0.8
+
+
+def test_every_planner_is_registered_and_every_parameter_has_a_reader():
+    assert set(PLANNERS) == set(Planner)
+    declared = {name for spec in PLANNERS.values() for name in spec.params}
+    assert declared <= set(PlanParams.model_fields), "a planner declares a parameter PlanParams lacks"
+    assert set(PlanParams.model_fields) == declared | set(SHARED_PARAMS), "a PlanParams field no planner reads"
+
+
+def test_ppacap_fly_offers_exactly_the_live_planners():
+    from ppacap.live.flight import FlyPlanner
+
+    live = {planner.value for planner, spec in PLANNERS.items() if spec.live}
+    assert {choice.value for choice in FlyPlanner} == live | {"follow"}

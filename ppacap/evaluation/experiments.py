@@ -23,7 +23,7 @@ from ppacap.geometry.metrics import PrismIndex, chamfer_mm, surface_samples
 from ppacap.geometry.transforms import camera_pose
 from ppacap.pipeline.runner import ProgressCallback
 from ppacap.planning.models import ActorPose, cuboid_patches, mesh_patches, observed_patches
-from ppacap.planning.planners import ActorModel, Planner, PlanParams, TruthMesh, plan_view
+from ppacap.planning.planners import PLANNERS, ActorModel, ActorNeed, Planner, PlanParams, TruthMesh, plan_view
 from ppacap.planning.ppa import Objective, ppa_values
 from ppacap.sim.camera import actor_points, render
 
@@ -164,7 +164,7 @@ def planner_cell(cell: PlannerCell) -> dict:
         dx, dy, dyaw = np.random.default_rng([cell.seed, cell.view]).normal(0.0, NOISE_SIGMA, 3)
         estimate = ActorPose(dx, dy, dyaw, height_m=w.pose.height_m)
     observed = None
-    if cell.planner is Planner.PPA_MESH:
+    if ActorNeed.OBSERVED in PLANNERS[cell.planner].needs:
         view = render(w.spec, camera_pose(start, estimate.look_at_m), w.vertices_m, w.triangles, w.body.vertex_colors, rays_camera=w.rays)
         observed = observed_patches(view.depth_m, view.mask, w.spec.intrinsics, camera_pose(start, estimate.look_at_m))
     params = PlanParams(

@@ -53,7 +53,8 @@ PLAN_MARGIN_M = 0.5
 
 
 class FlyPlanner(str, Enum):
-    """Who moves the drone: a planner run by the live loop, or the simulator's scripted follow behaviour."""
+    """Who moves the drone: a planner the registry marks live (ppacap.planning.planners.PLANNERS), run
+    by the live loop, or the simulator's scripted follow behaviour (tests keep the two in step)."""
 
     PPA_CUBOID = "ppa-cuboid"
     GREEDY = "greedy"

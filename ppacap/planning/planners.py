@@ -1,6 +1,8 @@
 """The planners behind one interface: camera position + actor model -> next view + diagnostics.
 
-Every planner works on the camera position; the orientation follows from the look-at rule
+Each planner is one entry of ``PLANNERS`` (its function, what it needs of the actor, the
+parameters it reads, whether the live loop may fly it); ``plan_view`` makes the checks they
+share and dispatches. Every planner works on the camera position; the orientation follows from the look-at rule
 (the camera aims at the actor's centre). Constraints, for a start that satisfies them:
 displacement <= T (``max_step_m``), distance to the actor's ground point >= R_safe (the safety
 hemisphere) and altitude >= ``min_altitude_m``. A start that violates the safety or altitude
@@ -10,6 +12,7 @@ constraint gets a recovery move instead (outward and up, within T), never a plan
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
 from functools import cached_property
@@ -67,6 +70,15 @@ class PlanParams(Params):
     camera_preset: CameraPreset = Field(
         CameraPreset.D435, description="Camera for enum-* renders and the pixel-density focal length, when the input has none"
     )
+
+
+class ActorNeed(str, Enum):
+    """What a planner needs of the actor beyond its ground-plane pose (which gives the cuboid)."""
+
+    OBSERVED = "observed"
+    """Patches triangulated from the current depth view of the actor."""
+    TRUTH = "truth"
+    """The simulation's true mesh."""
 
 
 @dataclass(frozen=True)
@@ -221,26 +233,23 @@ def plan_view(drone_m: np.ndarray, actor: ActorModel, params: PlanParams, *, cam
     if np.linalg.norm(start - look_at) < 1e-6:
         return _hold(planner, start, look_at, "camera at the actor's centre: no viewing direction")
     bounds = _Bounds(start, pose.ground_m, params.safe_radius_m, params.min_altitude_m, params.max_step_m)
-    if planner is Planner.NONE:
-        return PlanResult(planner, PlanStatus.PLANNED, "planner none stays", start.copy(), look_at)
+    spec = PLANNERS[planner]
+    camera = camera if camera is not None else params.camera_preset.spec()
+    if not spec.moves:
+        return spec.plan(start, actor, params, bounds, camera)
     if bounds.violations(start):
         q = bounds.recovery()
         where = "inside the safety radius" if "safety" in bounds.violations(start) else "below the altitude floor"
         return PlanResult(planner, PlanStatus.RECOVERY, f"{where}: moving out", q, look_at, active=bounds.active(q))
-    camera = camera if camera is not None else params.camera_preset.spec()
-    if planner is Planner.GREEDY:
-        result = _greedy(start, bounds, look_at)
-    elif planner in (Planner.PPA_CUBOID, Planner.PPA_MESH):
-        result = _local_vp(start, actor, params, bounds, camera)
-    else:
-        result = _enumerate(start, actor, params, bounds, camera)
+    result = spec.plan(start, actor, params, bounds, camera)
     problems = bounds.violations(result.position_m) if np.all(np.isfinite(result.position_m)) else ["non-finite"]
     if problems:
         return _hold(planner, start, look_at, f"planned view failed the {', '.join(problems)} check")
     return result
 
 
-def _greedy(start: np.ndarray, bounds: _Bounds, look_at: np.ndarray) -> PlanResult:
+def _greedy(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: _Bounds, camera: CameraSpec) -> PlanResult:
+    look_at = actor.pose.look_at_m
     e = start - bounds.anchor_m
     distance = float(np.linalg.norm(e))
     move = max(min(distance - bounds.radius_m, bounds.max_step_m), 0.0)
@@ -328,3 +337,42 @@ def _enumerate(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds:
         value_before=scores[0], value_after=scores[best], objective=name,
         iterations=len(candidates), active=bounds.active(q),
     )  # fmt: skip
+
+
+PlanFunction = Callable[[np.ndarray, ActorModel, PlanParams, _Bounds, CameraSpec], PlanResult]
+"""A planner: start (3,), actor model, parameters, constraints and camera -> planned view."""
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    """One planner (its description is the Planner member's): what it runs, needs and reads, and where it may run."""
+
+    plan: PlanFunction
+    needs: frozenset[ActorNeed] = frozenset()
+    params: tuple[str, ...] = ()
+    """The PlanParams fields it reads beyond the constraints (SHARED_PARAMS)."""
+    live: bool = False
+    """``ppacap fly`` may fly it: it needs nothing a real flight lacks and plans within a frame."""
+    moves: bool = True
+    """False for a planner that never moves (no recovery out of the safety radius either)."""
+
+
+SHARED_PARAMS = ("planner", "safe_radius_m", "max_step_m", "min_altitude_m", "actor_height_m")
+"""The PlanParams fields every planner lives under: the choice and the constraints."""
+
+
+def _stay(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: _Bounds, camera: CameraSpec) -> PlanResult:
+    return PlanResult(Planner.NONE, PlanStatus.PLANNED, "planner none stays", start.copy(), actor.pose.look_at_m)
+
+
+_PPA = ("objective", "sub_step_m", "max_evaluations")
+_ENUM = ("enum_directions", "enum_shells", "camera_preset")
+PLANNERS: dict[Planner, PlannerSpec] = {
+    Planner.NONE: PlannerSpec(_stay, live=True, moves=False),
+    Planner.GREEDY: PlannerSpec(_greedy, live=True),
+    Planner.PPA_CUBOID: PlannerSpec(_local_vp, params=(*_PPA, "camera_preset"), live=True),
+    Planner.PPA_MESH: PlannerSpec(_local_vp, frozenset({ActorNeed.OBSERVED}), params=(*_PPA, "mesh_stride", "camera_preset")),
+    Planner.ENUM_COVERAGE: PlannerSpec(_enumerate, frozenset({ActorNeed.TRUTH}), params=_ENUM),
+    Planner.ENUM_CD: PlannerSpec(_enumerate, frozenset({ActorNeed.TRUTH}), params=(*_ENUM, "cd_samples", "seed")),
+}
+"""Every planner, by name: adding one is an enum member and an entry here."""

@@ -38,7 +38,7 @@ from ppacap.messages.ppacap import ActorTrack, ActorTruth, DroneState, ViewPlan
 from ppacap.pipeline.frames import Frame, FrameGrouper, camera_position, world_from_camera
 from ppacap.pipeline.stage import Envelope, Stage
 from ppacap.planning.models import DEPTH_PER_HEIGHT, WIDTH_PER_HEIGHT, ActorPose, observed_patches
-from ppacap.planning.planners import ActorModel, Planner, PlanParams, PlanResult, TruthMesh, plan_view
+from ppacap.planning.planners import PLANNERS, ActorModel, ActorNeed, PlanParams, PlanResult, TruthMesh, plan_view
 
 
 class ActorSource(str, Enum):
@@ -154,9 +154,9 @@ class PlanProcessor:
             self._actor_messages += 1
 
     def _actor_model(self, pose: ActorPose, camera_pose: np.ndarray | None, frame: Frame) -> ActorModel:
-        planner = self.params.planner
+        needs = PLANNERS[self.params.planner].needs
         observed = truth = None
-        if planner is Planner.PPA_MESH:
+        if ActorNeed.OBSERVED in needs:
             depth = frame.get(topics.DEPTH, RawImage)
             mask = frame.get(topics.MASK, CompressedImage)
             calibration = frame.get(topics.CALIBRATION, CameraCalibration)
@@ -166,7 +166,7 @@ class PlanProcessor:
                     raise PpacapError(f"mask {mask_px.shape} and depth {depth_m.shape} at {frame.stamp_ns} ns differ in size")
                 k = intrinsics(calibration)
                 observed = observed_patches(np.nan_to_num(depth_m), mask_px, k, camera_pose, stride=self.params.mesh_stride)
-        if planner in (Planner.ENUM_COVERAGE, Planner.ENUM_CD) and self._truth is not None:
+        if ActorNeed.TRUTH in needs and self._truth is not None:
             if self._truth_mesh is None or self._truth_mesh[0] != self._truth.stamp_ns:
                 from ppacap.sim.actor import regenerate
 
