@@ -16,7 +16,8 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from conftest import observation, write_small
-from ppacap.artifacts.container import MAGIC, ArtifactError, ArtifactReader, Compression, RecordingWriter, read_messages
+from ppacap.artifacts import ArtifactError
+from ppacap.artifacts.container import MAGIC, ArtifactReader, Compression, RecordingWriter, read_messages
 
 OPCODE_CHUNK = 0x06
 

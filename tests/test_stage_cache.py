@@ -11,7 +11,8 @@ from pydantic import Field
 
 from conftest import EXAMPLE
 from ppacap import topics
-from ppacap.artifacts.container import ArtifactError, ArtifactReader
+from ppacap.artifacts import ArtifactError
+from ppacap.artifacts.container import ArtifactReader
 from ppacap.messages.foxglove import Log
 from ppacap.messages.ppacap import ActorObservation
 from ppacap.pipeline.cache import CacheStore, KeyParts, canonical_json

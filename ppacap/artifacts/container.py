@@ -1,4 +1,7 @@
-"""Reading and writing ppacap artifacts: MCAP files of JSON messages with flat JSON Schemas.
+"""The MCAP container of ppacap artifacts: the chunked writer and the reader that recovers damage.
+
+Records carry the message layer's payloads (ppacap.artifacts.messages: JSON with flat JSON
+Schemas); this module knows chunks, indexes and compression, not message types.
 
 The writer closes a chunk at least once per second of log time and repeats schema and channel
 records in every chunk that uses them, so each chunk decodes on its own: a recorder killed at
@@ -14,7 +17,6 @@ from __future__ import annotations
 
 import heapq
 import io
-import json
 import os
 import struct
 import zlib
@@ -44,28 +46,21 @@ from mcap.records import (
     SummaryOffset,
 )
 from mcap.records import Message as McapMessage
-from pydantic import ValidationError
 
 from ppacap import __version__
-from ppacap.errors import PpacapError
-from ppacap.messages import MESSAGE_TYPES, Message, schema_bytes
+from ppacap.artifacts import ArtifactError
+from ppacap.artifacts.messages import MESSAGE_ENCODING, SCHEMA_ENCODING, RawMessage, encoded
+from ppacap.messages import Message
 
 MAGIC = b"\x89MCAP0\r\n"
 PROFILE = "ppacap"
-MESSAGE_ENCODING = "json"
-SCHEMA_ENCODING = "jsonschema"
 MAX_CHUNK_BYTES = 1 << 30
 """Largest uncompressed chunk the reader accepts; a larger declared size is taken as corruption."""
 
 _RECORD_HEADER = struct.Struct("<BQ")
 _PARSE_ERRORS = (McapError, struct.error, UnicodeDecodeError, ValueError, KeyError, EOFError)
 
-M = TypeVar("M", bound=Message)
 R = TypeVar("R")
-
-
-class ArtifactError(PpacapError):
-    """A file that cannot be read as a ppacap artifact, or a message that does not decode."""
 
 
 class Compression(str, Enum):
@@ -78,15 +73,6 @@ class Compression(str, Enum):
     NONE = "none"
     """No compression: the cheapest for live RGB-D recording (about 6% of a core at 15 Hz);
     ``ppacap trim`` recompresses a recording with zstd afterwards."""
-
-
-def message_stamp_ns(message: Message) -> int | None:
-    """The time a message carries itself (``stamp_ns`` or a Foxglove ``timestamp``), if any."""
-    stamp = getattr(message, "stamp_ns", None)
-    if stamp is not None:
-        return int(stamp)
-    timestamp = getattr(message, "timestamp", None)
-    return timestamp.to_ns() if timestamp is not None else None
 
 
 class RecordingWriter:
@@ -179,19 +165,8 @@ class RecordingWriter:
 
     def write(self, topic: str, message: Message, *, stamp_ns: int | None = None) -> None:
         """Append one message; its log time is its own stamp (or ``stamp_ns`` for unstamped types)."""
-        own = message_stamp_ns(message)
-        log_time_ns = own if own is not None else stamp_ns
-        if log_time_ns is None:
-            raise ValueError(f"{message.schema_name} carries no time: pass stamp_ns")
-        if own is not None and stamp_ns is not None and own != stamp_ns:
-            raise ValueError(f"stamp_ns {stamp_ns} differs from the message's own time {own}")
-        self.write_raw(
-            topic,
-            schema_name=message.schema_name,
-            schema_data=schema_bytes(type(message)),
-            data=message.to_json_bytes(),
-            log_time_ns=log_time_ns,
-        )
+        raw = encoded(topic, message, stamp_ns=stamp_ns)
+        self.write_raw(topic, schema_name=raw.schema_name, schema_data=raw.schema_data, data=raw.data, log_time_ns=raw.log_time_ns)
 
     def write_raw(self, topic: str, *, schema_name: str, schema_data: bytes, data: bytes, log_time_ns: int) -> None:
         """Append already-encoded JSON (used to copy messages between files without decoding)."""
@@ -308,42 +283,6 @@ class RecordingWriter:
         self._stream.flush()
         if self._owns_stream:
             self._stream.close()
-
-
-@dataclass
-class RawMessage:
-    """One message as stored: topic, schema, log time and JSON payload."""
-
-    topic: str
-    schema_name: str
-    log_time_ns: int
-    data: bytes
-    message_encoding: str = MESSAGE_ENCODING
-    schema_encoding: str = SCHEMA_ENCODING
-    schema_data: bytes = b""
-
-    def decode(self) -> Message | dict[str, Any]:
-        """The message as its pydantic type, or a plain dict for a schema ppacap does not know."""
-        if self.message_encoding != MESSAGE_ENCODING:
-            raise ArtifactError(f"topic {self.topic}: message encoding {self.message_encoding!r} is not json")
-        model = MESSAGE_TYPES.get(self.schema_name)
-        try:
-            if model is None:
-                return json.loads(self.data)
-            return model.from_json_bytes(self.data)
-        except (ValidationError, ValueError) as exc:
-            first = str(exc).splitlines()
-            detail = "; ".join(first[:3]) if first else type(exc).__name__
-            raise ArtifactError(
-                f"topic {self.topic}: message at {self.log_time_ns} ns is not a valid {self.schema_name}: {detail}"
-            ) from None
-
-    def decode_as(self, cls: type[M]) -> M:
-        """The message as ``cls``; raises ArtifactError when it is of another schema."""
-        message = self.decode()
-        if not isinstance(message, cls):
-            raise ArtifactError(f"topic {self.topic}: message at {self.log_time_ns} ns is a {self.schema_name}, expected {cls.__name__}")
-        return message
 
 
 @dataclass

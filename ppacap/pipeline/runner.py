@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 
-from ppacap.artifacts.container import ArtifactError, RecordingWriter, merged, open_readers
+from ppacap.artifacts import ArtifactError
+from ppacap.artifacts.container import RecordingWriter, merged, open_readers
 from ppacap.errors import PpacapError
 from ppacap.pipeline.cache import CacheStore, KeyParts, explain_change, file_digest
 from ppacap.pipeline.stage import Envelope, Params, Stage

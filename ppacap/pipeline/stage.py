@@ -14,7 +14,7 @@ from typing import Any, Generic, Protocol, TypeVar
 
 from pydantic import BaseModel, ConfigDict
 
-from ppacap.artifacts.container import RawMessage, message_stamp_ns
+from ppacap.artifacts.messages import RawMessage, message_stamp_ns
 from ppacap.messages import Message, schema_bytes
 
 
