@@ -9,7 +9,6 @@ module's speed limit) and the last frame's time (for the frame-timeout failsafe)
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -19,25 +18,15 @@ from ppacap.live.safety import Action, SafetyParams, Verdict, check_setpoint, fa
 from ppacap.messages.foxglove import Vector3
 from ppacap.messages.ppacap import ActorTrack, LoopStep, PlanStatus, TrackStatus, ViewPlan
 from ppacap.perception.track import TrackParams
-from ppacap.pipeline.frames import Frame
-from ppacap.pipeline.stage import Envelope, P, Stage
+from ppacap.pipeline.frames import Frame, frame_processor
+from ppacap.pipeline.stage import Envelope, Params
 from ppacap.planning.planners import warm_up
-from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
-from ppacap.stages.plan import PLAN, PlanStageParams
+from ppacap.stages import STAGES
+from ppacap.stages.perception import DetectParams, HeadingParams, LocalizeParams
+from ppacap.stages.plan import PlanStageParams
 
-
-@runtime_checkable
-class FrameProcessor(Protocol):
-    """A stage processor that also takes a whole frame, as every stage of the live loop does."""
-
-    def on_frame(self, frame: Frame) -> list[Envelope]: ...
-
-
-def _frame_processor(stage: Stage[P], params: P) -> FrameProcessor:
-    processor = stage.processor(params)
-    if not isinstance(processor, FrameProcessor):
-        raise TypeError(f"stage {stage.name} cannot run in the live loop: its processor has no on_frame")
-    return processor
+LIVE_CHAIN = ("detect", "localize", "heading", "track", "plan")
+"""The stages run on every frame, in this order, by their names in ``ppacap.stages.STAGES``."""
 
 
 @dataclass
@@ -70,13 +59,8 @@ class LiveLoop:
         self.safety = safety
         self._previous: np.ndarray | None = None
         self._last_frame_ns: int | None = None
-        self.chain = [
-            _frame_processor(DETECT, detect or DetectParams()),
-            _frame_processor(LOCALIZE, localize or LocalizeParams()),
-            _frame_processor(HEADING, heading or HeadingParams()),
-            _frame_processor(TRACK, track or TrackParams()),
-            _frame_processor(PLAN, plan),
-        ]
+        given: dict[str, Params | None] = {"detect": detect, "localize": localize, "heading": heading, "track": track, "plan": plan}
+        self.chain = [frame_processor(STAGES[name], given[name]) for name in LIVE_CHAIN]
         warm_up(plan)
 
     def step(self, frame: Frame, *, current_m: np.ndarray, dt_s: float, link_alive: bool = True) -> StepResult:

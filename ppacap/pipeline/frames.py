@@ -1,9 +1,12 @@
-"""Frames: the messages of one instant (alike log times), and the camera pose they record."""
+"""Frames: the messages of one instant (alike log times), the camera pose they record, and the
+stage processors that work frame by frame (the live loop feeds them frames; offline runs group
+the envelope stream into frames for them)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 
@@ -11,7 +14,7 @@ from ppacap import topics
 from ppacap.geometry.transforms import Transform, transform_from_pose
 from ppacap.messages.foxglove import FrameTransforms
 from ppacap.messages.ppacap import DroneState
-from ppacap.pipeline.stage import Envelope
+from ppacap.pipeline.stage import Envelope, P, Stage
 
 M = TypeVar("M")
 
@@ -50,6 +53,63 @@ class FrameGrouper:
         """The last, still open frame (at the end of the input)."""
         done, self._frame = self._frame, None
         return done
+
+
+class FrameProcessor(Protocol):
+    """A stage's processor that works on whole frames; subclass it to inherit the end hook's default."""
+
+    def on_frame(self, frame: Frame) -> list[Envelope]:
+        """Consume one complete frame, in time order; return what it produces now (a processor
+        built for offline runs only may hold frames back until ``finish_frames``)."""
+        ...
+
+    def finish_frames(self) -> list[Envelope]:
+        """After the last frame of an offline run: flush what is pending, or refuse the input."""
+        return []
+
+
+class FrameStream:
+    """A FrameProcessor as a stage ``Processor``: groups the envelopes into frames and hands on each
+    completed one; at the end, the still open frame and then the end hook."""
+
+    def __init__(self, frames: FrameProcessor) -> None:
+        self.frames = frames
+        self._grouper = FrameGrouper()
+
+    @property
+    def warnings(self) -> list[str]:
+        """The wrapped processor's warnings, for the run's report (none when it keeps no list)."""
+        return getattr(self.frames, "warnings", [])
+
+    def process(self, envelope: Envelope) -> list[Envelope]:
+        frame = self._grouper.add(envelope)
+        return self.frames.on_frame(frame) if frame is not None else []
+
+    def finish(self) -> list[Envelope]:
+        frame = self._grouper.flush()
+        out = self.frames.on_frame(frame) if frame is not None else []
+        return out + self.frames.finish_frames()
+
+
+@dataclass(frozen=True)
+class Framewise(Generic[P]):
+    """The ``Stage.factory`` of a stage that works frame by frame: offline runs get the frame
+    processor in a FrameStream; the live loop takes the frame processor itself (``frame_processor``)."""
+
+    frames: Callable[[P], FrameProcessor]
+    """Makes the frame processor, answering on every frame as the live loop needs."""
+    offline: Callable[[P], FrameProcessor] | None = field(default=None, kw_only=True)
+    """Makes it for offline runs instead, where answers may wait (detect poses frames in batches)."""
+
+    def __call__(self, params: P) -> FrameStream:
+        return FrameStream((self.offline or self.frames)(params))
+
+
+def frame_processor(stage: Stage[P], params: P | None = None) -> FrameProcessor:
+    """A fresh frame processor of ``stage``, to be fed whole frames (the live loop)."""
+    if not isinstance(stage.factory, Framewise):
+        raise TypeError(f"stage {stage.name} cannot run in the live loop: it does not work frame by frame")
+    return stage.factory.frames(params if params is not None else stage.params_model())
 
 
 def world_from_camera(frame: Frame) -> np.ndarray | None:

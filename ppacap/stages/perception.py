@@ -1,14 +1,13 @@
 """The perception stages: ``detect``, ``localize``, ``heading`` and ``track``.
 
-Each groups its input into frames (messages of one instant) and works frame by frame, so the
-same processors run offline and in the live loop; a frame it cannot use (no actor, too few
-keypoints) gives no output or a status, never an exception.
+Each works frame by frame (the messages of one instant; offline runs group their input into
+frames with ``FrameStream``), so the same processors run offline and in the live loop; a frame it
+cannot use (no actor, too few keypoints) gives no output or a status, never an exception.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
 from enum import Enum
 from pathlib import Path
 
@@ -27,7 +26,7 @@ from ppacap.perception.localize import localize_box
 from ppacap.perception.track import Tracker, TrackParams
 from ppacap.perception.yolo import YoloPose, choose
 from ppacap.pipeline.cache import file_digest
-from ppacap.pipeline.frames import Frame, FrameGrouper, camera_position, world_from_camera
+from ppacap.pipeline.frames import Frame, FrameProcessor, Framewise, camera_position, world_from_camera
 from ppacap.pipeline.stage import Envelope, Params, Stage
 
 
@@ -61,14 +60,15 @@ class DetectParams(Params):
         return file_digest(self.model) if self.backend is DetectBackend.ONNX and self.model is not None else ""
 
 
-class DetectProcessor:
-    """Buffers up to eight frames so the true poses are rebuilt in one batch (``regenerate_many``)."""
+class DetectProcessor(FrameProcessor):
+    """Detects frame by frame; the truth backend poses ``batch`` frames at once (``regenerate_many``),
+    their detections coming when the batch is full: one for the live loop, ``BATCH`` offline."""
 
     BATCH = 8
 
-    def __init__(self, params: DetectParams) -> None:
+    def __init__(self, params: DetectParams, *, batch: int = 1) -> None:
         self.params = params
-        self._frames = FrameGrouper()
+        self._batch = batch
         self._pending: list[Frame] = []
         self._rng = np.random.default_rng(params.seed)
         self._noise = KeypointNoise(sigma_px=params.noise_px, dropout=params.dropout)
@@ -81,32 +81,26 @@ class DetectProcessor:
                 raise PpacapError("the onnx backend needs --model FILE.onnx (a YOLO-pose export)")
             self._model = YoloPose(params.model)
 
-    def process(self, envelope: Envelope) -> Iterable[Envelope]:
-        frame = self._frames.add(envelope)
-        if frame is None:
-            return ()
+    @classmethod
+    def batched(cls, params: DetectParams) -> DetectProcessor:
+        """For offline runs, where detections may wait: ``BATCH`` frames posed at once."""
+        return cls(params, batch=cls.BATCH)
+
+    def on_frame(self, frame: Frame) -> list[Envelope]:
+        """Detect in one complete frame: now with the onnx backend, once the batch is full with truth."""
         if self._model is not None:
             return self._detect_onnx(frame, model=self._model)
         self._pending.append(frame)
-        return self._detect() if len(self._pending) >= self.BATCH else ()
+        return self._detect() if len(self._pending) >= self._batch else []
 
-    def finish(self) -> Iterable[Envelope]:
-        frame = self._frames.flush()
+    def finish_frames(self) -> list[Envelope]:
+        """The last batch; refuse a truth run that found no simulated actor at all."""
         if self._model is not None:
-            return self._detect_onnx(frame, model=self._model) if frame is not None else ()
-        if frame is not None:
-            self._pending.append(frame)
+            return []
         out = self._detect()
         if self._truths == 0:
             raise PpacapError(f"the truth backend needs {topics.ACTOR_TRUTH} and {topics.MASK} (a simulated flight)")
         return out
-
-    def on_frame(self, frame: Frame) -> list[Envelope]:
-        """Detect in one complete frame now (the live loop's entry; no batching)."""
-        if self._model is not None:
-            return self._detect_onnx(frame, model=self._model)
-        self._pending.append(frame)
-        return self._detect()
 
     def _detect_onnx(self, frame: Frame, *, model: YoloPose) -> list[Envelope]:
         color = frame.get(topics.COLOR, CompressedImage)
@@ -174,7 +168,7 @@ DETECT = Stage(
     version=1,
     summary="Detect the actor in every image: a box and 17 COCO keypoints, with an overlay for viewing.",
     params_model=DetectParams,
-    factory=DetectProcessor,
+    factory=Framewise(DetectProcessor, offline=DetectProcessor.batched),
     input_topics=(topics.COLOR, topics.MASK, topics.CALIBRATION, topics.TF, topics.DRONE_STATE, topics.ACTOR_TRUTH),
     required_topics=(),
     output_topics={topics.DETECTION: Detection.schema_name, topics.DETECTION_OVERLAY: ImageAnnotations.schema_name},
@@ -187,18 +181,9 @@ class LocalizeParams(Params):
     floor_sigma_m: float = Field(0.1, ge=0.0, description="Std. dev. of where the feet are relative to the body's centre")
 
 
-class LocalizeProcessor:
+class LocalizeProcessor(FrameProcessor):
     def __init__(self, params: LocalizeParams) -> None:
         self.params = params
-        self._frames = FrameGrouper()
-
-    def process(self, envelope: Envelope) -> Iterable[Envelope]:
-        frame = self._frames.add(envelope)
-        return self.on_frame(frame) if frame is not None else ()
-
-    def finish(self) -> Iterable[Envelope]:
-        frame = self._frames.flush()
-        return self.on_frame(frame) if frame is not None else ()
 
     def on_frame(self, frame: Frame) -> list[Envelope]:
         detection = frame.get(topics.DETECTION, Detection)
@@ -224,7 +209,7 @@ LOCALIZE = Stage(
     version=1,
     summary="Place the actor on the ground plane from its detection box and the camera pose.",
     params_model=LocalizeParams,
-    factory=LocalizeProcessor,
+    factory=Framewise(LocalizeProcessor),
     input_topics=(topics.DETECTION, topics.CALIBRATION, topics.TF, topics.DRONE_STATE),
     required_topics=(topics.DETECTION, topics.CALIBRATION),
     output_topics={topics.ACTOR_OBSERVATION: ActorObservation.schema_name},
@@ -241,21 +226,12 @@ class HeadingParams(Params):
         return file_digest(self.model if self.model is not None else shipped_model_path())
 
 
-class HeadingProcessor:
+class HeadingProcessor(FrameProcessor):
     """Adds the MLP's heading to each frame's ActorObservation (yaw_source MLP, or NONE without one)."""
 
     def __init__(self, params: HeadingParams) -> None:
         self.params = params
         self.model = HeadingModel.load(params.model)
-        self._frames = FrameGrouper()
-
-    def process(self, envelope: Envelope) -> Iterable[Envelope]:
-        frame = self._frames.add(envelope)
-        return self.on_frame(frame) if frame is not None else ()
-
-    def finish(self) -> Iterable[Envelope]:
-        frame = self._frames.flush()
-        return self.on_frame(frame) if frame is not None else ()
 
     def on_frame(self, frame: Frame) -> list[Envelope]:
         observation = frame.get(topics.ACTOR_OBSERVATION, ActorObservation)
@@ -280,27 +256,18 @@ HEADING = Stage(
     version=1,
     summary="Estimate the actor's heading from its 2D keypoints with the MLP.",
     params_model=HeadingParams,
-    factory=HeadingProcessor,
+    factory=Framewise(HeadingProcessor),
     input_topics=(topics.DETECTION, topics.ACTOR_OBSERVATION, topics.TF, topics.DRONE_STATE),
     required_topics=(topics.ACTOR_OBSERVATION,),
     output_topics={topics.ACTOR_OBSERVATION: ActorObservation.schema_name},
 )
 
 
-class TrackProcessor:
+class TrackProcessor(FrameProcessor):
     """One ActorTrack per frame with a drone state (the frame clock), once the track has started."""
 
     def __init__(self, params: TrackParams) -> None:
         self.tracker = Tracker(params)
-        self._frames = FrameGrouper()
-
-    def process(self, envelope: Envelope) -> Iterable[Envelope]:
-        frame = self._frames.add(envelope)
-        return self.on_frame(frame) if frame is not None else ()
-
-    def finish(self) -> Iterable[Envelope]:
-        frame = self._frames.flush()
-        return self.on_frame(frame) if frame is not None else ()
 
     def on_frame(self, frame: Frame) -> list[Envelope]:
         observation = frame.get(topics.ACTOR_OBSERVATION, ActorObservation)
@@ -315,7 +282,7 @@ TRACK = Stage(
     version=1,
     summary="Track the actor's ground-plane pose (x, y, yaw) with a constant-velocity Kalman filter.",
     params_model=TrackParams,
-    factory=TrackProcessor,
+    factory=Framewise(TrackProcessor),
     input_topics=(topics.ACTOR_OBSERVATION, topics.DRONE_STATE),
     required_topics=(topics.ACTOR_OBSERVATION,),
     output_topics={topics.ACTOR_TRACK: ActorTrack.schema_name},

@@ -9,7 +9,6 @@ frame's depth and mask; the enumeration planners regenerate the true mesh from A
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
 from enum import Enum
 
 import numpy as np
@@ -35,7 +34,7 @@ from ppacap.messages.foxglove import (
 )
 from ppacap.messages.images import decode_depth, decode_mask
 from ppacap.messages.ppacap import ActorTrack, ActorTruth, DroneState, ViewPlan
-from ppacap.pipeline.frames import Frame, FrameGrouper, camera_position, world_from_camera
+from ppacap.pipeline.frames import Frame, FrameProcessor, Framewise, camera_position, world_from_camera
 from ppacap.pipeline.stage import Envelope, Stage
 from ppacap.planning.models import DEPTH_PER_HEIGHT, WIDTH_PER_HEIGHT, ActorPose, observed_patches
 from ppacap.planning.planners import PLANNERS, ActorModel, ActorNeed, PlanParams, PlanResult, TruthMesh, plan_view
@@ -114,23 +113,17 @@ def _scene(result: PlanResult, pose: ActorPose, camera_m: np.ndarray, stamp_ns: 
     )
 
 
-class PlanProcessor:
+class PlanProcessor(FrameProcessor):
     def __init__(self, params: PlanStageParams) -> None:
         self.params = params
-        self._frames = FrameGrouper()
         self._actor_pose: ActorPose | None = None
         self._truth: ActorTruth | None = None
         self._truth_mesh: tuple[int, TruthMesh] | None = None
         self._frames_with_state = 0
         self._actor_messages = 0
 
-    def process(self, envelope: Envelope) -> Iterable[Envelope]:
-        frame = self._frames.add(envelope)
-        return self.on_frame(frame) if frame is not None else ()
-
-    def finish(self) -> Iterable[Envelope]:
-        frame = self._frames.flush()
-        out = self.on_frame(frame) if frame is not None else []
+    def finish_frames(self) -> list[Envelope]:
+        """Refuse an input without one actor message: there was nothing to plan on."""
         if self._actor_messages == 0:
             if self.params.actor is ActorSource.TRACK:
                 raise PpacapError(
@@ -138,7 +131,7 @@ class PlanProcessor:
                     "(run `ppacap track` first, or plan on the simulation's truth with --actor truth)"
                 )
             raise PpacapError(f"no messages on {topics.ACTOR_TRUTH}: nothing to plan on")
-        return out
+        return []
 
     def _update_actor(self, frame: Frame) -> None:
         height = self.params.actor_height_m
@@ -209,7 +202,7 @@ PLAN = Stage(
     version=1,
     summary="Plan the next camera view of every frame by maximizing PPA (or with a baseline planner).",
     params_model=PlanStageParams,
-    factory=PlanProcessor,
+    factory=Framewise(PlanProcessor),
     input_topics=(
         topics.DRONE_STATE,
         topics.TF,

@@ -7,7 +7,6 @@ pixels: the simulation's mask, or else the detection box with the dominant depth
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
 
 import numpy as np
 
@@ -19,7 +18,7 @@ from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCl
 from ppacap.messages.images import decode_color, decode_depth, decode_mask
 from ppacap.messages.pointcloud import cloud_message
 from ppacap.messages.ppacap import Detection, ReconWindow
-from ppacap.pipeline.frames import Frame, FrameGrouper, world_from_camera
+from ppacap.pipeline.frames import Frame, FrameProcessor, Framewise, world_from_camera
 from ppacap.pipeline.stage import Envelope, Stage
 from ppacap.reconstruction.fusion import (
     FrameCloud,
@@ -35,11 +34,10 @@ from ppacap.reconstruction.fusion import (
 )
 
 
-class ReconstructProcessor:
+class ReconstructProcessor(FrameProcessor):
     def __init__(self, params: ReconstructParams) -> None:
         self.params = params
         self.warnings: list[str] = []
-        self._frames = FrameGrouper()
         self._path = PathSmoother(
             params if params.registration is Registration.COLORED_ICP else params.model_copy(update={"path_frames": 0})
         )
@@ -49,13 +47,9 @@ class ReconstructProcessor:
         self._frames_with_images = 0
         self._segmented = 0
 
-    def process(self, envelope: Envelope) -> Iterable[Envelope]:
-        frame = self._frames.add(envelope)
-        return self._add(frame) if frame is not None else ()
-
-    def finish(self) -> Iterable[Envelope]:
-        frame = self._frames.flush()
-        out = self._add(frame) if frame is not None else []
+    def finish_frames(self) -> list[Envelope]:
+        """Flush the path smoother's last frames into windows; refuse a flight without actor pixels."""
+        out: list[Envelope] = []
         for cloud in self._path.flush():
             out += self._collect(cloud)
         if self._frames_with_images and not self._segmented:
@@ -113,7 +107,7 @@ class ReconstructProcessor:
             max_depth_m=self.params.max_depth_m, depth_filter_px=self.params.depth_filter_px,
         )  # fmt: skip
 
-    def _add(self, frame: Frame) -> list[Envelope]:
+    def on_frame(self, frame: Frame) -> list[Envelope]:
         cloud = self._cloud(frame)
         if cloud is None and frame.get(topics.DEPTH, RawImage) is None:
             return []  # an instant without images (for example a lone log message)
@@ -179,7 +173,7 @@ RECONSTRUCT = Stage(
     version=1,
     summary="Reconstruct the moving actor: fuse short windows of RGB-D frames with multi-scale colored ICP.",
     params_model=ReconstructParams,
-    factory=ReconstructProcessor,
+    factory=Framewise(ReconstructProcessor),
     input_topics=(topics.COLOR, topics.DEPTH, topics.MASK, topics.CALIBRATION, topics.TF, topics.DRONE_STATE, topics.DETECTION),
     required_topics=(topics.DEPTH, topics.CALIBRATION, topics.COLOR),
     output_topics={
