@@ -7,7 +7,7 @@ import inspect
 import json
 import math
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any
@@ -21,12 +21,12 @@ from ppacap.artifacts.info import FileSummary, summarize
 from ppacap.cli import app
 from ppacap.cli.params import INPUTS, OUT, build_params, params_signature, with_signature
 from ppacap.errors import PpacapError
-from ppacap.evaluation.experiments import Preset
+from ppacap.evaluation.experiments import CorrelationParams, PlannersParams
+from ppacap.evaluation.scoring import FlightEvalParams, TrackingEvalParams
 from ppacap.pipeline.cache import CacheStore
 from ppacap.pipeline.graph import load_pipeline, run_pipeline
 from ppacap.pipeline.runner import CachePolicy, RunOutcome, run_stage
 from ppacap.pipeline.stage import Stage
-from ppacap.sim.path import Scenario
 from ppacap.stages import STAGES
 
 stderr = Console(stderr=True)
@@ -281,17 +281,23 @@ eval_app = typer.Typer(
 app.add_typer(eval_app, name="eval")
 
 
-@eval_app.command("flight")
-def eval_flight(
-    flight: Annotated[Path, typer.Argument(help="A simulated flight (it must carry /actor/truth).")],
-    recon: Annotated[Path | None, typer.Argument(help="Its reconstruction by `ppacap reconstruct`, to score too.")] = None,
-    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for flight_scores.csv.")] = Path("eval-flight"),
-    every_n: Annotated[int, typer.Option("--every-n", min=1, help="Score every n-th recorded frame.")] = 1,
-    samples: Annotated[
-        int, typer.Option("--samples", min=100, help="Points sampled on the true surface for the Chamfer distance.")
-    ] = 20000,
-    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the surface samples.")] = 0,
-) -> None:
+def _eval_out(directory: str, help_text: str) -> inspect.Parameter:
+    """An eval command's --out/-o: the directory its files are written to."""
+    option = typer.Option("--out", "-o", help=help_text)
+    return inspect.Parameter("out", inspect.Parameter.KEYWORD_ONLY, annotation=Annotated[Path, option], default=Path(directory))
+
+
+def _print_table(columns: Sequence[str], rows: Iterable[Sequence[str]], *, left: Sequence[str]) -> None:
+    """A borderless table on stdout; the ``left`` columns are left-aligned, the others right-aligned."""
+    table = Table(box=None, pad_edge=False)
+    for column in columns:
+        table.add_column(column, justify="left" if column in left else "right")
+    for row in rows:
+        table.add_row(*row)
+    Console(width=120).print(table)
+
+
+def eval_flight(**values: Any) -> None:
     """Coverage and Chamfer distance of each recorded view, and of each reconstruction window.
 
     A view's points are its depth pixels on the actor mask, placed by the recorded camera pose;
@@ -300,52 +306,60 @@ def eval_flight(
     and backward mean nearest distances, mm) to points sampled on its surface.
     """
     from ppacap.evaluation.plots import coverage_over_time_figure, trajectory_figure
-    from ppacap.evaluation.scoring import TruthScorer, score_frames, score_windows, trajectories, write_csv
+    from ppacap.evaluation.scoring import TruthScorer, score_frames, score_windows, summarize_scores, trajectories, write_csv
 
-    scorer = TruthScorer.from_flight(flight, samples=samples, seed=seed)
+    params = build_params(FlightEvalParams, values)
+    flight: Path = values["flight"]
+    out: Path = values["out"]
+    scorer = TruthScorer.from_flight(flight, samples=params.samples, seed=params.seed)
     with _progress("scoring views") as on_progress:
-        scores = score_frames(flight, scorer, every_n=every_n, on_progress=on_progress)
-    if recon is not None:
+        scores = score_frames(flight, scorer, every_n=params.every_n, on_progress=on_progress)
+    if values["recon"] is not None:
         with _progress("scoring windows") as on_progress:
-            scores += score_windows(recon, scorer, on_progress=on_progress)
+            scores += score_windows(values["recon"], scorer, on_progress=on_progress)
     if not scores:
         raise PpacapError(f"{flight}: no frame with depth, mask, calibration and camera pose to score")
     path = write_csv(out / "flight_scores.csv", [score.as_row() for score in scores])
     coverage_over_time_figure(scores, out / "flight_coverage.png")
     trajectory_figure(*trajectories(flight), out / "flight_trajectory.png")
-    table = Table(box=None, pad_edge=False)
-    for column in ("source", "count", "points", "coverage %", "CD mm", "forward mm", "backward mm"):
-        table.add_column(column, justify="left" if column == "source" else "right")
-
-    def mean(values: list[float]) -> float:
-        return sum(values) / len(values)
-
-    for source in ("frame", "window"):
-        chosen = [s for s in scores if s.source == source]
-        if not chosen:
-            continue
-        table.add_row(
-            "recorded views" if source == "frame" else "reconstruction windows",
-            str(len(chosen)),
-            f"{mean([s.points for s in chosen]):.0f}",
-            f"{100 * mean([s.coverage for s in chosen]):.2f}",
-            f"{mean([s.chamfer_mm for s in chosen]):.1f}",
-            f"{mean([s.chamfer_forward_mm for s in chosen]):.1f}",
-            f"{mean([s.chamfer_backward_mm for s in chosen]):.1f}",
-        )
-    Console(width=120).print(table)
+    _print_table(
+        ("source", "count", "points", "coverage %", "CD mm", "forward mm", "backward mm"),
+        [
+            (s.label, str(s.count), f"{s.points:.0f}", f"{100 * s.coverage:.2f}", f"{s.chamfer_mm:.1f}",
+             f"{s.chamfer_forward_mm:.1f}", f"{s.chamfer_backward_mm:.1f}")
+            for s in summarize_scores(scores)
+        ],
+        left=("source",),
+    )  # fmt: skip
     typer.echo(f"wrote {path} ({len(scores)} rows), flight_coverage.png and flight_trajectory.png")
 
 
-@eval_app.command("correlation")
-def eval_correlation(
-    views: Annotated[int, typer.Option("--views", min=3, help="Views sampled uniformly in range, azimuth and elevation.")] = 100,
-    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for correlation.csv and the scatter PNGs.")] = Path(
-        "eval-correlation"
+_FLIGHT_ARGUMENTS = [
+    inspect.Parameter(
+        "flight",
+        inspect.Parameter.POSITIONAL_OR_KEYWORD,
+        annotation=Annotated[Path, typer.Argument(help="A simulated flight (it must carry /actor/truth).")],
     ),
-    preset: Annotated[Preset, typer.Option("--preset", help="Camera and view ranges: paper, d435 or quick.")] = Preset.D435,
-    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the sampled views.")] = 0,
-) -> None:
+    inspect.Parameter(
+        "recon",
+        inspect.Parameter.POSITIONAL_OR_KEYWORD,
+        annotation=Annotated[Path | None, typer.Argument(help="Its reconstruction by `ppacap reconstruct`, to score too.")],
+        default=None,
+    ),
+]
+eval_app.command("flight")(
+    with_signature(
+        eval_flight,
+        [
+            *_FLIGHT_ARGUMENTS,
+            _eval_out("eval-flight", "Directory for flight_scores.csv."),
+            *params_signature(FlightEvalParams),
+        ],
+    )
+)
+
+
+def eval_correlation(**values: Any) -> None:
     """How well PPA predicts reconstruction quality (the paper's Sec. VI-A and its correlation figure).
 
     For each view of a standing actor: PPA averaged over the visible mesh triangles and over the
@@ -353,61 +367,44 @@ def eval_correlation(
     covered triangle (exact depth render). Prints the Spearman correlations; writes
     correlation.csv (one row per view), correlation_spearman.csv and a scatter PNG per variant.
     """
-    from scipy.stats import spearmanr
-
-    from ppacap.evaluation.experiments import PRESETS, correlation_rows, sample_views
-    from ppacap.evaluation.plots import correlation_figure
+    from ppacap.evaluation.experiments import PRESETS, correlation_rows, sample_views, spearman_table
+    from ppacap.evaluation.plots import correlation_figures
     from ppacap.evaluation.scoring import write_csv
-    from ppacap.planning.ppa import Objective
 
-    spec = PRESETS[preset]
+    params = build_params(CorrelationParams, values)
+    out: Path = values["out"]
+    spec = PRESETS[params.preset]
     with _count_progress("rendering views", "") as on_progress:
         rows = correlation_rows(
-            sample_views(views, seed=seed, range_m=spec.range_m), camera=spec.camera,
+            sample_views(params.views, seed=params.seed, range_m=spec.range_m), camera=spec.camera,
             on_progress=on_progress,
         )  # fmt: skip
     write_csv(out / "correlation.csv", rows)
-    correlations = []
-    table = Table(box=None, pad_edge=False)
-    for column in ("PPA", "on", "Spearman vs coverage", "Spearman vs points/triangle"):
-        table.add_column(column, justify="left" if column in ("PPA", "on") else "right")
-    for objective in Objective:
-        variant = objective.value.replace("-", "_")
-        for model in ("mesh", "cuboid"):
-            values = [r[f"ppa_{model}_{variant}"] for r in rows]
-            coverage = float(spearmanr(values, [r["coverage"] for r in rows]).statistic)
-            density = float(spearmanr(values, [r["pixels_per_triangle"] for r in rows]).statistic)
-            correlations.append(
-                {"ppa": objective.value, "model": model, "spearman_coverage": coverage, "spearman_pixels_per_triangle": density}
-            )
-            table.add_row(objective.value, model, f"{coverage:.3f}", f"{density:.3f}")
-        correlation_figure(rows, variant, out / f"correlation_{variant}.png")
+    correlations = spearman_table(rows)
+    figures = correlation_figures(rows, out)
     write_csv(out / "correlation_spearman.csv", correlations)
-    Console(width=120).print(table)
-    typer.echo(f"wrote {out}/correlation.csv ({len(rows)} views), correlation_spearman.csv and {len(Objective)} PNGs")
+    _print_table(
+        ("PPA", "on", "Spearman vs coverage", "Spearman vs points/triangle"),
+        [(c["ppa"], c["model"], f"{c['spearman_coverage']:.3f}", f"{c['spearman_pixels_per_triangle']:.3f}") for c in correlations],
+        left=("PPA", "on"),
+    )
+    typer.echo(f"wrote {out}/correlation.csv ({len(rows)} views), correlation_spearman.csv and {len(figures)} PNGs")
 
 
-@eval_app.command("planners")
-def eval_planners(
-    views: Annotated[int, typer.Option("--views", min=1, help="Initial views sampled around the actor.")] = 50,
-    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for planners.csv, planner_cells.csv and planners.md.")] = Path(
-        "eval-planners"
-    ),
-    preset: Annotated[
-        Preset, typer.Option("--preset", help="paper (R_safe 8 m, 90 degree 1920x1080), d435 (R_safe 4 m) or quick.")
-    ] = Preset.D435,
-    seed: Annotated[
-        list[int] | None, typer.Option("--seed", min=0, help="Seeds of the views and the actor-pose noise (repeat for a sweep; default 0).")
-    ] = None,
-    body: Annotated[
-        list[str] | None,
-        typer.Option("--body", help="Body shapes: average, tall-male, short-female (repeat for a sweep; default average)."),
-    ] = None,
-    workers: Annotated[int, typer.Option("--workers", min=1, help="Local worker processes.")] = 2,
-    scheduler: Annotated[
-        str | None, typer.Option("--scheduler", help="Run the cells on this Dask cluster (tcp://HOST:PORT) instead.")
-    ] = None,
-) -> None:
+eval_app.command("correlation")(
+    with_signature(
+        eval_correlation,
+        [
+            _eval_out("eval-correlation", "Directory for correlation.csv and the scatter PNGs."),
+            *params_signature(CorrelationParams),
+        ],
+    )
+)
+
+_PLANNERS_NAMES = {"seeds": "--seed", "bodies": "--body"}
+
+
+def eval_planners(**values: Any) -> None:
     """The paper's Table I: coverage and Chamfer distance after one planning step, per planner.
 
     From each sampled view (for each body shape and seed) every planner (none, greedy,
@@ -416,76 +413,72 @@ def eval_planners(
     Cells run on a local process pool, or on a Dask cluster with --scheduler; either way the
     results are the same. Writes planners.csv (means), planner_cells.csv and planners.md.
     """
-    from ppacap.evaluation.experiments import markdown_table, planner_cells, run_cells, summarize_planners
+    from ppacap.evaluation.experiments import markdown_table, run_cells, summarize_planners, sweep_cells
     from ppacap.evaluation.scoring import write_csv
 
-    seeds = seed or [0]
-    cells = [c for s in seeds for b in _body_names(body, default=["average"]) for c in planner_cells(preset, views, seed=s, body=b)]
+    params = build_params(PlannersParams, values, names=_PLANNERS_NAMES)
+    out: Path = values["out"]
+    cells = sweep_cells(params)
     with _count_progress("planning and scoring", "cells") as on_progress:
-        rows = run_cells(cells, scheduler=scheduler, workers=workers, on_progress=on_progress)
+        rows = run_cells(cells, scheduler=params.scheduler, workers=params.workers, on_progress=on_progress)
     summary = summarize_planners(rows)
     write_csv(out / "planner_cells.csv", rows)
     write_csv(out / "planners.csv", summary)
     table = markdown_table(summary)
     (out / "planners.md").write_text(
-        f"# Planners, preset {preset.value}, {views} views, seeds {seeds}, bodies {sorted({c.body for c in cells})}\n\n{table}"
+        f"# Planners, preset {params.preset.value}, {params.views} views, seeds {params.seeds}, bodies {sorted({c.body for c in cells})}\n\n{table}"
     )
     typer.echo(table, nl=False)
     typer.echo(f"wrote {out}/planners.csv, planner_cells.csv ({len(rows)} cells) and planners.md")
 
 
-def _body_names(names: list[str] | None, *, default: list[str]) -> list[str]:
-    from ppacap.sim.body import NAMED_SHAPES
+eval_app.command("planners")(
+    with_signature(
+        eval_planners,
+        [
+            _eval_out("eval-planners", "Directory for planners.csv, planner_cells.csv and planners.md."),
+            *params_signature(PlannersParams, names=_PLANNERS_NAMES),
+        ],
+    )
+)
 
-    chosen = names or default
-    unknown = [b for b in chosen if b not in NAMED_SHAPES]
-    if unknown:
-        raise PpacapError(f"unknown body shape {', '.join(unknown)}: choose from {', '.join(NAMED_SHAPES)}")
-    return chosen
+_TRACKING_NAMES = {"scenarios": "--scenario", "bodies": "--body", "duration_s": "--duration"}
 
 
-@eval_app.command("tracking")
-def eval_tracking(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Directory for tracking.csv.")] = Path("eval-tracking"),
-    scenario: Annotated[
-        list[Scenario] | None, typer.Option("--scenario", help="Walks to simulate (repeat the option; default: line, circle, waypoints).")
-    ] = None,
-    body: Annotated[
-        list[str] | None, typer.Option("--body", help="Body shapes: average, tall-male, short-female (repeat; default: all).")
-    ] = None,
-    duration_s: Annotated[float, typer.Option("--duration", min=1.0, help="Seconds simulated per walk.")] = 20.0,
-    noise_px: Annotated[float, typer.Option("--noise-px", min=0.0, help="Keypoint pixel noise of the truth detector.")] = 2.0,
-    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the walks and the detector noise.")] = 0,
-) -> None:
+def eval_tracking(**values: Any) -> None:
     """Position RMSE and heading error of the per-frame observations and of the track.
 
     Simulates each walk (scenario x body shape) with the d435 camera, runs detect (truth
     backend: keypoints with pixel noise, dropout and occlusion) -> localize -> heading -> track,
     and compares against the simulation's ActorTruth. Prints a table; writes tracking.csv.
     """
-    from ppacap.evaluation.scoring import evaluate_tracking, write_csv
-    from ppacap.sim.body import NAMED_SHAPES
+    from ppacap.evaluation.scoring import evaluate_tracking, tracking_totals, write_csv
 
-    scenarios = [s.value for s in (scenario or [Scenario.LINE, Scenario.CIRCLE, Scenario.WAYPOINTS])]
-    bodies = _body_names(body, default=list(NAMED_SHAPES))
+    params = build_params(TrackingEvalParams, values, names=_TRACKING_NAMES)
+    out: Path = values["out"]
     with _count_progress("simulating and tracking", "walks") as on_progress:
-        scores = evaluate_tracking(
-            scenarios, bodies, duration_s=duration_s, seed=seed, noise_px=noise_px,
-            on_progress=on_progress,
-        )  # fmt: skip
+        scores = evaluate_tracking(params, on_progress=on_progress)
     path = write_csv(out / "tracking.csv", [s.as_row() for s in scores])
-    table = Table(box=None, pad_edge=False)
-    for column in ("scenario", "body", "source", "frames", "position RMSE m", "yaw MAE deg"):
-        table.add_column(column, justify="right" if column in ("frames", "position RMSE m", "yaw MAE deg") else "left")
-    for s in scores:
-        table.add_row(s.scenario, s.body, s.source, str(s.frames), f"{s.position_rmse_m:.3f}", f"{s.yaw_mae_deg:.1f}")
-    for source in ("observation", "track"):
-        chosen = [s for s in scores if s.source == source]
-        rmse = (sum(s.position_rmse_m**2 * s.frames for s in chosen) / sum(s.frames for s in chosen)) ** 0.5
-        mae = sum(s.yaw_mae_deg * s.yaw_frames for s in chosen) / max(sum(s.yaw_frames for s in chosen), 1)
-        table.add_row("all", "all", source, str(sum(s.frames for s in chosen)), f"{rmse:.3f}", f"{mae:.1f}")
-    Console(width=120).print(table)
+    _print_table(
+        ("scenario", "body", "source", "frames", "position RMSE m", "yaw MAE deg"),
+        [
+            (s.scenario, s.body, s.source, str(s.frames), f"{s.position_rmse_m:.3f}", f"{s.yaw_mae_deg:.1f}")
+            for s in [*scores, *tracking_totals(scores)]
+        ],
+        left=("scenario", "body", "source"),
+    )
     typer.echo(f"wrote {path} ({len(scores)} rows)")
+
+
+eval_app.command("tracking")(
+    with_signature(
+        eval_tracking,
+        [
+            _eval_out("eval-tracking", "Directory for tracking.csv."),
+            *params_signature(TrackingEvalParams, names=_TRACKING_NAMES),
+        ],
+    )
+)
 
 
 def train_heading(**values: Any) -> None:

@@ -17,11 +17,14 @@ from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
+from pydantic import Field, NonNegativeInt
 
+from ppacap.evaluation.scoring import check_body_names
 from ppacap.geometry.camera import CameraPreset
 from ppacap.geometry.metrics import PrismIndex, chamfer_mm, surface_samples
 from ppacap.geometry.transforms import camera_pose
 from ppacap.pipeline.runner import ProgressCallback
+from ppacap.pipeline.stage import Params
 from ppacap.planning.models import ActorPose, cuboid_patches, mesh_patches, observed_patches
 from ppacap.planning.planners import PLANNERS, ActorModel, ActorNeed, Planner, PlanParams, TruthMesh, plan_view
 from ppacap.planning.ppa import Objective, ppa_values
@@ -137,6 +140,32 @@ def correlation_rows(views_m: np.ndarray, *, camera: CameraPreset, on_progress: 
     return rows
 
 
+class CorrelationParams(Params):
+    """The views ``ppacap eval correlation`` samples and the camera that films them."""
+
+    views: int = Field(100, ge=3, description="Views sampled uniformly in range, azimuth and elevation.")
+    preset: Preset = Field(Preset.D435, description="Camera and view ranges: paper, d435 or quick.")
+    seed: int = Field(0, ge=0, description="Seed of the sampled views.")
+
+
+def spearman_table(rows: list[dict]) -> list[dict]:
+    """Spearman correlation of each PPA variant, on the mesh and on the cuboid, with the views'
+    coverage and points per covered triangle (rows of ``correlation_rows``)."""
+    from scipy.stats import spearmanr
+
+    table = []
+    for objective in Objective:
+        variant = objective.value.replace("-", "_")
+        for model in ("mesh", "cuboid"):
+            values = [r[f"ppa_{model}_{variant}"] for r in rows]
+            table.append({
+                "ppa": objective.value, "model": model,
+                "spearman_coverage": float(spearmanr(values, [r["coverage"] for r in rows]).statistic),
+                "spearman_pixels_per_triangle": float(spearmanr(values, [r["pixels_per_triangle"] for r in rows]).statistic),
+            })  # fmt: skip
+    return table
+
+
 @dataclass(frozen=True)
 class PlannerCell:
     """One cell of the planners experiment: everything its result depends on."""
@@ -200,6 +229,23 @@ def planner_cells(
         for planner in planners
         for noise in (False, True)
     ]
+
+
+class PlannersParams(Params):
+    """The sweep ``ppacap eval planners`` runs (presets, views, seeds, body shapes) and where its cells run."""
+
+    views: int = Field(50, ge=1, description="Initial views sampled around the actor.")
+    preset: Preset = Field(Preset.D435, description="paper (R_safe 8 m, 90 degree 1920x1080), d435 (R_safe 4 m) or quick.")
+    seeds: list[NonNegativeInt] = Field([0], description="Seeds of the views and the actor-pose noise (repeat for a sweep).")
+    bodies: list[str] = Field(["average"], description="Body shapes: average, tall-male, short-female (repeat for a sweep).")
+    workers: int = Field(2, ge=1, description="Local worker processes.")
+    scheduler: str | None = Field(None, description="Run the cells on this Dask cluster (tcp://HOST:PORT) instead.")
+
+
+def sweep_cells(params: PlannersParams) -> list[PlannerCell]:
+    """The cells of the whole sweep, seed by seed and body by body (unknown body names are a user error)."""
+    bodies = check_body_names(params.bodies)
+    return [c for seed in params.seeds for body in bodies for c in planner_cells(params.preset, params.views, seed=seed, body=body)]
 
 
 def run_cells(

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ppacap.planning.ppa import Objective
+
 
 def _pyplot():
     import matplotlib
@@ -44,6 +46,12 @@ def correlation_figure(rows: list[dict], variant: str, path: Path) -> Path:
     bottom.set_ylabel("PPA")
     bottom.legend(loc="upper left")
     return _save(figure, path)
+
+
+def correlation_figures(rows: list[dict], out: Path) -> list[Path]:
+    """The correlation figure of every objective variant, as ``correlation_<variant>.png`` in ``out``."""
+    variants = [objective.value.replace("-", "_") for objective in Objective]
+    return [correlation_figure(rows, variant, out / f"correlation_{variant}.png") for variant in variants]
 
 
 def coverage_over_time_figure(scores: list, path: Path) -> Path:

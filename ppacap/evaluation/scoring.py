@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from pydantic import Field
 
 from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader
@@ -27,7 +28,9 @@ from ppacap.messages.pointcloud import decode_cloud
 from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, DroneState
 from ppacap.pipeline.frames import FrameGrouper, world_from_camera
 from ppacap.pipeline.runner import ProgressCallback
-from ppacap.pipeline.stage import Envelope
+from ppacap.pipeline.stage import Envelope, Params
+from ppacap.sim.body import NAMED_SHAPES, PHENOTYPES
+from ppacap.sim.path import Scenario
 
 
 def write_csv(path: Path, rows: list[dict]) -> Path:
@@ -151,10 +154,66 @@ def score_windows(recon: str | os.PathLike[str], scorer: TruthScorer, *, on_prog
     return scores
 
 
+class FlightEvalParams(Params):
+    """What ``ppacap eval flight`` scores: which recorded frames, and the samples of the true surface."""
+
+    every_n: int = Field(1, ge=1, description="Score every n-th recorded frame.")
+    samples: int = Field(20000, ge=100, description="Points sampled on the true surface for the Chamfer distance.")
+    seed: int = Field(0, ge=0, description="Seed of the surface samples.")
+
+
+SOURCE_LABELS = {"frame": "recorded views", "window": "reconstruction windows"}
+
+
+@dataclass(frozen=True)
+class SourceSummary:
+    """Means over the scores of one source: what ``ppacap eval flight`` prints per source."""
+
+    source: str
+    label: str
+    count: int
+    points: float
+    coverage: float
+    chamfer_mm: float
+    chamfer_forward_mm: float
+    chamfer_backward_mm: float
+
+
+def summarize_scores(scores: Sequence[ViewScore]) -> list[SourceSummary]:
+    """Mean points, coverage and Chamfer distances per source: recorded views, then windows (a source without scores is left out)."""
+    summaries = []
+    for source, label in SOURCE_LABELS.items():
+        chosen = [s for s in scores if s.source == source]
+        if chosen:
+            summaries.append(
+                SourceSummary(
+                    source,
+                    label,
+                    len(chosen),
+                    points=_mean([s.points for s in chosen]),
+                    coverage=_mean([s.coverage for s in chosen]),
+                    chamfer_mm=_mean([s.chamfer_mm for s in chosen]),
+                    chamfer_forward_mm=_mean([s.chamfer_forward_mm for s in chosen]),
+                    chamfer_backward_mm=_mean([s.chamfer_backward_mm for s in chosen]),
+                )
+            )
+    return summaries
+
+
+def _mean(values: Sequence[float]) -> float:
+    return sum(values) / len(values)
+
+
+def check_body_names(names: Sequence[str]) -> list[str]:
+    """The names as a list when each is one of ``NAMED_SHAPES``; a user error naming the unknown ones otherwise."""
+    unknown = [name for name in names if name not in NAMED_SHAPES]
+    if unknown:
+        raise PpacapError(f"unknown body shape {', '.join(unknown)}: choose from {', '.join(NAMED_SHAPES)}")
+    return list(names)
+
+
 def _flight_body(name: str) -> dict[str, float]:
     """FlightParams' body_* options for one of the named body shapes."""
-    from ppacap.sim.body import NAMED_SHAPES, PHENOTYPES
-
     return {f"body_{field}": getattr(NAMED_SHAPES[name], field) for field in PHENOTYPES}
 
 
@@ -184,15 +243,34 @@ def _errors(
     return rmse, (sum(yaw) / len(yaw) if yaw else math.nan), len(yaw)
 
 
+def tracking_totals(scores: Sequence[TrackingScore]) -> list[TrackingScore]:
+    """All walks together, per source (scenario and body ``all``): the position RMSE over every
+    frame and the yaw MAE over every frame with a yaw; nan where no frame counts."""
+    totals = []
+    for source in ("observation", "track"):
+        chosen = [s for s in scores if s.source == source]
+        frames = sum(s.frames for s in chosen)
+        yaw_frames = sum(s.yaw_frames for s in chosen)
+        rmse = (sum(s.position_rmse_m**2 * s.frames for s in chosen if s.frames) / frames) ** 0.5 if frames else math.nan
+        mae = sum(s.yaw_mae_deg * s.yaw_frames for s in chosen if s.yaw_frames) / yaw_frames if yaw_frames else math.nan
+        totals.append(TrackingScore("all", "all", source, frames, rmse, mae, yaw_frames))
+    return totals
+
+
+class TrackingEvalParams(Params):
+    """The walks ``ppacap eval tracking`` simulates and the noise of their truth detector."""
+
+    scenarios: list[Scenario] = Field(
+        [Scenario.LINE, Scenario.CIRCLE, Scenario.WAYPOINTS], description="Walks to simulate (repeat the option)."
+    )
+    bodies: list[str] = Field(list(NAMED_SHAPES), description="Body shapes: average, tall-male, short-female (repeat).")
+    duration_s: float = Field(20.0, ge=1.0, description="Seconds simulated per walk.")
+    noise_px: float = Field(2.0, ge=0.0, description="Keypoint pixel noise of the truth detector.")
+    seed: int = Field(0, ge=0, description="Seed of the walks and the detector noise.")
+
+
 def evaluate_tracking(
-    scenarios: list[str],
-    bodies: list[str],
-    *,
-    duration_s: float,
-    seed: int,
-    camera_preset: str = "d435",
-    noise_px: float = 2.0,
-    on_progress: ProgressCallback | None = None,
+    params: TrackingEvalParams, *, camera_preset: str = "d435", on_progress: ProgressCallback | None = None
 ) -> list[TrackingScore]:
     """Simulate each (scenario, body) walk, run detect -> localize -> heading -> track on it and
     score the per-frame observations and the track against the truth."""
@@ -207,20 +285,21 @@ def evaluate_tracking(
     from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
 
     scores: list[TrackingScore] = []
-    runs = [(s, b) for s in scenarios for b in bodies]
+    bodies = check_body_names(params.bodies)
+    runs = [(s.value, b) for s in params.scenarios for b in bodies]
     with tempfile.TemporaryDirectory() as directory:
         work = Path(directory)
         cache = CacheStore(work / "cache")
         for index, (scenario, body) in enumerate(runs):
             flight = work / f"{scenario}-{body}.mcap"
-            params = FlightParams(
-                duration_s=duration_s, scenario=scenario, seed=seed + index, camera_preset=camera_preset, mesh_rate_hz=0.0,
-                planner=FlyPlanner.FOLLOW,
+            flight_params = FlightParams(
+                duration_s=params.duration_s, scenario=scenario, seed=params.seed + index, camera_preset=camera_preset,
+                mesh_rate_hz=0.0, planner=FlyPlanner.FOLLOW,
                 **_flight_body(body),
             )  # fmt: skip
-            run_flight(params, flight)
+            run_flight(flight_params, flight)
             det, loc, head, track = (work / f"{index}-{name}.mcap" for name in ("det", "loc", "head", "track"))
-            run_stage(DETECT, DetectParams(noise_px=noise_px, seed=seed + index), [flight], det, cache=cache)
+            run_stage(DETECT, DetectParams(noise_px=params.noise_px, seed=params.seed + index), [flight], det, cache=cache)
             run_stage(LOCALIZE, LocalizeParams(), [flight, det], loc, cache=cache)
             run_stage(HEADING, HeadingParams(), [flight, det, loc], head, cache=cache)
             run_stage(TRACK, TrackParams(), [flight, head], track, cache=cache)
