@@ -24,8 +24,8 @@ from ppacap.geometry.transforms import look_at_rotation, make_transform
 from ppacap.live.flight import FlightParams, FlyPlanner, run_flight
 from ppacap.sim.actor import Actor
 from ppacap.sim.body import BodyModel, anny_model
-from ppacap.sim.camera import render
 from ppacap.sim.path import ActorPath, Scenario
+from ppacap.sim.render import render
 
 
 def render_only_ms(frames: int = 60) -> float:

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ppacap.backends.drone import DroneBackend, Setpoint
-from ppacap.backends.mavlink import frames
+from ppacap.backends.mavlink import ned
 from ppacap.backends.mavlink.emulator import Autopilot, VehicleEmulator
 from ppacap.backends.mavlink.link import Engage, LinkState, MavlinkDrone, load_signing_key, mavutil_module
 from ppacap.errors import PpacapError
@@ -42,33 +42,33 @@ coordinates = st.floats(-1e3, 1e3)
 @settings(max_examples=200, deadline=None)
 @given(st.tuples(coordinates, coordinates, coordinates), angles)
 def test_ned_conversions_round_trip(point, yaw):
-    assert np.allclose(frames.ned_from_world_point(frames.world_from_ned_point(point)), point)
-    assert math.isclose(math.remainder(frames.ned_yaw_from_world(frames.world_yaw_from_ned(yaw)) - yaw, 2 * math.pi), 0.0, abs_tol=1e-9)
+    assert np.allclose(ned.ned_from_world_point(ned.world_from_ned_point(point)), point)
+    assert math.isclose(math.remainder(ned.ned_yaw_from_world(ned.world_yaw_from_ned(yaw)) - yaw, 2 * math.pi), 0.0, abs_tol=1e-9)
 
 
 @settings(max_examples=200, deadline=None)
 @given(angles, st.floats(-1.4, 1.4), angles)
 def test_world_from_drone_is_a_rotation_whose_forward_axis_has_the_world_yaw(roll, pitch, yaw):
-    pose = frames.world_from_drone(np.zeros(3), roll, pitch, yaw)
+    pose = ned.world_from_drone(np.zeros(3), roll, pitch, yaw)
     rotation = pose[:3, :3]
     assert np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(rotation), 1.0)
     forward = rotation[:, 0]
     if math.hypot(forward[0], forward[1]) > 1e-3:
         assert math.isclose(
-            math.remainder(math.atan2(forward[1], forward[0]) - frames.world_yaw_from_ned(yaw), 2 * math.pi), 0.0, abs_tol=1e-6
+            math.remainder(math.atan2(forward[1], forward[0]) - ned.world_yaw_from_ned(yaw), 2 * math.pi), 0.0, abs_tol=1e-6
         )
 
 
 def test_ned_axes_map_to_the_documented_world_axes():
     north, east, down = np.eye(3)
-    assert frames.world_from_ned_point(north).tolist() == [0.0, 1.0, 0.0]  # north is world +y
-    assert frames.world_from_ned_point(east).tolist() == [1.0, 0.0, 0.0]  # east is world +x
-    assert frames.world_from_ned_point(down).tolist() == [0.0, 0.0, -1.0]
-    assert math.isclose(frames.world_yaw_from_ned(0.0), math.pi / 2)  # facing north
-    level = frames.world_from_drone(np.array([1.0, 2.0, -3.0]), 0.0, 0.0, math.pi / 2)  # facing east, 3 m up
+    assert ned.world_from_ned_point(north).tolist() == [0.0, 1.0, 0.0]  # north is world +y
+    assert ned.world_from_ned_point(east).tolist() == [1.0, 0.0, 0.0]  # east is world +x
+    assert ned.world_from_ned_point(down).tolist() == [0.0, 0.0, -1.0]
+    assert math.isclose(ned.world_yaw_from_ned(0.0), math.pi / 2)  # facing north
+    level = ned.world_from_drone(np.array([1.0, 2.0, -3.0]), 0.0, 0.0, math.pi / 2)  # facing east, 3 m up
     assert np.allclose(level[:3, 3], [2.0, 1.0, 3.0])
     assert np.allclose(level[:3, :3], np.eye(3), atol=1e-12)  # FLU facing east is the world frame itself
-    assert np.allclose(frames.world_from_drone(np.zeros(3), math.radians(10), 0.0, math.pi / 2)[:3, 2][1], -math.sin(math.radians(10)))
+    assert np.allclose(ned.world_from_drone(np.zeros(3), math.radians(10), 0.0, math.pi / 2)[:3, 2][1], -math.sin(math.radians(10)))
 
 
 def test_pymavlink_speaks_mavlink_2():
@@ -110,7 +110,7 @@ def test_setpoints_stream_engage_the_right_mode_and_are_followed_in_the_world_fr
             assert vehicle.mode_requests == [expected]
             assert wait_until(lambda: np.allclose(drone.position_m, [3.0, 1.0, 2.5], atol=0.05))
             assert np.allclose(vehicle.position_ned_m, [1.0, 3.0, -2.5], atol=0.05)  # north 1, east 3, 2.5 up
-            assert wait_until(lambda: abs(frames.world_yaw_from_ned(vehicle.yaw_ned_rad) - math.pi / 2) < 0.02)  # looking north
+            assert wait_until(lambda: abs(ned.world_yaw_from_ned(vehicle.yaw_ned_rad) - math.pi / 2) < 0.02)  # looking north
             state = drone.state(123)
             assert state.mode == vehicle.offboard_mode and state.source.name == "MAVLINK"
         assert wait_until(lambda: vehicle.mode == "LOITER")  # closing hands the vehicle to LOITER
@@ -201,9 +201,9 @@ def test_fly_over_mavlink_follows_the_actor_and_rides_out_a_dropped_link(tmp_pat
     first = camera.first_frame().state
     start = follow_setpoint(first.xy_m, first.yaw_rad, 0.0, params.follow())  # the operator brings it there, facing the actor
     view = start.look_at_m - start.position_m
-    yaw_ned = frames.ned_yaw_from_world(math.atan2(view[1], view[0]))
+    yaw_ned = ned.ned_yaw_from_world(math.atan2(view[1], view[0]))
     with VehicleEmulator(
-        port, autopilot=Autopilot.ARDUPILOT, position_ned_m=tuple(frames.ned_from_world_point(start.position_m)), yaw_ned_rad=yaw_ned
+        port, autopilot=Autopilot.ARDUPILOT, position_ned_m=tuple(ned.ned_from_world_point(start.position_m)), yaw_ned_rad=yaw_ned
     ) as vehicle:
 
         def drop_once_engaged() -> None:

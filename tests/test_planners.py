@@ -17,8 +17,8 @@ from ppacap.messages.ppacap import Constraint, PlanStatus
 from ppacap.planning.models import ActorPose, Patches, cuboid_patches, mesh_patches, observed_patches
 from ppacap.planning.planners import PLANNERS, SHARED_PARAMS, ActorModel, Planner, PlanParams, TruthMesh, plan_view
 from ppacap.planning.ppa import Objective, ppa_values
-from ppacap.sim.camera import render
 from ppacap.sim.gait import standing_pose
+from ppacap.sim.render import render
 
 SMALL_CAMERA = CameraSpec(48, 36, math.radians(70.0), 15.0)
 

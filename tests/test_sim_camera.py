@@ -9,7 +9,7 @@ import pytest
 
 from ppacap.geometry.camera import CameraPreset, CameraSpec, StereoDepthNoise
 from ppacap.geometry.transforms import look_at_rotation, make_transform
-from ppacap.sim.camera import NoiseSampler, render
+from ppacap.sim.render import NoiseSampler, render
 
 SPEC = CameraPreset.D435.spec()
 

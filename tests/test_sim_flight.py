@@ -18,7 +18,7 @@ from ppacap.geometry.transforms import Transform
 from ppacap.live.flight import run_flight
 from ppacap.messages.images import decode_color, decode_depth
 from ppacap.sim.actor import regenerate
-from ppacap.sim.camera import render
+from ppacap.sim.render import render
 
 FOXGLOVE = Path(__file__).parent / "data" / "foxglove"
 

@@ -28,7 +28,7 @@ from ppacap.pipeline.stage import Params
 from ppacap.planning.models import ActorPose, cuboid_patches, mesh_patches, observed_patches
 from ppacap.planning.planners import PLANNERS, ActorModel, ActorNeed, Planner, PlanParams, TruthMesh, plan_view
 from ppacap.planning.ppa import Objective, ppa_values
-from ppacap.sim.camera import actor_points, render
+from ppacap.sim.render import actor_points, render
 
 NOISE_SIGMA = 0.5
 """The paper's sensitivity test: Gaussian noise on the actor position (m) and yaw (rad)."""

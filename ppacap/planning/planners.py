@@ -27,7 +27,7 @@ from ppacap.messages.ppacap import Constraint, PlanStatus
 from ppacap.pipeline.stage import Params
 from ppacap.planning.models import ActorPose, Patches, cuboid_patches
 from ppacap.planning.ppa import ACTIVE_ALTITUDE, ACTIVE_SAFETY, Objective, StopReason, local_vp_step
-from ppacap.sim.camera import actor_points
+from ppacap.sim.render import actor_points
 
 _TOLERANCE = 1e-9
 """Relative slack of the constraint checks (floating-point rounding of the projections)."""

@@ -23,8 +23,8 @@ from ppacap.messages.foxglove import Color, CompressedImage, Point3, SceneEntity
 from ppacap.messages.images import color_message, depth_message
 from ppacap.sim.actor import Actor, ActorFrame
 from ppacap.sim.body import POSE_BATCH, BodyModel, BodyShape, body_model
-from ppacap.sim.camera import NoiseSampler, compose, render_actor
 from ppacap.sim.path import ActorPath, Scenario
+from ppacap.sim.render import NoiseSampler, compose, render_actor
 
 
 def mask_message(mask: np.ndarray, stamp_ns: int) -> CompressedImage:

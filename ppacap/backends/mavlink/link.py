@@ -6,7 +6,7 @@ OFFBOARD / GUIDED, which PX4 requires to enter it), sends its own heartbeat at 1
 tracks the link: when the vehicle's heartbeat is missing for ``link_timeout_s`` it stops
 commanding, and it resumes only once heartbeats are back and the vehicle is in OFFBOARD /
 GUIDED again, a mode the operator (or ``Engage.AUTO`` once, at the start) selects. Every change
-is reported by ``events`` for the recording. NED is converted in ``ppacap.backends.mavlink.frames`` only.
+is reported by ``events`` for the recording. NED is converted in ``ppacap.backends.mavlink.ned`` only.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from typing import Self
 import numpy as np
 
 from ppacap.backends.drone import GIMBAL_PITCH_LIMITS_RAD, Setpoint, drone_from_camera
-from ppacap.backends.mavlink import frames
+from ppacap.backends.mavlink import ned
 from ppacap.errors import PpacapError
 from ppacap.geometry.transforms import pose_from_transform
 from ppacap.messages.foxglove import Vector3
@@ -149,7 +149,7 @@ class MavlinkDrone:
         yaw = math.atan2(view[1], view[0]) if math.hypot(view[0], view[1]) > 1e-6 else self._world_yaw()
         pitch = min(max(math.atan2(-view[2], math.hypot(view[0], view[1])), GIMBAL_PITCH_LIMITS_RAD[0]), GIMBAL_PITCH_LIMITS_RAD[1])
         with self._lock:
-            self._desired = (frames.ned_from_world_point(position), frames.ned_yaw_from_world(yaw), pitch)
+            self._desired = (ned.ned_from_world_point(position), ned.ned_yaw_from_world(yaw), pitch)
             self.gimbal_pitch_rad = pitch
         self._fresh.set()  # the I/O thread sends it at once (within its 5 ms poll), not at the next stream tick
 
@@ -175,14 +175,14 @@ class MavlinkDrone:
         """4x4 pose from the latest LOCAL_POSITION_NED and ATTITUDE."""
         with self._lock:
             position = self._position_ned_m if self._position_ned_m is not None else np.zeros(3)
-            return frames.world_from_drone(position, *self._attitude_rad)
+            return ned.world_from_drone(position, *self._attitude_rad)
 
     def world_from_camera(self) -> np.ndarray:
         return self.world_from_drone() @ drone_from_camera(self.gimbal_pitch_rad)
 
     def state(self, stamp_ns: int) -> DroneState:
         with self._lock:
-            velocity = frames.world_from_ned_point(self._velocity_ned_mps)
+            velocity = ned.world_from_ned_point(self._velocity_ned_mps)
             mode = self.mode
         return DroneState(
             stamp_ns=stamp_ns, pose=pose_from_transform(self.world_from_drone()),
@@ -226,7 +226,7 @@ class MavlinkDrone:
         return "OFFBOARD" if self._autopilot == self._mavlink.MAV_AUTOPILOT_PX4 else "GUIDED"
 
     def _world_yaw(self) -> float:
-        return frames.world_yaw_from_ned(self._attitude_rad[2])
+        return ned.world_yaw_from_ned(self._attitude_rad[2])
 
     def _is_vehicle(self, message) -> bool:
         return message.get_srcSystem() == self._target_system and message.get_srcComponent() == self._target_component
