@@ -20,7 +20,8 @@ import numpy as np
 
 from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader
-from ppacap.live.flight import FlightParams, FlyPlanner, run_flight
+from ppacap.live.config import FlightParams, FlyPlanner, LivePlanParams, SimCameraConfig
+from ppacap.live.flight import run_flight
 from ppacap.messages.ppacap import LoopStep
 from ppacap.sim.path import Scenario
 
@@ -29,9 +30,8 @@ def latencies_ms(planner: FlyPlanner, duration_s: float, directory: Path) -> lis
     out = []
     for seed, scenario in enumerate((Scenario.LINE, Scenario.CIRCLE, Scenario.WAYPOINTS)):
         path = directory / f"{planner.value}-{scenario.value}.mcap"
-        run_flight(
-            FlightParams(duration_s=duration_s, scenario=scenario, seed=seed, planner=planner, mesh_rate_hz=0.0), path, realtime=True
-        )
+        camera = SimCameraConfig(duration_s=duration_s, scenario=scenario, mesh_rate_hz=0.0)
+        run_flight(FlightParams(camera=camera, seed=seed, plan=LivePlanParams(planner=planner)), path, realtime=True)
         out += [raw.decode_as(LoopStep).latency_ms for raw in ArtifactReader(path).messages([topics.LOOP_STEP])]
     return out
 

@@ -27,7 +27,8 @@ from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader
 from ppacap.evaluation.scoring import TruthScorer, score_windows
 from ppacap.geometry.camera import CameraPreset
-from ppacap.live.flight import FlightParams, FlyPlanner, run_flight
+from ppacap.live.config import FlightParams, FlyPlanner, LivePlanParams, SimCameraConfig
+from ppacap.live.flight import run_flight
 from ppacap.pipeline.cache import CacheStore
 from ppacap.pipeline.runner import CachePolicy, run_stage
 from ppacap.reconstruction.fusion import ReconstructParams, Registration
@@ -58,7 +59,15 @@ def main() -> None:
         flight = args.flight
         if flight is None:
             flight = work / "flight.mcap"
-            run_flight(FlightParams(duration_s=30.0, camera_preset=CameraPreset.D435, seed=0, planner=FlyPlanner.FOLLOW), flight)
+            run_flight(
+                FlightParams(
+                    camera=SimCameraConfig(duration_s=30.0),
+                    camera_preset=CameraPreset.D435,
+                    seed=0,
+                    plan=LivePlanParams(planner=FlyPlanner.FOLLOW),
+                ),
+                flight,
+            )
         frames = sum(1 for _ in ArtifactReader(flight).messages([topics.DEPTH]))
         emit("reconstruct-flight-frames", frames, "frames")
         seconds = reconstruct(flight, work / "recon.mcap", cache)

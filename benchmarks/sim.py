@@ -21,7 +21,8 @@ import numpy as np
 
 from ppacap.geometry.camera import CameraPreset
 from ppacap.geometry.transforms import look_at_rotation, make_transform
-from ppacap.live.flight import FlightParams, FlyPlanner, run_flight
+from ppacap.live.config import FlightParams, FlyPlanner, LivePlanParams, SimCameraConfig
+from ppacap.live.flight import run_flight
 from ppacap.sim.actor import Actor
 from ppacap.sim.body import BodyModel, anny_model
 from ppacap.sim.path import ActorPath, Scenario
@@ -61,7 +62,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for repeat in range(args.repeats):
             start = time.perf_counter()
-            summary = run_flight(FlightParams(duration_s=args.duration, seed=repeat, planner=FlyPlanner.FOLLOW), Path(tmp) / "flight.mcap")
+            summary = run_flight(
+                FlightParams(camera=SimCameraConfig(duration_s=args.duration), seed=repeat, plan=LivePlanParams(planner=FlyPlanner.FOLLOW)),
+                Path(tmp) / "flight.mcap",
+            )
             with_setup.append(summary.flight_s / (time.perf_counter() - start))
             factors.append(summary.realtime_factor)
             frame_ms.append(summary.wall_s / summary.frames * 1000)

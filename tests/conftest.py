@@ -60,9 +60,15 @@ def body():
 def short_flight(tmp_path_factory, body):
     """A 1.5 s simulated flight at 424x240 (the fastest preset) and its parameters."""
     from ppacap.geometry.camera import CameraPreset
-    from ppacap.live.flight import FlightParams, FlyPlanner, run_flight
+    from ppacap.live.config import FlightParams, FlyPlanner, LivePlanParams, SimCameraConfig
+    from ppacap.live.flight import run_flight
 
-    params = FlightParams(duration_s=1.5, camera_preset=CameraPreset.D435_424, scenario="circle", seed=4, planner=FlyPlanner.FOLLOW)
+    params = FlightParams(
+        camera=SimCameraConfig(duration_s=1.5, scenario="circle"),
+        camera_preset=CameraPreset.D435_424,
+        seed=4,
+        plan=LivePlanParams(planner=FlyPlanner.FOLLOW),
+    )
     path = tmp_path_factory.mktemp("flight") / "flight.mcap"
     summary = run_flight(params, path)
     return path, params, summary

@@ -9,15 +9,17 @@ from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader
 from ppacap.geometry.camera import CameraPreset
 from ppacap.geometry.transforms import transform_from_pose
-from ppacap.live.flight import FlightParams, FlyPlanner, run_flight
+from ppacap.live.config import FlightParams, FlyPlanner, LivePlanParams, SimCameraConfig
+from ppacap.live.flight import run_flight
+from ppacap.live.safety import SafetyParams
 
 
 @pytest.fixture(scope="module", params=["line", "circle", "waypoints"])
 def live_flight(request, tmp_path_factory, body):
     """25 s walks: the circle (radius 4 m at 1 m/s) closes once; the waypoints walk turns three times."""
     params = FlightParams(
-        duration_s=25.0, scenario=request.param, camera_preset=CameraPreset.D435_424, planner=FlyPlanner.PPA_CUBOID,
-        safe_radius_m=3.5, seed=2, mesh_rate_hz=0.0,
+        camera=SimCameraConfig(duration_s=25.0, scenario=request.param, mesh_rate_hz=0.0), camera_preset=CameraPreset.D435_424,
+        plan=LivePlanParams(planner=FlyPlanner.PPA_CUBOID), safety=SafetyParams(safe_radius_m=3.5), seed=2,
     )  # fmt: skip
     path = tmp_path_factory.mktemp("live") / "flight.mcap"
     return params, run_flight(params, path), path
@@ -41,7 +43,7 @@ def test_the_loop_keeps_the_actor_in_view_and_outside_the_safety_radius(live_fli
         )
         distances.append(np.linalg.norm(camera - np.array([actor[0], actor[1], 0.0])))
         flying += messages[topics.LOOP_STEP].action == "fly"
-    assert min(distances) >= params.safe_radius_m, "R_safe is never violated (against the true actor)"
+    assert min(distances) >= params.safety.safe_radius_m, "R_safe is never violated (against the true actor)"
     assert flying >= 0.95 * len(by_time)
     assert len(by_time) == summary.frames
 
@@ -86,9 +88,14 @@ def test_a_camera_that_stops_delivering_makes_the_loop_hold(tmp_path, body):
             self._stalled = False
             return super().wait(timeout_s)
 
-    params = FlightParams(duration_s=2.0, camera_preset=CameraPreset.D435_424, frame_timeout_s=0.05, mesh_rate_hz=0.0)
-    camera = Stalling(params.camera_preset.spec(), scenario=params.scenario, duration_s=params.duration_s, speed_mps=params.speed_mps,
-                      shape=params.body_shape(), seed=params.seed, mesh_rate_hz=0.0)  # fmt: skip
+    params = FlightParams(
+        camera=SimCameraConfig(duration_s=2.0, mesh_rate_hz=0.0),
+        camera_preset=CameraPreset.D435_424,
+        safety=SafetyParams(frame_timeout_s=0.05),
+    )
+    sim = params.camera
+    camera = Stalling(params.camera_preset.spec(), scenario=sim.scenario, duration_s=sim.duration_s, speed_mps=sim.speed_mps,
+                      shape=sim.body.shape(), seed=params.seed, mesh_rate_hz=0.0)  # fmt: skip
     summary = run_flight(params, tmp_path / "stalled.mcap", camera=camera)
     assert summary.frames == camera.frame_count
     steps = [raw.decode() for raw in ArtifactReader(tmp_path / "stalled.mcap").messages([topics.LOOP_STEP])]

@@ -187,19 +187,18 @@ def test_fly_over_mavlink_follows_the_actor_and_rides_out_a_dropped_link(tmp_pat
     from ppacap import topics
     from ppacap.artifacts.container import ArtifactReader
     from ppacap.geometry.camera import CameraPreset
-    from ppacap.live.flight import FlightParams, FlyDrone, run_flight
+    from ppacap.live.config import FlightParams, MavlinkConfig, SimCameraConfig
+    from ppacap.live.flight import run_flight
     from ppacap.planning.follow import follow_setpoint
-    from ppacap.sim.world import SimCamera
 
     port = free_port()
     params = FlightParams(
-        duration_s=8.0, camera_preset=CameraPreset.D435_424, drone=FlyDrone.MAVLINK, connect=f"udpin:127.0.0.1:{port}",
-        link_timeout_s=1.5, mesh_rate_hz=0.0,
+        camera_preset=CameraPreset.D435_424, drone=MavlinkConfig(connect=f"udpin:127.0.0.1:{port}", link_timeout_s=1.5),
+        camera=SimCameraConfig(duration_s=8.0, mesh_rate_hz=0.0),
     )  # fmt: skip
-    camera = SimCamera(params.camera_preset.spec(), scenario=params.scenario, duration_s=params.duration_s, speed_mps=params.speed_mps,
-                       shape=params.body_shape(), seed=params.seed, mesh_rate_hz=0.0, realtime=True)  # fmt: skip
-    first = camera.first_frame().state
-    start = follow_setpoint(first.xy_m, first.yaw_rad, 0.0, params.follow())  # the operator brings it there, facing the actor
+    camera = params.camera.open(params, realtime=True)
+    first = camera.actor_truth()
+    start = follow_setpoint(first.xy_m, first.yaw_rad, 0.0, params.follow)  # the operator brings it there, facing the actor
     view = start.look_at_m - start.position_m
     yaw_ned = ned.ned_yaw_from_world(math.atan2(view[1], view[0]))
     with VehicleEmulator(
@@ -216,7 +215,7 @@ def test_fly_over_mavlink_follows_the_actor_and_rides_out_a_dropped_link(tmp_pat
         summary = run_flight(params, tmp_path / "flight.mcap", camera=camera)
         dropper.join()
     assert summary.frames == camera.frame_count and summary.actor_in_view >= 0.9
-    assert summary.min_distance_m >= params.safe_radius_m - 0.3
+    assert summary.min_distance_m >= params.safety.safe_radius_m - 0.3
     reader = ArtifactReader(tmp_path / "flight.mcap")
     steps, logs, sources = [], [], set()
     for raw in reader.messages([topics.LOOP_STEP, topics.LOG, topics.DRONE_STATE]):

@@ -173,7 +173,7 @@ def test_every_planner_is_registered_and_every_parameter_has_a_reader():
 
 
 def test_ppacap_fly_offers_exactly_the_live_planners():
-    from ppacap.live.flight import FlyPlanner
+    from ppacap.live.config import FlyPlanner
 
     live = {planner.value for planner, spec in PLANNERS.items() if spec.live}
     assert {choice.value for choice in FlyPlanner} == live | {"follow"}

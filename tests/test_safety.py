@@ -13,8 +13,7 @@ from ppacap.live.safety import Action, SafetyParams, Verdict, check_setpoint, fa
 from ppacap.messages.ppacap import TrackStatus
 
 PARAMS = SafetyParams(
-    fence_x_m=(-10.0, 10.0),
-    fence_y_m=(-8.0, 8.0),
+    geofence_m=8.0,
     min_altitude_m=1.0,
     max_altitude_m=6.0,
     safe_radius_m=3.0,
@@ -37,7 +36,7 @@ def test_a_passed_setpoint_keeps_every_limit(current, target, previous, actor, d
         return
     assert np.linalg.norm(q - current) <= PARAMS.max_step_m + 1e-9
     assert np.linalg.norm(q - previous) <= PARAMS.max_speed_mps * dt + 1e-9
-    assert -10 - 1e-9 <= q[0] <= 10 + 1e-9 and -8 - 1e-9 <= q[1] <= 8 + 1e-9 and 1 - 1e-9 <= q[2] <= 6 + 1e-9
+    assert -8 - 1e-9 <= q[0] <= 8 + 1e-9 and -8 - 1e-9 <= q[1] <= 8 + 1e-9 and 1 - 1e-9 <= q[2] <= 6 + 1e-9
     start, end = np.linalg.norm(current - actor_m), np.linalg.norm(q - actor_m)
     assert end >= min(PARAMS.safe_radius_m, start) - 1e-9, "never into the safety radius, never deeper"
     assert (result.verdict is Verdict.PASS) == (not result.reasons)
@@ -79,8 +78,8 @@ def test_failsafes_in_order_link_camera_track():
     assert failsafe(now, track_status=TrackStatus.COASTING, last_frame_ns=now, link_alive=True, params=PARAMS) == (Action.FLY, "")
 
 
-def test_limits_must_be_ordered():
+def test_limits_must_be_ordered_and_positive():
     with pytest.raises(ValueError):
         SafetyParams(min_altitude_m=5.0, max_altitude_m=2.0)
     with pytest.raises(ValueError):
-        SafetyParams(fence_x_m=(3.0, -3.0))
+        SafetyParams(geofence_m=-3.0)

@@ -118,7 +118,7 @@ def test_realtime_paces_frames_to_the_wall_clock(monkeypatch, short_flight):
     clock = FakeClock()
     monkeypatch.setattr(ppacap.sim.world, "time", clock)
     delivered_s: list[float] = []
-    camera = ppacap.live.flight._open_camera(params.model_copy(update={"duration_s": 0.5}), realtime=True)
+    camera = params.camera.model_copy(update={"duration_s": 0.5}).open(params, realtime=True)
     while camera.index + 1 < camera.frame_count:
         camera.wait(1.0)
         delivered_s.append(clock.now_s)

@@ -25,6 +25,15 @@ class CameraEnded(PpacapError):
     """The source has no more frames (a recorded file reached its end, the duration is over)."""
 
 
+@dataclass(frozen=True)
+class ActorGround:
+    """The actor's true ground pose (simulation), world frame."""
+
+    xy_m: np.ndarray
+    """(2,) ground position."""
+    yaw_rad: float
+
+
 @dataclass
 class Capture:
     """One camera frame, stamped on the flight clock (ns since the flight started)."""
@@ -70,6 +79,11 @@ class CameraBackend(Protocol):
 
     def capture(self, world_from_camera: np.ndarray) -> Capture:
         """The frame ``wait`` announced, seen from ``world_from_camera`` (4x4, where the drone says the camera is)."""
+        ...
+
+    def actor_truth(self) -> ActorGround | None:
+        """The actor's true ground pose at the frame ``wait`` announced (before the first ``wait``:
+        at the start), for the simulator's drone placement and follow planner; None for a real camera."""
         ...
 
     def close(self) -> None: ...

@@ -19,7 +19,7 @@ import numpy as np
 
 from ppacap import topics
 from ppacap.artifacts.container import RecordingWriter
-from ppacap.backends.camera import CameraEnded, Capture
+from ppacap.backends.camera import ActorGround, CameraEnded, Capture
 from ppacap.errors import PpacapError
 from ppacap.geometry.o3d import ensure_libusb
 from ppacap.messages.foxglove import CameraCalibration, Time
@@ -307,6 +307,10 @@ class RealSenseCamera:
         depth_raw = np.asanyarray(aligned.get_depth_frame().get_data())
         depth_m = np.multiply(depth_raw, self._depth_scale_m, dtype=np.float32)
         return capture_from_arrays(color_rgb, depth_m, self._calibration, self._stamp_ns)
+
+    def actor_truth(self) -> ActorGround | None:
+        """A real scene has no ground truth."""
+        return None
 
     def close(self) -> None:
         """Stop streaming (or playing); closing twice is harmless."""

@@ -218,15 +218,29 @@ for _stage in STAGES.values():
         _add_stage_command(_stage)
 
 
-_FLY_NAMES = {"duration_s": "--duration"}
+_FLY_ALIASES = {
+    "camera.duration_s": "--duration", "camera.scenario": "--scenario", "camera.speed_mps": "--speed-mps",
+    "camera.mesh_rate_hz": "--mesh-rate-hz", "camera.bag": "--realsense-bag", "camera.serial": "--realsense-serial",
+    **{f"camera.body.{name}": f"--body-{name}" for name in ("gender", "age", "muscle", "weight", "height", "proportions")},
+    "drone.localization_noise_m": "--localization-noise-m", "drone.connect": "--connect", "drone.signing_key": "--signing-key",
+    "drone.engage": "--engage", "drone.link_timeout_s": "--link-timeout-s", "drone.heartbeat_timeout_s": "--heartbeat-timeout-s",
+    "plan.planner": "--planner", "plan.objective": "--objective", "plan.actor_height_m": "--actor-height-m",
+    "safety.safe_radius_m": "--safe-radius-m", "safety.max_step_m": "--max-step-m", "safety.geofence_m": "--geofence-m",
+    "safety.min_altitude_m": "--min-altitude-m", "safety.max_altitude_m": "--max-altitude-m",
+    "safety.max_speed_mps": "--max-speed-mps", "safety.frame_timeout_s": "--frame-timeout-s",
+    "detector.backend": "--detector", "detector.model": "--detector-model",
+    "follow.distance_m": "--follow-distance-m", "follow.height_m": "--follow-height-m", "follow.orbit_rate_radps": "--orbit-rate-radps",
+}  # fmt: skip
+"""The flat options ``ppacap fly`` had before its settings were grouped: each still works."""
 
 
 def fly(**values: Any) -> None:
     import signal
 
-    from ppacap.live.flight import FlightParams, run_flight
+    from ppacap.live.config import FlightParams
+    from ppacap.live.flight import run_flight
 
-    params = build_params(FlightParams, values, names=_FLY_NAMES)
+    params = build_params(FlightParams, values, aliases=_FLY_ALIASES)
     out: Path = values["out"]
     with _count_progress("flying", "frames", plain_every_s=1.0) as on_progress:
         summary = run_flight(params, out, realtime=values["realtime"], on_progress=on_progress, on_notice=stderr.print)
@@ -234,9 +248,9 @@ def fly(**values: Any) -> None:
     if not math.isnan(summary.actor_in_view):
         line += f"; actor in view in {summary.actor_in_view:.0%} of frames, closest approach {summary.min_distance_m:.2f} m"
     typer.echo(line)
-    if params.planner.value != "follow":
+    if params.plan.planner.value != "follow":
         typer.echo(
-            f"live loop ({params.planner.value}): frame to setpoint p50 {summary.latency_p50_ms:.1f} ms, p99 {summary.latency_p99_ms:.1f} ms"
+            f"live loop ({params.plan.planner.value}): frame to setpoint p50 {summary.latency_p50_ms:.1f} ms, p99 {summary.latency_p99_ms:.1f} ms"
         )
     if summary.stopped_by:
         typer.echo(f"stopped by {summary.stopped_by}: the drone was told to hold and the recording is closed", err=True)
@@ -244,7 +258,7 @@ def fly(**values: Any) -> None:
 
 
 def _fly_parameters() -> list[inspect.Parameter]:
-    from ppacap.live.flight import FlightParams
+    from ppacap.live.config import FlightParams
 
     out = inspect.Parameter(
         "out",
@@ -258,7 +272,7 @@ def _fly_parameters() -> list[inspect.Parameter]:
         annotation=Annotated[bool, typer.Option("--realtime", help="Pace the simulation to the wall clock.")],
         default=False,
     )
-    return [out, *params_signature(FlightParams, names=_FLY_NAMES), realtime]
+    return [out, *params_signature(FlightParams, aliases=_FLY_ALIASES), realtime]
 
 
 fly.__doc__ = """Fly a drone around a walking actor with the live loop and record flight.mcap.

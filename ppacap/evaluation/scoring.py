@@ -29,7 +29,7 @@ from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, Dro
 from ppacap.pipeline.frames import FrameGrouper, world_from_camera
 from ppacap.pipeline.runner import ProgressCallback
 from ppacap.pipeline.stage import Envelope, Params
-from ppacap.sim.body import NAMED_SHAPES, PHENOTYPES
+from ppacap.sim.body import NAMED_SHAPES
 from ppacap.sim.path import Scenario
 
 
@@ -212,11 +212,6 @@ def check_body_names(names: Sequence[str]) -> list[str]:
     return list(names)
 
 
-def _flight_body(name: str) -> dict[str, float]:
-    """FlightParams' body_* options for one of the named body shapes."""
-    return {f"body_{field}": getattr(NAMED_SHAPES[name], field) for field in PHENOTYPES}
-
-
 @dataclass(frozen=True)
 class TrackingScore:
     """Position and heading error of one estimate stream of one simulated walk."""
@@ -277,7 +272,8 @@ def evaluate_tracking(
     import tempfile
 
     from ppacap.geometry.transforms import transform_from_pose, yaw_from_matrix
-    from ppacap.live.flight import FlightParams, FlyPlanner, run_flight
+    from ppacap.live.config import BodyParams, FlightParams, FlyPlanner, LivePlanParams, SimCameraConfig
+    from ppacap.live.flight import run_flight
     from ppacap.messages.ppacap import YawSource
     from ppacap.perception.track import TrackParams
     from ppacap.pipeline.cache import CacheStore
@@ -292,11 +288,12 @@ def evaluate_tracking(
         cache = CacheStore(work / "cache")
         for index, (scenario, body) in enumerate(runs):
             flight = work / f"{scenario}-{body}.mcap"
+            camera = SimCameraConfig(
+                duration_s=params.duration_s, scenario=scenario, mesh_rate_hz=0.0, body=BodyParams.of(NAMED_SHAPES[body])
+            )
             flight_params = FlightParams(
-                duration_s=params.duration_s, scenario=scenario, seed=params.seed + index, camera_preset=camera_preset,
-                mesh_rate_hz=0.0, planner=FlyPlanner.FOLLOW,
-                **_flight_body(body),
-            )  # fmt: skip
+                camera=camera, seed=params.seed + index, camera_preset=camera_preset, plan=LivePlanParams(planner=FlyPlanner.FOLLOW)
+            )
             run_flight(flight_params, flight)
             det, loc, head, track = (work / f"{index}-{name}.mcap" for name in ("det", "loc", "head", "track"))
             run_stage(DETECT, DetectParams(noise_px=params.noise_px, seed=params.seed + index), [flight], det, cache=cache)

@@ -25,23 +25,23 @@ _SLACK = 1e-9
 class SafetyParams(Params):
     """Limits of the safety module (world frame, docs/conventions.md)."""
 
-    fence_x_m: tuple[float, float] = Field((-50.0, 50.0), description="Geofence: allowed x range")
-    fence_y_m: tuple[float, float] = Field((-50.0, 50.0), description="Geofence: allowed y range")
-    min_altitude_m: float = Field(1.0, ge=0.0, description="Lowest allowed altitude")
-    max_altitude_m: float = Field(20.0, gt=0.0, description="Highest allowed altitude")
-    safe_radius_m: float = Field(3.0, ge=0.0, description="Smallest allowed distance to the actor's ground point")
+    geofence_m: float = Field(100.0, gt=0.0, description="Geofence: a square of this half-width around the world origin")
+    min_altitude_m: float = Field(1.0, ge=0.0, description="Lowest allowed setpoint altitude")
+    max_altitude_m: float = Field(20.0, gt=0.0, description="Highest allowed setpoint altitude")
+    safe_radius_m: float = Field(3.5, gt=0.0, description="Safety radius: smallest allowed distance to the tracked actor's ground point")
     max_speed_mps: float = Field(
-        3.0, gt=0.0, description="Fastest allowed change of the setpoint (distance between successive setpoints over their interval)"
+        3.0,
+        gt=0.0,
+        le=15.0,
+        description="Fastest allowed motion of the setpoint (distance between successive setpoints over their interval)",
     )
-    max_step_m: float = Field(1.0, gt=0.0, description="Farthest allowed setpoint from the drone's position")
+    max_step_m: float = Field(
+        1.0, gt=0.0, le=5.0, description="Farthest allowed setpoint from the drone's position (T, also the planner's longest move)"
+    )
     frame_timeout_s: float = Field(0.5, gt=0.0, description="Hold when no camera frame arrived for this long")
 
     @model_validator(mode="after")
     def _ordered(self) -> SafetyParams:
-        for name in ("fence_x_m", "fence_y_m"):
-            low, high = getattr(self, name)
-            if not low < high:
-                raise ValueError(f"{name}: {low} is not below {high}")
         if not self.min_altitude_m < self.max_altitude_m:
             raise ValueError(f"min_altitude_m {self.min_altitude_m} is not below max_altitude_m {self.max_altitude_m}")
         return self
@@ -64,12 +64,8 @@ class SafetyResult:
 
 
 def _inside_box(q: np.ndarray, params: SafetyParams) -> bool:
-    (x0, x1), (y0, y1) = params.fence_x_m, params.fence_y_m
-    return (
-        x0 - _SLACK <= q[0] <= x1 + _SLACK
-        and y0 - _SLACK <= q[1] <= y1 + _SLACK
-        and params.min_altitude_m - _SLACK <= q[2] <= params.max_altitude_m + _SLACK
-    )
+    fence = params.geofence_m + _SLACK
+    return -fence <= q[0] <= fence and -fence <= q[1] <= fence and params.min_altitude_m - _SLACK <= q[2] <= params.max_altitude_m + _SLACK
 
 
 def violations(
@@ -137,7 +133,11 @@ def check_setpoint(
             q = previous + change * (allowed / np.linalg.norm(change))
             reasons.append("speed limit")
     clamped = np.array(
-        [np.clip(q[0], *params.fence_x_m), np.clip(q[1], *params.fence_y_m), np.clip(q[2], params.min_altitude_m, params.max_altitude_m)]
+        [
+            np.clip(q[0], -params.geofence_m, params.geofence_m),
+            np.clip(q[1], -params.geofence_m, params.geofence_m),
+            np.clip(q[2], params.min_altitude_m, params.max_altitude_m),
+        ]
     )
     if not np.array_equal(clamped, q):
         q = clamped

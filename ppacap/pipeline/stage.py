@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any, Generic, Protocol, TypeVar
+from typing import Any, ClassVar, Generic, Protocol, TypeVar
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, model_validator
 
 from ppacap.artifacts.messages import RawMessage, message_stamp_ns
 from ppacap.messages import Message, schema_bytes
@@ -22,6 +22,28 @@ class Params(BaseModel):
     """Base of every stage's parameters: frozen, no unknown keys, every field described."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    INHERITED: ClassVar[dict[str, str]] = {}
+    """Sub-model fields (``"detector.seed"``) filled from a field of this model (``"seed"``) unless
+    given: one setting that several parts share, not an option of their own."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _inherit(cls, data: Any) -> Any:
+        if not cls.INHERITED or not isinstance(data, dict):
+            return data
+        data = dict(data)
+        for path, source in cls.INHERITED.items():
+            sub, name = path.split(".")
+            value = data.get(source, cls.model_fields[source].default)
+            given = data.get(sub)
+            if given is None:
+                data[sub] = {name: value}
+            elif isinstance(given, dict):
+                data[sub] = {name: value, **given}
+            elif name not in given.model_fields_set:
+                data[sub] = given.model_copy(update={name: value})
+        return data
 
     @classmethod
     def __pydantic_init_subclass__(cls, **kwargs: Any) -> None:

@@ -7,23 +7,23 @@ for the stages downstream, not something a real flight can use.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
+from pydantic import Field
 
 from ppacap.backends.drone import Setpoint
+from ppacap.pipeline.stage import Params
 
 LOOK_AT_HEIGHT_M = 1.0
 """The follow behaviour aims the camera at this height above the actor's root (the torso)."""
 
 
-@dataclass(frozen=True)
-class FollowParams:
+class FollowParams(Params):
     """The scripted follow behaviour: behind the actor at a distance and height, slowly circling."""
 
-    distance_m: float
-    height_m: float
-    orbit_rate_radps: float
+    distance_m: float = Field(4.0, gt=0.5, description="Start (and follow planner): horizontal distance from the actor")
+    height_m: float = Field(2.0, gt=0.3, description="Start (and follow planner): drone altitude")
+    orbit_rate_radps: float = Field(0.15, description="Follow planner: angular rate at which the drone circles the actor")
 
 
 def follow_setpoint(actor_xy_m: np.ndarray, actor_yaw_rad: float, time_s: float, follow: FollowParams) -> Setpoint:

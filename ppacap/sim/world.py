@@ -16,7 +16,7 @@ import numpy as np
 
 from ppacap import topics
 from ppacap.artifacts.container import RecordingWriter
-from ppacap.backends.camera import CameraEnded, Capture
+from ppacap.backends.camera import ActorGround, CameraEnded, Capture
 from ppacap.geometry.camera import CameraSpec
 from ppacap.geometry.transforms import ns_from_seconds
 from ppacap.messages.foxglove import Color, CompressedImage, Point3, SceneEntity, SceneUpdate, Time, TriangleListPrimitive
@@ -87,9 +87,9 @@ class SimCamera:
             self._batch, self._batch_start = self._actor.frames(self._stamps[start : start + POSE_BATCH]), start
         return self._batch[self.index - start]
 
-    def first_frame(self) -> ActorFrame:
-        """The true actor at time 0, before the flight starts (where the drone is placed)."""
-        return self._actor.frames(self._stamps[:1])[0]
+    def actor_truth(self) -> ActorGround:
+        state = self.actor_frame.state if self.index >= 0 else self._actor.frames(self._stamps[:1])[0].state
+        return ActorGround(state.xy_m, state.yaw_rad)
 
     def wait(self, timeout_s: float) -> int | None:
         if self.index + 1 >= self.frame_count:
