@@ -35,6 +35,17 @@ def wait_until(condition, timeout_s: float = 5.0) -> bool:
     return condition()
 
 
+def behind_the_actor(params):
+    """The sim camera of a flight and the emulator's start there (NED position, yaw): where the operator brings the vehicle."""
+    from ppacap.planning.follow import follow_setpoint
+
+    camera = params.camera.open(params, realtime=True)
+    first = camera.actor_truth()
+    start = follow_setpoint(first.xy_m, first.yaw_rad, 0.0, params.follow)
+    view = start.look_at_m - start.position_m
+    return camera, tuple(ned.ned_from_world_point(start.position_m)), ned.ned_yaw_from_world(math.atan2(view[1], view[0]))
+
+
 angles = st.floats(-math.pi, math.pi)
 coordinates = st.floats(-1e3, 1e3)
 
@@ -189,21 +200,14 @@ def test_fly_over_mavlink_follows_the_actor_and_rides_out_a_dropped_link(tmp_pat
     from ppacap.geometry.camera import CameraPreset
     from ppacap.live.config import FlightParams, MavlinkConfig, SimCameraConfig
     from ppacap.live.flight import run_flight
-    from ppacap.planning.follow import follow_setpoint
 
     port = free_port()
     params = FlightParams(
         camera_preset=CameraPreset.D435_424, drone=MavlinkConfig(connect=f"udpin:127.0.0.1:{port}", link_timeout_s=1.5),
         camera=SimCameraConfig(duration_s=8.0, mesh_rate_hz=0.0),
     )  # fmt: skip
-    camera = params.camera.open(params, realtime=True)
-    first = camera.actor_truth()
-    start = follow_setpoint(first.xy_m, first.yaw_rad, 0.0, params.follow)  # the operator brings it there, facing the actor
-    view = start.look_at_m - start.position_m
-    yaw_ned = ned.ned_yaw_from_world(math.atan2(view[1], view[0]))
-    with VehicleEmulator(
-        port, autopilot=Autopilot.ARDUPILOT, position_ned_m=tuple(ned.ned_from_world_point(start.position_m)), yaw_ned_rad=yaw_ned
-    ) as vehicle:
+    camera, start_ned, yaw_ned = behind_the_actor(params)
+    with VehicleEmulator(port, autopilot=Autopilot.ARDUPILOT, position_ned_m=start_ned, yaw_ned_rad=yaw_ned) as vehicle:
 
         def drop_once_engaged() -> None:
             if wait_until(lambda: vehicle.mode == "GUIDED", 20.0):

@@ -69,13 +69,16 @@ def test_safe_setpoints_pass_and_unsafe_ones_are_clamped_with_reasons():
 
 def test_failsafes_in_order_link_camera_track():
     now = 10_000_000_000
-    assert failsafe(now, track_status=TrackStatus.TRACKING, last_frame_ns=now, link_alive=False, params=PARAMS)[0] is Action.SILENT
-    assert failsafe(now, track_status=TrackStatus.TRACKING, last_frame_ns=now - 600_000_000, link_alive=True, params=PARAMS) == (
+    assert failsafe(now, track_status=TrackStatus.TRACKING, last_frame_ns=now, drone_fault="link lost", params=PARAMS) == (
+        Action.SILENT,
+        "link lost: not commanding",
+    )
+    assert failsafe(now, track_status=TrackStatus.TRACKING, last_frame_ns=now - 600_000_000, drone_fault="", params=PARAMS) == (
         Action.HOLD,
         "no camera frame",
     )
-    assert failsafe(now, track_status=TrackStatus.LOST, last_frame_ns=now, link_alive=True, params=PARAMS) == (Action.HOLD, "track lost")
-    assert failsafe(now, track_status=TrackStatus.COASTING, last_frame_ns=now, link_alive=True, params=PARAMS) == (Action.FLY, "")
+    assert failsafe(now, track_status=TrackStatus.LOST, last_frame_ns=now, drone_fault="", params=PARAMS) == (Action.HOLD, "track lost")
+    assert failsafe(now, track_status=TrackStatus.COASTING, last_frame_ns=now, drone_fault="", params=PARAMS) == (Action.FLY, "")
 
 
 def test_limits_must_be_ordered_and_positive():

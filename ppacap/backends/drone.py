@@ -39,12 +39,15 @@ class DroneBackend(Protocol):
     def position_m(self) -> np.ndarray: ...
 
     @property
-    def link_alive(self) -> bool: ...
+    def fault(self) -> str:
+        """Why the vehicle may not be commanded now (the link is down, its reported position is
+        implausible); empty when it may. While there is one, the backend sends nothing."""
+        ...
 
     def send_setpoint(self, setpoint: Setpoint) -> None: ...
 
-    def hold(self) -> None:
-        """Stay where it is."""
+    def hold(self, position_m: np.ndarray | None = None) -> None:
+        """Stay at ``position_m`` (world frame; default: where the vehicle is), keeping the heading."""
         ...
 
     def advance(self, dt_s: float) -> None:

@@ -224,6 +224,7 @@ _FLY_ALIASES = {
     **{f"camera.body.{name}": f"--body-{name}" for name in ("gender", "age", "muscle", "weight", "height", "proportions")},
     "drone.localization_noise_m": "--localization-noise-m", "drone.connect": "--connect", "drone.signing_key": "--signing-key",
     "drone.engage": "--engage", "drone.link_timeout_s": "--link-timeout-s", "drone.heartbeat_timeout_s": "--heartbeat-timeout-s",
+    "drone.vehicle_sysid": "--vehicle-sysid",
     "plan.planner": "--planner", "plan.objective": "--objective", "plan.actor_height_m": "--actor-height-m",
     "safety.safe_radius_m": "--safe-radius-m", "safety.max_step_m": "--max-step-m", "safety.geofence_m": "--geofence-m",
     "safety.min_altitude_m": "--min-altitude-m", "safety.max_altitude_m": "--max-altitude-m",

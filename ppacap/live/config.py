@@ -174,6 +174,9 @@ class MavlinkConfig(Params):
     heartbeat_timeout_s: float = Field(
         10.0, gt=0.0, description="mavlink: give up when no vehicle heartbeat arrives within this at the start"
     )
+    vehicle_sysid: int | None = Field(
+        None, ge=1, le=255, description="mavlink: the system id of the vehicle to command (default: the only vehicle heard at the start)"
+    )
 
     def open(self, flight: FlightParams, camera: CameraBackend | None) -> DroneBackend:
         """Connect and wait for the vehicle's position (the camera, not yet open, is not needed)."""
@@ -182,7 +185,7 @@ class MavlinkConfig(Params):
         key = load_signing_key(self.signing_key) if self.signing_key is not None else None
         drone = MavlinkDrone(
             self.connect, signing_key=key, engage=self.engage, heartbeat_timeout_s=self.heartbeat_timeout_s,
-            link_timeout_s=self.link_timeout_s,
+            link_timeout_s=self.link_timeout_s, limits=flight.safety.vehicle_limits(), vehicle_sysid=self.vehicle_sysid,
         )  # fmt: skip
         try:
             drone.wait_for_position(self.heartbeat_timeout_s)
@@ -225,3 +228,8 @@ class FlightParams(Params):
             raise PpacapError("--planner follow reads the simulated actor: it needs --camera sim")
         if self.detector.backend is DetectBackend.ONNX and self.detector.model is None:
             raise PpacapError("--detector onnx needs --detector-model FILE")
+        if self.plan.planner is FlyPlanner.FOLLOW and self.follow.distance_m <= self.safety.safe_radius_m:
+            raise PpacapError(
+                f"--follow-distance-m {self.follow.distance_m:g} must exceed --safe-radius-m {self.safety.safe_radius_m:g}: "
+                "the follow planner's setpoints do not pass the safety module's radius check"
+            )

@@ -144,7 +144,8 @@ def run_flight(
     The recording is opened first, so an unwritable ``out`` fails before any model loads or any
     vehicle is contacted; then the loop's models load, the vehicle is contacted, and only then
     does a real camera start streaming. ``on_notice`` hears about slow first-time work (building the
-    body model's cache); ``camera`` replaces the camera backend (tests, custom sources).
+    body model's cache) and every link event (also recorded on /log: a lost link, an implausible
+    position, another vehicle); ``camera`` replaces the camera backend (tests, custom sources).
     """
     params.check()
     out = Path(out)
@@ -169,7 +170,7 @@ def run_flight(
             drone = backends.enter_context(closing(params.drone.open(params, None)))
             camera = backends.enter_context(closing(camera or params.camera.open(params, realtime=realtime)))
         with _stop_on_signals() as stop:  # before this, Ctrl-C interrupts (waiting for a vehicle, loading models)
-            return _fly(params, out, writer, recorder, camera, drone, loop, stop, on_progress=on_progress)
+            return _fly(params, out, writer, recorder, camera, drone, loop, stop, on_progress=on_progress, on_notice=on_notice)
 
 
 def _log(stamp_ns: int, text: str, name: str = "ppacap.fly") -> Log:
@@ -187,6 +188,7 @@ def _fly(
     stop: _StopFlag,
     *,
     on_progress: Callable[[int, int | None], None] | None,
+    on_notice: Callable[[str], None] | None,
 ) -> FlightSummary:
     dt_s = 1.0 / camera.rate_hz
     total = camera.frame_count
@@ -206,6 +208,7 @@ def _fly(
             break
         if stamp_ns is None:  # on the camera's clock: the last frame's stamp plus the wait since it came
             _idle(loop, drone, writer, recorder, last_stamp_ns + int((time.perf_counter() - last_arrival) * 1e9))
+            _events(drone, recorder, writer, last_stamp_ns, on_notice)
             continue
         if params.plan.planner is FlyPlanner.FOLLOW:
             actor = camera.actor_truth()
@@ -233,15 +236,15 @@ def _fly(
                 Frame(stamp_ns, dict(capture.messages + messages)),
                 current_m=world_from_camera[:3, 3],
                 dt_s=dt_s,
-                link_alive=drone.link_alive,
+                drone_fault=drone.fault,
             )
             look_at = _command(drone, result, world_from_camera, look_at)
             latency = time.perf_counter() - arrived
             latencies.append(latency)
             messages += [(envelope.topic, envelope.message_as(Message)) for envelope in result.outputs]
             messages.append((topics.LOOP_STEP, step_message(stamp_ns, result, latency)))
-        messages += [(topics.LOG, _log(stamp_ns, event, "ppacap.backends.mavlink")) for event in drone.events()]
         recorder.submit(capture.write, writer, messages)
+        _events(drone, recorder, writer, stamp_ns, on_notice)
         frames += 1
         last_stamp_ns = stamp_ns
         if capture.actor_fraction is not None:
@@ -252,7 +255,10 @@ def _fly(
             on_progress(frames, total)
     stopped_by = stop.signal_name
     if stopped_by:
-        drone.hold()
+        current = drone.world_from_camera()[:3, 3]
+        point = loop.hold_point(current) if loop is not None else current
+        if point is not None:
+            drone.hold(point - (current - drone.position_m))
         recorder.submit(writer.write, topics.LOG, _log(last_stamp_ns, f"{stopped_by}: holding and closing the recording"))
     p50, p99 = percentiles_ms(latencies)
     if loop is not None:
@@ -275,10 +281,10 @@ def _command(drone: DroneBackend, result: StepResult, world_from_camera: np.ndar
         look_at = result.look_at_m
     if result.action is Action.SILENT or result.setpoint_m is None:
         return look_at
-    if look_at is None:  # no plan yet: nothing to aim at
-        drone.hold()
-        return look_at
     offset = world_from_camera[:3, 3] - drone.position_m  # the camera sits a few centimetres off the drone's centre
+    if look_at is None:  # no plan yet: nothing to aim at
+        drone.hold(result.setpoint_m - offset)
+        return look_at
     drone.send_setpoint(Setpoint(position_m=result.setpoint_m - offset, look_at_m=look_at))
     return look_at
 
@@ -287,7 +293,18 @@ def _idle(loop: LiveLoop | None, drone: DroneBackend, writer: RecordingWriter, r
     """No frame arrived in time: the failsafe holds the drone once frames are overdue, and the turn is recorded."""
     if loop is None:
         return
-    result = loop.idle(now_ns, link_alive=drone.link_alive)
-    if result.action is Action.HOLD:
-        drone.hold()
+    world_from_camera = drone.world_from_camera()
+    result = loop.idle(now_ns, current_m=world_from_camera[:3, 3], drone_fault=drone.fault)
+    if result.action is Action.HOLD and result.setpoint_m is not None:
+        drone.hold(result.setpoint_m - (world_from_camera[:3, 3] - drone.position_m))
     recorder.submit(writer.write, topics.LOOP_STEP, step_message(now_ns, result, 0.0))
+
+
+def _events(
+    drone: DroneBackend, recorder: _Recorder, writer: RecordingWriter, stamp_ns: int, on_notice: Callable[[str], None] | None
+) -> None:
+    """The drone's link events since the last call: to the recording's /log and to the terminal."""
+    for event in drone.events():
+        recorder.submit(writer.write, topics.LOG, _log(stamp_ns, event, "ppacap.backends.mavlink"))
+        if on_notice is not None:
+            on_notice(f"vehicle: {event}")

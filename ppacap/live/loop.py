@@ -14,7 +14,7 @@ import numpy as np
 
 from ppacap import topics
 from ppacap.geometry.transforms import transform_from_pose
-from ppacap.live.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe
+from ppacap.live.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe, safe_hold
 from ppacap.messages.foxglove import Vector3
 from ppacap.messages.ppacap import ActorTrack, LoopStep, PlanStatus, TrackStatus, ViewPlan
 from ppacap.perception.track import TrackParams
@@ -59,12 +59,14 @@ class LiveLoop:
         self.safety = safety
         self._previous: np.ndarray | None = None
         self._last_frame_ns: int | None = None
+        self._actor_m: np.ndarray | None = None  # the tracked actor's ground point (world), for the holds
         given: dict[str, Params | None] = {"detect": detect, "localize": localize, "heading": heading, "track": track, "plan": plan}
         self.chain = [frame_processor(STAGES[name], given[name]) for name in LIVE_CHAIN]
         warm_up(plan)
 
-    def step(self, frame: Frame, *, current_m: np.ndarray, dt_s: float, link_alive: bool = True) -> StepResult:
-        """Run the chain on a complete frame and check the planned view."""
+    def step(self, frame: Frame, *, current_m: np.ndarray, dt_s: float, drone_fault: str = "") -> StepResult:
+        """Run the chain on a complete frame and check the planned view (``current_m``: the camera's
+        reported position; ``drone_fault``: why the vehicle may not be commanded, empty if it may)."""
         self._last_frame_ns = frame.stamp_ns
         outputs: list[Envelope] = []
         for processor in self.chain:
@@ -72,9 +74,11 @@ class LiveLoop:
                 frame.messages[envelope.topic] = envelope.message
                 outputs.append(envelope)
         track = frame.get(topics.ACTOR_TRACK, ActorTrack)
+        if track is not None:
+            self._actor_m = np.array([track.state[0], track.state[1], 0.0])
         action, why = failsafe(
             frame.stamp_ns, track_status=track.status if track is not None else None, last_frame_ns=frame.stamp_ns,
-            link_alive=link_alive, params=self.safety,
+            drone_fault=drone_fault, params=self.safety,
         )  # fmt: skip
         if action is Action.SILENT:
             return StepResult(action, None, None, reasons=(why,), outputs=outputs)
@@ -82,20 +86,42 @@ class LiveLoop:
         current = np.asarray(current_m, dtype=float)
         if action is Action.HOLD or track is None or plan is None or plan.status is PlanStatus.HOLD:
             reason = why or ("no plan" if plan is None else f"planner holds: {plan.reason}")
-            return StepResult(Action.HOLD, current, _look_at(plan), reasons=(reason,), outputs=outputs)
+            return self._hold(current, _look_at(plan), (reason,), outputs)
         target = transform_from_pose(plan.target_pose)[:3, 3]
-        actor = np.array([track.state[0], track.state[1], 0.0])
-        checked = check_setpoint(target, current_m=current, previous_m=self._previous, actor_ground_m=actor, dt_s=dt_s, params=self.safety)
-        action = Action.HOLD if checked.verdict is Verdict.HOLD else Action.FLY
-        self._previous = checked.setpoint_m
-        return StepResult(action, checked.setpoint_m, _look_at(plan), checked.verdict, checked.reasons, outputs)
-
-    def idle(self, now_ns: int, *, link_alive: bool = True) -> StepResult:
-        """A turn without a camera frame: silent with the link down, a hold once frames are overdue."""
-        action, why = failsafe(
-            now_ns, track_status=TrackStatus.TRACKING, last_frame_ns=self._last_frame_ns, link_alive=link_alive, params=self.safety
+        checked = check_setpoint(
+            target, current_m=current, previous_m=self._previous, actor_ground_m=self._actor_m, dt_s=dt_s, params=self.safety
         )
+        if checked.verdict is Verdict.HOLD:
+            return self._hold(current, _look_at(plan), checked.reasons, outputs, verdict=checked.verdict)
+        self._previous = checked.setpoint_m
+        return StepResult(Action.FLY, checked.setpoint_m, _look_at(plan), checked.verdict, checked.reasons, outputs)
+
+    def idle(self, now_ns: int, *, current_m: np.ndarray, drone_fault: str = "") -> StepResult:
+        """A turn without a camera frame: silent while the vehicle may not be commanded, a hold once frames are overdue."""
+        action, why = failsafe(
+            now_ns, track_status=TrackStatus.TRACKING, last_frame_ns=self._last_frame_ns, drone_fault=drone_fault, params=self.safety
+        )
+        if action is Action.HOLD:
+            return self._hold(np.asarray(current_m, dtype=float), None, (why,), [])
         return StepResult(action, None, None, reasons=(why or "waiting for a camera frame",))
+
+    def hold_point(self, current_m: np.ndarray) -> np.ndarray | None:
+        """Where a hold may put the camera now (outside the tracked actor's safety radius, inside the limits); None: nowhere."""
+        return safe_hold(current_m, actor_ground_m=self._actor_m, params=self.safety)
+
+    def _hold(
+        self,
+        current: np.ndarray,
+        look_at: np.ndarray | None,
+        reasons: tuple[str, ...],
+        outputs: list[Envelope],
+        verdict: Verdict | None = None,
+    ) -> StepResult:
+        point = self.hold_point(current)
+        if point is None:
+            return StepResult(Action.SILENT, None, None, verdict, (*reasons, "no hold point inside the limits: not commanding"), outputs)
+        self._previous = point
+        return StepResult(Action.HOLD, point, look_at, verdict, reasons, outputs)
 
 
 def _look_at(plan: ViewPlan | None) -> np.ndarray | None:

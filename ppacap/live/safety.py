@@ -16,6 +16,7 @@ from enum import Enum
 import numpy as np
 from pydantic import Field, model_validator
 
+from ppacap.backends.limits import VehicleLimits
 from ppacap.messages.ppacap import TrackStatus
 from ppacap.pipeline.stage import Params
 
@@ -39,6 +40,16 @@ class SafetyParams(Params):
         1.0, gt=0.0, le=5.0, description="Farthest allowed setpoint from the drone's position (T, also the planner's longest move)"
     )
     frame_timeout_s: float = Field(0.5, gt=0.0, description="Hold when no camera frame arrived for this long")
+    max_vehicle_speed_mps: float = Field(
+        25.0, gt=0.0, description="A reported vehicle position that moved faster than this is implausible: stop commanding"
+    )
+
+    def vehicle_limits(self) -> VehicleLimits:
+        """The limits a drone backend enforces itself on what it sends and on what the vehicle reports."""
+        return VehicleLimits(
+            geofence_m=self.geofence_m, min_altitude_m=self.min_altitude_m, max_altitude_m=self.max_altitude_m,
+            max_vehicle_speed_mps=self.max_vehicle_speed_mps,
+        )  # fmt: skip
 
     @model_validator(mode="after")
     def _ordered(self) -> SafetyParams:
@@ -63,11 +74,6 @@ class SafetyResult:
     reasons: tuple[str, ...] = field(default_factory=tuple)
 
 
-def _inside_box(q: np.ndarray, params: SafetyParams) -> bool:
-    fence = params.geofence_m + _SLACK
-    return -fence <= q[0] <= fence and -fence <= q[1] <= fence and params.min_altitude_m - _SLACK <= q[2] <= params.max_altitude_m + _SLACK
-
-
 def violations(
     q: np.ndarray,
     *,
@@ -79,7 +85,7 @@ def violations(
 ) -> list[str]:
     """The limits a setpoint breaks, by name (empty when it is safe)."""
     out = []
-    if not _inside_box(q, params):
+    if not params.vehicle_limits().contains(q):
         out.append("geofence or altitude")
     if actor_ground_m is not None and np.linalg.norm(q - actor_ground_m) < params.safe_radius_m - _SLACK:
         out.append("safety radius")
@@ -156,6 +162,20 @@ def check_setpoint(
     return SafetyResult(q, Verdict.CLAMPED if reasons else Verdict.PASS, tuple(reasons))
 
 
+def safe_hold(current_m: np.ndarray, *, actor_ground_m: np.ndarray | None, params: SafetyParams) -> np.ndarray | None:
+    """Where a hold may put the drone: where it is, or when that is inside the safety radius the
+    move out of it (within the step); None when neither is inside the limits (send nothing then)."""
+    current = np.asarray(current_m, dtype=float)
+    limits = params.vehicle_limits()
+    if not limits.contains(current):
+        return None
+    actor = None if actor_ground_m is None else np.asarray(actor_ground_m, dtype=float)
+    if actor is None or not np.all(np.isfinite(actor)) or np.linalg.norm(current - actor) >= params.safe_radius_m:
+        return current.copy()
+    out = _out_of_radius(current, actor, params.safe_radius_m, params.max_step_m)
+    return out if limits.contains(out) else None
+
+
 def _out_of_radius(current: np.ndarray, actor: np.ndarray, radius: float, reach: float) -> np.ndarray:
     e = current - actor
     horizontal = np.array([e[0], e[1], 0.0])
@@ -173,11 +193,11 @@ class Action(str, Enum):
 
 
 def failsafe(
-    now_ns: int, *, track_status: TrackStatus | None, last_frame_ns: int | None, link_alive: bool, params: SafetyParams
+    now_ns: int, *, track_status: TrackStatus | None, last_frame_ns: int | None, drone_fault: str, params: SafetyParams
 ) -> tuple[Action, str]:
-    """What the loop may do now, and why: the link first, then the camera, then the track."""
-    if not link_alive:
-        return Action.SILENT, "link lost: not commanding until it is back"
+    """What the loop may do now, and why: the vehicle first (its link, its reported position), then the camera, then the track."""
+    if drone_fault:
+        return Action.SILENT, f"{drone_fault}: not commanding"
     if last_frame_ns is None or now_ns - last_frame_ns > params.frame_timeout_s * 1e9:
         return Action.HOLD, "no camera frame"
     if track_status is None or track_status is TrackStatus.LOST:

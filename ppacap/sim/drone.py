@@ -49,19 +49,20 @@ class SimDrone:
         self.position_m = np.asarray(self.position_m, dtype=float)
         self._rng = np.random.default_rng(self.seed)
 
-    link_alive = True
-    """The simulator's link never drops."""
+    fault = ""
+    """The simulator's link never drops and its reports are the simulation's."""
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
         self._setpoint = setpoint
 
-    def hold(self) -> None:
+    def hold(self, position_m: np.ndarray | None = None) -> None:
         if self._setpoint is not None:
             look_at = self._setpoint.look_at_m
         else:  # a point straight ahead of the camera
             world_from_camera = self.world_from_camera()
             look_at = world_from_camera[:3, 3] + world_from_camera[:3, 2]
-        self._setpoint = Setpoint(position_m=self.position_m.copy(), look_at_m=look_at)
+        target = self.position_m.copy() if position_m is None else np.asarray(position_m, dtype=float)
+        self._setpoint = Setpoint(position_m=target, look_at_m=look_at)
 
     def events(self) -> list[str]:
         return []

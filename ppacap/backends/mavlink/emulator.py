@@ -5,7 +5,8 @@ with the autopilot's mode encoding (PX4 or ArduPilot Copter), LOCAL_POSITION_NED
 at 30 Hz, DO_SET_MODE with acknowledgements, and position setpoints followed with simple
 first-order dynamics in OFFBOARD / GUIDED. Like PX4 (COM_OF_LOSS_T) it falls back to Hold when
 setpoints stop in OFFBOARD; like ArduPilot, GUIDED targets never time out. ``drop_link`` cuts
-the link both ways for a while; with a signing key, unsigned or wrongly signed packets are
+the link both ways for a while; ``lie`` makes it report a position it is not at (a spoof, a
+glitch, an estimator reset; NaN too); with a signing key, unsigned or wrongly signed packets are
 dropped by the parser and never reach the vehicle. The emulator works in NED, as a vehicle does.
 """
 
@@ -51,12 +52,14 @@ class VehicleEmulator:
         offboard_loss_s: float = 1.0,
         dynamics: EmulatorDynamics = EmulatorDynamics(),
         rate_hz: float = 50.0,
+        system_id: int = 1,
     ) -> None:
         mavutil = mavutil_module()
         self._mavlink = mavutil.mavlink
         self._mavutil = mavutil
         self.autopilot = Autopilot(autopilot)
-        self._connection = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
+        self.system_id = system_id
+        self._connection = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=system_id, source_component=1)
         if signing_key is not None:
             self._connection.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=refuse_unsigned)
         self._lock = threading.Lock()
@@ -67,6 +70,9 @@ class VehicleEmulator:
         """Last commanded gimbal pitch (MAVLink sign: positive up)."""
         self.mode = "POSCTL" if self.autopilot is Autopilot.PX4 else "LOITER"
         self.setpoints_accepted = 0
+        self.targets_ned_m: list[np.ndarray] = []
+        """Every position target received, in order (NED)."""
+        self._lie: tuple[np.ndarray, float] | None = None
         self.mode_requests: list[tuple[float, float]] = []
         """(param1, param2) of every DO_SET_MODE received."""
         self._target: tuple[np.ndarray, float] | None = None
@@ -111,6 +117,11 @@ class VehicleEmulator:
         with self._lock:
             self._link_down_until_s = time.monotonic() + duration_s
 
+    def lie(self, position_ned_m: tuple[float, float, float], duration_s: float) -> None:
+        """Report ``position_ned_m`` instead of the true position for ``duration_s`` (the vehicle does not move there)."""
+        with self._lock:
+            self._lie = (np.array(position_ned_m, dtype=float), time.monotonic() + duration_s)
+
     def set_mode(self, mode: str) -> None:
         """The operator switches the mode (from the RC or a ground station)."""
         with self._lock:
@@ -145,7 +156,11 @@ class VehicleEmulator:
                     next_heartbeat += 1.0
                 if linked and now >= next_state:
                     boot_ms = int((now - self._boot_s) * 1000)
-                    (x, y, z), (vx, vy, vz) = self.position_ned_m, self.velocity_ned_mps
+                    lying = self._lie is not None and now < self._lie[1]
+                    (x, y, z), (vx, vy, vz) = (
+                        self._lie[0] if self._lie is not None and lying else self.position_ned_m,
+                        self.velocity_ned_mps,
+                    )
                     mav.local_position_ned_send(boot_ms, x, y, z, vx, vy, vz)
                     mav.attitude_send(boot_ms, 0.0, 0.0, self.yaw_ned_rad, 0.0, 0.0, 0.0)
                 if now >= next_state:
@@ -157,8 +172,9 @@ class VehicleEmulator:
             if not linked:
                 continue
             kind = message.get_type()
-            if kind == "SET_POSITION_TARGET_LOCAL_NED" and message.target_system == 1:
+            if kind == "SET_POSITION_TARGET_LOCAL_NED" and message.target_system == self.system_id:
                 self._target = (np.array([message.x, message.y, message.z]), float(message.yaw))
+                self.targets_ned_m.append(self._target[0])
                 self._last_setpoint_s = now
                 self.setpoints_accepted += 1
             elif kind == "GIMBAL_MANAGER_SET_PITCHYAW":

@@ -5,8 +5,12 @@ streams the latest position setpoint at ``setpoint_rate_hz`` (also before the ve
 OFFBOARD / GUIDED, which PX4 requires to enter it), sends its own heartbeat at 1 Hz, and
 tracks the link: when the vehicle's heartbeat is missing for ``link_timeout_s`` it stops
 commanding, and it resumes only once heartbeats are back and the vehicle is in OFFBOARD /
-GUIDED again, a mode the operator (or ``Engage.AUTO`` once, at the start) selects. Every change
-is reported by ``events`` for the recording. NED is converted in ``ppacap.backends.mavlink.ned`` only.
+GUIDED again, a mode the operator (or ``Engage.AUTO`` once, at the start) selects. Every
+reported position is checked against ``VehicleLimits`` (ppacap.backends.limits): an implausible
+one stops commanding until reports are plausible again, and no setpoint outside the limits is
+ever sent, a hold included. The vehicle is the one ``vehicle_sysid`` names, or the only one
+heard at the start; traffic goes to its address only. Every change is reported by ``events``
+for the recording. NED is converted in ``ppacap.backends.mavlink.ned`` only.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from typing import Self
 import numpy as np
 
 from ppacap.backends.drone import GIMBAL_PITCH_LIMITS_RAD, Setpoint, drone_from_camera
+from ppacap.backends.limits import VehicleLimits
 from ppacap.backends.mavlink import ned
 from ppacap.errors import PpacapError
 from ppacap.geometry.transforms import pose_from_transform
@@ -97,7 +102,12 @@ class MavlinkDrone:
         heartbeat_timeout_s: float = 10.0,
         link_timeout_s: float = 2.5,
         setpoint_rate_hz: float = 20.0,
+        limits: VehicleLimits | None = None,
+        vehicle_sysid: int | None = None,
+        identify_s: float = 1.5,
     ) -> None:
+        """``vehicle_sysid``: the vehicle to command; without it, a second vehicle heard within
+        ``identify_s`` of the first heartbeat (vehicles send one a second) is an error."""
         mavutil = mavutil_module()
         self._mavlink = mavutil.mavlink
         self._mavutil = mavutil
@@ -105,6 +115,7 @@ class MavlinkDrone:
         self.engage = Engage(engage)
         self._link_timeout_s = link_timeout_s
         self._setpoint_period_s = 1.0 / setpoint_rate_hz
+        self.limits = limits if limits is not None else VehicleLimits()
         try:
             self._connection = mavutil.mavlink_connection(
                 url, source_system=255, source_component=self._mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
@@ -113,9 +124,16 @@ class MavlinkDrone:
             raise PpacapError(f"cannot open MAVLink connection {url!r}: {exc}") from None
         if signing_key is not None:
             self._connection.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=refuse_unsigned)
+        self._sender: tuple[str, int] | None = None  # udpin: the address of the latest datagram
+        self._track_senders()
         self._lock = threading.Lock()
         self._events: list[str] = []
         self._position_ned_m: np.ndarray | None = None
+        """The latest trusted reported position (never an implausible one)."""
+        self._report: tuple[np.ndarray, float] | None = None  # the latest finite report (world frame) and when it came
+        self._position_fault = ""
+        self._plausible_since_s: float | None = None
+        self._others: set[int] = set()
         self._velocity_ned_mps = np.zeros(3)
         self._attitude_rad = (0.0, 0.0, 0.0)
         self._desired: tuple[np.ndarray, float, float] | None = None  # NED position, NED yaw, gimbal pitch (down > 0)
@@ -126,7 +144,7 @@ class MavlinkDrone:
         self._engaged_once = False
         self.setpoints_sent = 0
         self._stream_start_s: float | None = None
-        self._wait_heartbeat(heartbeat_timeout_s, signed=signing_key is not None)
+        self._wait_heartbeat(heartbeat_timeout_s, signed=signing_key is not None, sysid=vehicle_sysid, identify_s=identify_s)
         self._last_heartbeat_s = time.monotonic()
         self._request_streams()
         self._stop = threading.Event()
@@ -153,11 +171,17 @@ class MavlinkDrone:
             self.gimbal_pitch_rad = pitch
         self._fresh.set()  # the I/O thread sends it at once (within its 5 ms poll), not at the next stream tick
 
-    def hold(self) -> None:
-        """Stream the vehicle's own position and heading: stay where it is."""
+    def hold(self, position_m: np.ndarray | None = None) -> None:
+        """Stream ``position_m`` (default: the vehicle's trusted position) with its heading; with no
+        trusted position, or one outside the limits, stream nothing (the autopilot's failsafe holds)."""
         with self._lock:
-            if self._position_ned_m is not None:
-                self._desired = (self._position_ned_m.copy(), self._attitude_rad[2], self.gimbal_pitch_rad)
+            if position_m is not None:
+                target = ned.ned_from_world_point(np.asarray(position_m, dtype=float))
+            elif self._position_ned_m is not None and not self._position_fault:
+                target = self._position_ned_m.copy()
+            else:
+                target = None
+            self._desired = None if target is None else (target, self._attitude_rad[2], self.gimbal_pitch_rad)
         self._fresh.set()
 
     def advance(self, dt_s: float) -> None:
@@ -170,6 +194,12 @@ class MavlinkDrone:
     @property
     def link_alive(self) -> bool:
         return self.link_state is not LinkState.LOST
+
+    @property
+    def fault(self) -> str:
+        if not self.link_alive:
+            return "link lost"
+        return self._position_fault
 
     def world_from_drone(self) -> np.ndarray:
         """4x4 pose from the latest LOCAL_POSITION_NED and ATTITUDE."""
@@ -231,22 +261,78 @@ class MavlinkDrone:
     def _is_vehicle(self, message) -> bool:
         return message.get_srcSystem() == self._target_system and message.get_srcComponent() == self._target_component
 
-    def _wait_heartbeat(self, timeout_s: float, *, signed: bool) -> None:
-        """The first vehicle heartbeat fixes the target and the autopilot's mode table (GCS heartbeats are skipped)."""
+    def _is_other_vehicle(self, message) -> bool:
+        """A heartbeat of an autopilot that is not the one commanded (GCS and companion heartbeats are not vehicles)."""
+        return (
+            message.type != self._mavlink.MAV_TYPE_GCS
+            and message.autopilot != self._mavlink.MAV_AUTOPILOT_INVALID
+            and message.get_srcSystem() != getattr(self, "_target_system", None)
+        )
+
+    def _wait_heartbeat(self, timeout_s: float, *, signed: bool, sysid: int | None, identify_s: float) -> None:
+        """The vehicle's heartbeat fixes the target, its address and the autopilot's mode table;
+        without ``sysid`` the vehicle must be the only one heard within ``identify_s``."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             message = self._connection.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
-            if message is None or message.type == self._mavlink.MAV_TYPE_GCS or message.autopilot == self._mavlink.MAV_AUTOPILOT_INVALID:
+            if message is None or not self._is_other_vehicle(message) or sysid not in (None, message.get_srcSystem()):
                 continue
             self._target_system, self._target_component = message.get_srcSystem(), message.get_srcComponent()
             self._autopilot = message.autopilot
             self._vehicle_type = message.type
             self.mode = self._mavutil.mode_string_v10(message)
+            self._pin_destination()
+            if sysid is None:
+                self._check_alone(identify_s)
             return
         rejected = self._connection.mav.signing.reject_count
         hint = f"; {rejected} packets had no valid signature (check --signing-key)" if signed and rejected else ""
+        named = f" with system id {sysid}" if sysid is not None else ""
         self._connection.close()
-        raise PpacapError(f"no heartbeat from a vehicle on {self.url} within {timeout_s:g} s{hint}")
+        raise PpacapError(f"no heartbeat from a vehicle{named} on {self.url} within {timeout_s:g} s{hint}")
+
+    def _check_alone(self, identify_s: float) -> None:
+        """Listen for ``identify_s``: a second vehicle means the first heartbeat may not be the vehicle meant."""
+        deadline = time.monotonic() + identify_s
+        while time.monotonic() < deadline:
+            message = self._connection.recv_match(type="HEARTBEAT", blocking=True, timeout=0.05)
+            if message is not None and self._is_other_vehicle(message):
+                ids = sorted({self._target_system, message.get_srcSystem()})
+                self._connection.close()
+                raise PpacapError(
+                    f"more than one vehicle on {self.url} (system ids {', '.join(map(str, ids))}): choose one with --vehicle-sysid"
+                )
+
+    def _track_senders(self) -> None:
+        """udpin: remember who sent each datagram (pymavlink keeps only a set of every sender)."""
+        connection = self._connection
+        if not getattr(connection, "udp_server", False):
+            return
+        port = connection.port
+
+        def recv(n: int | None = None) -> bytes | str:
+            try:
+                data, self._sender = port.recvfrom(65535)
+            except BlockingIOError:
+                return ""
+            return data
+
+        connection.recv = recv
+
+    def _pin_destination(self) -> None:
+        """Send to the vehicle's address only: pymavlink's UDP server (udpin) otherwise sends every
+        packet to every address it ever heard from, a spoofer's included."""
+        connection, address = self._connection, self._sender
+        if address is not None:
+            port = connection.port
+
+            def write(buf: bytes) -> None:
+                try:
+                    port.sendto(buf, address)
+                except OSError:  # as pymavlink's own write: a datagram that cannot go is dropped, the link monitor notices
+                    pass
+
+            connection.write = write
 
     def _request_streams(self) -> None:
         for message_id in (self._mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self._mavlink.MAVLINK_MSG_ID_ATTITUDE):
@@ -276,16 +362,48 @@ class MavlinkDrone:
             mode = self._mavutil.mode_string_v10(message)
             with self._lock:
                 self.mode = mode
+        elif kind == "HEARTBEAT" and self._is_other_vehicle(message) and message.get_srcSystem() not in self._others:
+            self._others.add(message.get_srcSystem())
+            self._note(
+                f"warning: another vehicle (system id {message.get_srcSystem()}) is on the link; commanding system id {self._target_system} only"
+            )
         elif kind == "LOCAL_POSITION_NED" and self._is_vehicle(message):
-            with self._lock:
-                self._position_ned_m = np.array([message.x, message.y, message.z])
-                self._velocity_ned_mps = np.array([message.vx, message.vy, message.vz])
+            self._position_report(np.array([message.x, message.y, message.z]), np.array([message.vx, message.vy, message.vz]), now)
         elif kind == "ATTITUDE" and self._is_vehicle(message):
-            with self._lock:
-                self._attitude_rad = (message.roll, message.pitch, message.yaw)
+            attitude = (message.roll, message.pitch, message.yaw)
+            if all(math.isfinite(angle) for angle in attitude):
+                with self._lock:
+                    self._attitude_rad = attitude
         elif kind == "COMMAND_ACK" and message.command == self._mavlink.MAV_CMD_DO_SET_MODE:
             result = self._mavlink.enums["MAV_RESULT"][message.result].name
             self._note(f"mode change: {result}")
+
+    def _position_report(self, position_ned_m: np.ndarray, velocity_ned_mps: np.ndarray, now: float) -> None:
+        """Trust a report only when it is plausible (finite, inside the limits, no faster than a
+        vehicle flies since the previous one); after an implausible one, only once reports have
+        been plausible for ``limits.settle_s`` (a real estimator reset then becomes the new truth)."""
+        world = ned.world_from_ned_point(position_ned_m)
+        previous_m, interval_s = (None, 0.0) if self._report is None else (self._report[0], now - self._report[1])
+        problem = self.limits.report_problem(world, previous_m=previous_m, interval_s=interval_s)
+        if np.all(np.isfinite(world)):
+            self._report = (world, now)
+        if problem:
+            self._plausible_since_s = None
+            if not self._position_fault:
+                self._note(f"{problem}: not commanding until reports are plausible for {self.limits.settle_s:g} s")
+                with self._lock:
+                    self._desired = None  # planned from a position no longer believed: never resumed
+            self._position_fault = problem
+            return
+        if self._position_fault:
+            self._plausible_since_s = now if self._plausible_since_s is None else self._plausible_since_s
+            if now - self._plausible_since_s < self.limits.settle_s:
+                return
+            self._note(f"reported position plausible for {self.limits.settle_s:g} s: commanding again")
+        with self._lock:
+            self._position_fault = ""
+            self._position_ned_m = position_ned_m
+            self._velocity_ned_mps = velocity_ned_mps if np.all(np.isfinite(velocity_ned_mps)) else np.zeros(3)
 
     def _update_link(self, now: float) -> None:
         """The link state machine: lost on missing heartbeats, commanding only in OFFBOARD / GUIDED."""
@@ -324,6 +442,11 @@ class MavlinkDrone:
         if desired is None:
             return
         (x, y, z), yaw, pitch = desired
+        if not (self.limits.contains(ned.world_from_ned_point(desired[0])) and math.isfinite(yaw) and math.isfinite(pitch)):
+            with self._lock:
+                self._desired = None
+            self._note(f"refused to send setpoint NED ({x:.1f}, {y:.1f}, {z:.1f}) m: outside the limits or not finite")
+            return
         boot_ms = int(now * 1000) & 0xFFFFFFFF
         mav = self._connection.mav
         mav.set_position_target_local_ned_send(
@@ -349,6 +472,6 @@ class MavlinkDrone:
             self._update_link(now)
             if now >= next_setpoint or self._fresh.is_set():
                 self._fresh.clear()
-                if self.link_state is not LinkState.LOST:
+                if not self.fault:
                     self._send(now)
                 next_setpoint = now + self._setpoint_period_s
