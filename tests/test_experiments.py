@@ -26,6 +26,26 @@ def test_cells_give_the_same_rows_on_a_process_pool_and_on_a_dask_cluster():
     assert summary[("enum-coverage", False)]["coverage_pct"] >= summary[("none", False)]["coverage_pct"], "the upper bound"
 
 
+def test_the_enumeration_bounds_bound_every_planner_on_every_view():
+    """enum-coverage covers at least as much as any planner, enum-cd has at most any planner's Chamfer
+    distance, from every view, with and without noise on the actor pose the planners are given.
+    From a start that noise puts inside R_safe every moving planner makes the same recovery move,
+    and only ``none`` (which stays inside) is left out: it breaks the constraint the bound keeps."""
+    rows = run_cells(planner_cells(Preset.QUICK, 6, seed=5), workers=2)
+    by_view: dict[tuple[int, bool], dict[str, dict]] = {}
+    for row in rows:
+        by_view.setdefault((row["view"], row["noise"]), {})[row["planner"]] = row
+    assert len(by_view) == 12
+    for (view, noise), planners in by_view.items():
+        if planners["enum-coverage"]["status"] == "RECOVERY":
+            assert len({(r["coverage_pct"], r["cd_mm"]) for name, r in planners.items() if name != "none"}) == 1
+            continue
+        best_coverage = max(r["coverage_pct"] for r in planners.values())
+        best_cd = min(r["cd_mm"] for r in planners.values())
+        assert planners["enum-coverage"]["coverage_pct"] >= best_coverage - 1e-9, (view, noise, planners)
+        assert planners["enum-cd"]["cd_mm"] <= best_cd + 1e-9, (view, noise, planners)
+
+
 def test_eval_correlation_writes_the_table_and_figures(tmp_path):
     result = invoke("eval", "correlation", "--views", "6", "--preset", "quick", "-o", str(tmp_path))
     assert result.exit_code == 0, result.output

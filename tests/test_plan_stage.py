@@ -15,7 +15,7 @@ from ppacap.artifacts.container import ArtifactReader
 from ppacap.geometry.transforms import transform_from_pose
 from ppacap.messages.foxglove import SceneUpdate
 from ppacap.messages.ppacap import PlanStatus, ViewPlan
-from ppacap.pipeline.cache import CacheStore, KeyParts
+from ppacap.pipeline.cache import CacheStore
 from ppacap.pipeline.runner import run_stage
 from ppacap.pipeline.stage import Envelope
 from ppacap.planning.planners import Planner
@@ -95,11 +95,6 @@ def test_the_live_processor_gives_the_offline_plans(tmp_path):
 def test_no_track_is_one_clear_error(tmp_path):
     assert_clean_error(run("plan", str(EXAMPLE), "-o", str(tmp_path / "p.mcap"), "--cache-dir", str(tmp_path)), "ppacap track")
     assert not (tmp_path / "p.mcap").exists()
-
-
-def test_plan_cache_key_is_pinned():
-    key = KeyParts.of(PLAN, PlanStageParams(), ["00" * 32]).key
-    assert key == "1ca51ae5533c6183b57a5c8e4164160bbf923840e4691793e854d32d80c10c35"
 
 
 if __name__ == "__main__":

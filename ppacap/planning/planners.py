@@ -43,9 +43,10 @@ class Planner(str, Enum):
     PPA_MESH = "ppa-mesh"
     """Local_VP on the patches triangulated from the current depth view of the actor."""
     ENUM_COVERAGE = "enum-coverage"
-    """Upper bound: the candidate view in reach with the best coverage of the true mesh."""
+    """Upper bound on the other planners: the view in reach with the best coverage of the true mesh
+    among shell candidates projected onto the feasible set and every other planner's end point, refined locally."""
     ENUM_CD = "enum-cd"
-    """Upper bound: the candidate view in reach with the lowest Chamfer distance to the true mesh."""
+    """The same bound on the Chamfer distance to the true mesh (lowest)."""
 
 
 class PlanParams(Params):
@@ -312,31 +313,71 @@ def enumeration_candidates(start: np.ndarray, params: PlanParams) -> np.ndarray:
     return np.concatenate([start[None], *(start + radius * directions for radius in shells)])
 
 
+REFINE_ROUNDS = 3
+"""Rounds of the enumerations' local pattern search (axis steps of T/4, T/8, T/16 on the true metric)."""
+
+
+def _realizable_end_points(
+    start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: _Bounds, camera: CameraSpec
+) -> list[np.ndarray]:
+    """Where every planner that needs no truth would go from here (each PPA objective), so the bound includes them."""
+    ends = []
+    for planner, spec in PLANNERS.items():
+        if ActorNeed.TRUTH in spec.needs or not spec.moves or (ActorNeed.OBSERVED in spec.needs and actor.observed is None):
+            continue
+        for objective in Objective if "objective" in spec.params else (params.objective,):
+            result = spec.plan(start, actor, params.model_copy(update={"planner": planner, "objective": objective}), bounds, camera)
+            ends.append(result.position_m)
+    return ends
+
+
 def _enumerate(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: _Bounds, camera: CameraSpec) -> PlanResult:
+    """The best view in reach on the true metric: the current view, the shell candidates moved onto
+    the feasible set (not dropped), every other planner's end point, and the ends of a local pattern
+    search on each metric (coverage, Chamfer distance), so either enumeration bounds the other too."""
     planner = params.planner
     look_at = actor.pose.look_at_m
     truth = actor.truth
     if truth is None:
         return _hold(planner, start, look_at, f"{planner.value} needs the ground-truth mesh")
-    candidates = [q for q in enumeration_candidates(start, params) if not bounds.violations(q)]
     rays = camera.rays_camera()
-    reference = truth.samples(params.cd_samples, params.seed) if planner is Planner.ENUM_CD else None
-    scores = []
-    for q in candidates:
-        points, _ = actor_points(camera, camera_pose(q, look_at), truth.vertices_m, truth.triangles, rays_camera=rays)
-        if reference is None:  # enum-coverage
-            scores.append(float((truth.prisms.counts(points) > 0).mean()))
-        else:
-            scores.append(-chamfer_mm(points, reference))
-    best = int(np.argmax(scores))
+    reference = truth.samples(params.cd_samples, params.seed)
+    seen: dict[bytes, tuple[float, float]] = {}
+
+    def metrics(q: np.ndarray) -> tuple[float, float]:
+        """(coverage, -Chamfer distance in mm) of the exact view from q: both larger-is-better."""
+        key = q.tobytes()
+        if key not in seen:
+            points, _ = actor_points(camera, camera_pose(q, look_at), truth.vertices_m, truth.triangles, rays_camera=rays)
+            seen[key] = (float((truth.prisms.counts(points) > 0).mean()), -chamfer_mm(points, reference))
+        return seen[key]
+
+    shells = [bounds.clamp(q) for q in enumeration_candidates(start, params)[1:]]
+    candidates = [q for q in [start, *shells, *_realizable_end_points(start, actor, params, bounds, camera)] if not bounds.violations(q)]
+    by_metric = (lambda q: metrics(q)[0], lambda q: metrics(q)[1])
+    ends = [_pattern_search(max(candidates, key=value), value, bounds, params.max_step_m) for value in by_metric]
+    own = 0 if planner is Planner.ENUM_COVERAGE else 1
+    q = max([*candidates, *ends], key=by_metric[own])
+    value_before, value = metrics(start)[own], metrics(q)[own]
     name = "coverage" if planner is Planner.ENUM_COVERAGE else "-chamfer-mm"
-    q = candidates[best]
-    reason = "current view is the best candidate" if best == 0 else f"best of {len(candidates)} candidates"
+    reason = "current view is the best candidate" if value == value_before else f"best of {len(seen)} views on the true mesh"
     return PlanResult(
         planner, PlanStatus.PLANNED, reason, q, look_at,
-        value_before=scores[0], value_after=scores[best], objective=name,
-        iterations=len(candidates), active=bounds.active(q),
+        value_before=value_before, value_after=value, objective=name,
+        iterations=len(seen), active=bounds.active(q),
     )  # fmt: skip
+
+
+def _pattern_search(q: np.ndarray, value: Callable[[np.ndarray], float], bounds: _Bounds, max_step_m: float) -> np.ndarray:
+    """Axis steps of T/4, T/8, T/16 (projected onto the feasible set) from q, each taken when it improves ``value``."""
+    best, best_value = q, value(q)
+    for round_index in range(REFINE_ROUNDS):
+        h = max_step_m / 2 ** (round_index + 2)
+        for axis in np.concatenate([np.eye(3), -np.eye(3)]):
+            trial = bounds.clamp(best + h * axis)
+            if not bounds.violations(trial) and value(trial) > best_value:
+                best, best_value = trial, value(trial)
+    return best
 
 
 PlanFunction = Callable[[np.ndarray, ActorModel, PlanParams, _Bounds, CameraSpec], PlanResult]
@@ -366,13 +407,16 @@ def _stay(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: _Bou
 
 
 _PPA = ("objective", "sub_step_m", "max_evaluations")
-_ENUM = ("enum_directions", "enum_shells", "camera_preset")
+_ENUM = ("enum_directions", "enum_shells", "camera_preset", *_PPA, "cd_samples", "seed")
+"""The enumerations score coverage and Chamfer distance alike and include the PPA planners' ends."""
 PLANNERS: dict[Planner, PlannerSpec] = {
     Planner.NONE: PlannerSpec(_stay, live=True, moves=False),
     Planner.GREEDY: PlannerSpec(_greedy, live=True),
     Planner.PPA_CUBOID: PlannerSpec(_local_vp, params=(*_PPA, "camera_preset"), live=True),
     Planner.PPA_MESH: PlannerSpec(_local_vp, frozenset({ActorNeed.OBSERVED}), params=(*_PPA, "mesh_stride", "camera_preset")),
-    Planner.ENUM_COVERAGE: PlannerSpec(_enumerate, frozenset({ActorNeed.TRUTH}), params=_ENUM),
-    Planner.ENUM_CD: PlannerSpec(_enumerate, frozenset({ActorNeed.TRUTH}), params=(*_ENUM, "cd_samples", "seed")),
+    Planner.ENUM_COVERAGE: PlannerSpec(_enumerate, frozenset({ActorNeed.TRUTH, ActorNeed.OBSERVED}), params=(*_ENUM, *_PPA)),
+    Planner.ENUM_CD: PlannerSpec(
+        _enumerate, frozenset({ActorNeed.TRUTH, ActorNeed.OBSERVED}), params=(*_ENUM, *_PPA, "cd_samples", "seed")
+    ),
 }
 """Every planner, by name: adding one is an enum member and an entry here."""

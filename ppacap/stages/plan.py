@@ -199,7 +199,7 @@ class PlanProcessor(FrameProcessor):
 
 PLAN = Stage(
     name="plan",
-    version=1,
+    version=2,
     summary="Plan the next camera view of every frame by maximizing PPA (or with a baseline planner).",
     params_model=PlanStageParams,
     factory=Framewise(PlanProcessor),
