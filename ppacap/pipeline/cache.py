@@ -5,26 +5,39 @@ are the sha256 digests of the input files' contents, in the order given. Nothing
 times, the machine) enters the key. An entry holds the output file and ``entry.json`` with the
 output's digest; a lookup that finds a missing, partial or altered entry deletes it and reports
 a miss, so a corrupt entry is never returned.
+
+Several processes may share one cache directory: each entry has a lock file (``fcntl.flock``),
+shared while an entry is verified and copied out, exclusive while it is replaced or removed, so
+no reader sees a half-replaced entry and no valid entry is taken for a corrupt one. Entries are
+built in a staging folder and renamed into place; a staging folder or ``.partial`` file whose
+writer is gone (no process holds its lock) is removed by the next run that comes across it.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import glob
 import hashlib
 import json
 import os
+import re
 import shutil
 import uuid
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import platformdirs
 
+from ppacap.artifacts import ArtifactError
 from ppacap.pipeline.stage import Params, Stage
 
 OUTPUT_NAME = "output.mcap"
 ENTRY_NAME = "entry.json"
 CACHE_ENV = "PPACAP_CACHE_DIR"
+PARTIAL_SUFFIX = ".partial"
 
 
 def canonical_json(value: Any) -> str:
@@ -39,6 +52,93 @@ def file_digest(path: str | os.PathLike[str]) -> str:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def _owner_name() -> str:
+    """``PID-RANDOM``: names a temporary file or folder after the process that writes it."""
+    return f"{os.getpid()}-{uuid.uuid4().hex}"
+
+
+_OWNER = re.compile(r"(?:^|\.)(\d+)-[0-9a-f]{32}(?:\.partial)?$")
+
+
+def _writer_gone(path: Path) -> bool:
+    """Whether the temporary ``path`` (named by ``_owner_name``) is abandoned: no process holds its
+    lock, and the process named in it is this one or no longer runs (so a writer that has created
+    the file but not yet locked it is left alone)."""
+    match = _OWNER.search(path.name)
+    if match is None:
+        return False
+    pid = int(match.group(1))
+    if pid != os.getpid():
+        try:
+            os.kill(pid, 0)
+            return False
+        except ProcessLookupError:
+            pass
+        except PermissionError:  # alive, another user's
+            return False
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
+    finally:
+        os.close(fd)
+
+
+def remove_stale_partials(output: Path) -> list[Path]:
+    """Remove the ``.partial`` files beside ``output`` whose writers are gone; return them."""
+    stale = [p for p in output.parent.glob(f".{glob.escape(output.name)}.*{PARTIAL_SUFFIX}") if _writer_gone(p)]
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
+
+
+@contextlib.contextmanager
+def partial_file(output: Path) -> Iterator[tuple[Path, BinaryIO]]:
+    """A new hidden ``.NAME.PID-RANDOM.partial`` beside ``output``, open for writing and locked while
+    the block runs; rename it onto ``output`` inside the block, or it is removed at the end."""
+    path = output.with_name(f".{output.name}.{_owner_name()}{PARTIAL_SUFFIX}")
+    try:
+        stream = open(path, "xb")  # noqa: SIM115 (closed below, after the rename or the removal)
+    except OSError as exc:
+        raise ArtifactError(f"{output}: cannot write: {exc.strerror}") from None
+    try:
+        fcntl.flock(stream.fileno(), fcntl.LOCK_EX)
+        yield path, stream
+    finally:
+        path.unlink(missing_ok=True)
+        stream.close()
+
+
+@contextlib.contextmanager
+def _locked(path: Path, mode: int) -> Iterator[None]:
+    """Hold an flock (``fcntl.LOCK_SH`` or ``LOCK_EX``) on ``path``, created if needed, for the block."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, mode)
+        yield
+    finally:
+        os.close(fd)
+
+
+@dataclass(frozen=True)
+class StoredWarning:
+    """A warning of the run that made a cache entry, kept so a cached rerun repeats it.
+
+    ``input`` is the index of the input file it is about (rendered with that input's current path)."""
+
+    text: str
+    input: int | None = None
+
+    def render(self, input_paths: list[str]) -> str:
+        return self.text if self.input is None else f"{input_paths[self.input]}: {self.text}"
 
 
 @dataclass(frozen=True)
@@ -70,14 +170,15 @@ def default_cache_dir() -> Path:
 
 @dataclass(frozen=True)
 class CachedOutput:
-    """A verified cache entry's output file and its sha256."""
+    """A verified cache entry's output file, its sha256, and the warnings of the run that made it."""
 
     path: Path
     sha256: str
+    warnings: tuple[StoredWarning, ...] = ()
 
 
 class CacheStore:
-    """Content-verified stage outputs under ``root/entries/<key[:2]>/<key>/``."""
+    """Content-verified stage outputs under ``root/entries/<key[:2]>/<key>/``, safe to share between processes."""
 
     def __init__(self, root: str | os.PathLike[str] | None = None) -> None:
         self.root = Path(root) if root is not None else default_cache_dir()
@@ -85,42 +186,86 @@ class CacheStore:
     def _entry_dir(self, key: str) -> Path:
         return self.root / "entries" / key[:2] / key
 
-    def lookup(self, key: str) -> tuple[CachedOutput | None, str | None]:
-        """(output, None) on a verified hit; (None, why) when a damaged entry was removed."""
+    def _lock_path(self, key: str) -> Path:
+        return self.root / "locks" / key[:2] / f"{key}.lock"
+
+    def _verify(self, key: str) -> tuple[CachedOutput | None, str | None]:
+        """(output, None) for a sound entry, (None, None) for none, (None, problem) for a damaged one."""
         entry = self._entry_dir(key)
         if not entry.exists():
             return None, None
-        problem = None
         try:
             meta = json.loads((entry / ENTRY_NAME).read_text())
             output = entry / OUTPUT_NAME
             if meta.get("key") != key:
-                problem = "entry belongs to another key"
-            elif output.stat().st_size != meta["output_size"]:
-                problem = "output size differs from the entry"
-            elif file_digest(output) != meta["output_sha256"]:
-                problem = "output digest differs from the entry"
+                return None, "entry belongs to another key"
+            if output.stat().st_size != meta["output_size"]:
+                return None, "output size differs from the entry"
+            if file_digest(output) != meta["output_sha256"]:
+                return None, "output digest differs from the entry"
+            warnings = tuple(StoredWarning(w["text"], w.get("input")) for w in meta.get("warnings", ()))
         except (OSError, ValueError, KeyError, TypeError) as exc:
-            problem = f"unreadable entry ({type(exc).__name__})"
-        if problem is None:
-            return CachedOutput(entry / OUTPUT_NAME, meta["output_sha256"]), None
-        shutil.rmtree(entry, ignore_errors=True)
-        return None, f"corrupt cache entry removed: {problem}"
+            return None, f"unreadable entry ({type(exc).__name__})"
+        return CachedOutput(output, meta["output_sha256"], warnings), None
 
-    def store(self, parts: KeyParts, produced: Path) -> Path:
-        """Move a produced output into the cache atomically; return its cached path."""
+    @contextlib.contextmanager
+    def lookup(self, key: str) -> Iterator[tuple[CachedOutput | None, str | None]]:
+        """(output, None) on a verified hit; (None, why) when a damaged entry was removed; (None, None)
+        on a miss. The entry cannot be replaced while the block runs, so copy the output out inside it."""
+        lock = self._lock_path(key)
+        with _locked(lock, fcntl.LOCK_SH):
+            cached, problem = self._verify(key)
+            if problem is None:
+                yield cached, None
+                return
+        with _locked(lock, fcntl.LOCK_EX):
+            cached, problem = self._verify(key)  # looked at again: another process may have replaced it
+            if problem is not None:
+                self._discard(self._entry_dir(key))
+                yield None, f"corrupt cache entry removed: {problem}"
+            else:
+                yield cached, None
+
+    def store(self, parts: KeyParts, produced: Path, *, warnings: Sequence[StoredWarning] = ()) -> None:
+        """Copy a produced output into the cache with its warnings; the entry appears whole or not at all."""
         key = parts.key
-        final = self._entry_dir(key)
-        staging = self.root / "tmp" / uuid.uuid4().hex
-        staging.mkdir(parents=True)
-        output = staging / OUTPUT_NAME
-        shutil.move(produced, output)
-        meta = {**parts.as_json(), "key": key, "output_sha256": file_digest(output), "output_size": output.stat().st_size}
-        (staging / ENTRY_NAME).write_text(json.dumps(meta, indent=2, sort_keys=True))
-        final.parent.mkdir(parents=True, exist_ok=True)
-        shutil.rmtree(final, ignore_errors=True)
-        os.replace(staging, final)
-        return final / OUTPUT_NAME
+        tmp = self.root / "tmp"
+        tmp.mkdir(parents=True, exist_ok=True)
+        for abandoned in [p for p in tmp.iterdir() if _writer_gone(p)]:
+            shutil.rmtree(abandoned, ignore_errors=True)
+        staging = tmp / _owner_name()
+        staging.mkdir()
+        fd = os.open(staging, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            output = staging / OUTPUT_NAME
+            shutil.copyfile(produced, output)
+            stored = [{"text": w.text, "input": w.input} for w in warnings]
+            meta = {
+                **parts.as_json(),
+                "key": key,
+                "output_sha256": file_digest(output),
+                "output_size": output.stat().st_size,
+                "warnings": stored,
+            }
+            (staging / ENTRY_NAME).write_text(json.dumps(meta, indent=2, sort_keys=True))
+            final = self._entry_dir(key)
+            final.parent.mkdir(parents=True, exist_ok=True)
+            with _locked(self._lock_path(key), fcntl.LOCK_EX):
+                self._discard(final)
+                os.rename(staging, final)
+        finally:
+            os.close(fd)
+            shutil.rmtree(staging, ignore_errors=True)
+
+    def _discard(self, entry: Path) -> None:
+        """Remove an entry (under its exclusive lock): renamed away first, so a kill mid-delete leaves
+        no half entry behind, only an abandoned folder in ``tmp`` that the next store removes."""
+        old = self.root / "tmp" / _owner_name()
+        old.parent.mkdir(parents=True, exist_ok=True)
+        with contextlib.suppress(FileNotFoundError):
+            os.rename(entry, old)
+        shutil.rmtree(old, ignore_errors=True)
 
     def _run_record_path(self, output: Path) -> Path:
         name = hashlib.sha256(str(output.resolve()).encode()).hexdigest()

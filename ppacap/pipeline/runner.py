@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import uuid
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -14,7 +13,7 @@ from pathlib import Path
 from ppacap.artifacts import ArtifactError
 from ppacap.artifacts.container import RecordingWriter, merged, open_readers
 from ppacap.errors import PpacapError
-from ppacap.pipeline.cache import CacheStore, KeyParts, explain_change, file_digest
+from ppacap.pipeline.cache import CacheStore, KeyParts, StoredWarning, explain_change, file_digest, partial_file, remove_stale_partials
 from ppacap.pipeline.stage import Envelope, Params, Stage
 
 ProgressCallback = Callable[[int, int], None]
@@ -58,9 +57,10 @@ class RunOutcome:
 
 
 def _replace_from(source: Path, output: Path) -> None:
-    tmp = output.with_name(f".{output.name}.{uuid.uuid4().hex}.partial")
-    shutil.copyfile(source, tmp)
-    os.replace(tmp, output)
+    with partial_file(output) as (tmp, stream), open(source, "rb") as handle:
+        shutil.copyfileobj(handle, stream)
+        stream.flush()
+        os.replace(tmp, output)
 
 
 def run_stage(
@@ -91,28 +91,28 @@ def run_stage(
     path_names = [str(p) for p in input_paths]
     change = explain_change(cache.last_run(output), parts, path_names)
 
+    output.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_partials(output)
     if policy is CachePolicy.USE:
-        cached, note = cache.lookup(key)
-        if cached is not None:
-            cache.record_run(output, parts, path_names)
-            if output.exists() and file_digest(output) == cached.sha256:
-                return RunOutcome(stage.name, output, RunStatus.UP_TO_DATE, "up to date", key)
-            why = "output missing" if not output.exists() else f"{change}; matching result was cached"
-            output.parent.mkdir(parents=True, exist_ok=True)
-            _replace_from(cached.path, output)
-            return RunOutcome(stage.name, output, RunStatus.RESTORED, why, key)
+        with cache.lookup(key) as (cached, note):
+            if cached is not None:
+                cache.record_run(output, parts, path_names)
+                warnings = [w.render(path_names) for w in cached.warnings]
+                if output.exists() and file_digest(output) == cached.sha256:
+                    return RunOutcome(stage.name, output, RunStatus.UP_TO_DATE, "up to date", key, warnings=warnings)
+                why = "output missing" if not output.exists() else f"{change}; matching result was cached"
+                _replace_from(cached.path, output)
+                return RunOutcome(stage.name, output, RunStatus.RESTORED, why, key, warnings=warnings)
         reason = f"{note}; {change}" if note else change
     else:
         reason = "forced"
 
-    output.parent.mkdir(parents=True, exist_ok=True)
-    partial = output.with_name(f".{output.name}.{uuid.uuid4().hex}.partial")
     outcome = RunOutcome(stage.name, output, RunStatus.RAN, reason, key)
     seen: Counter[str] = Counter()
     total_bytes = sum(r.report.size_bytes for r in readers)
-    try:
+    with partial_file(output) as (partial, stream):
         processor = stage.processor(params)
-        with RecordingWriter(partial) as writer:
+        with RecordingWriter(stream) as writer:
 
             def emit(envelopes) -> None:
                 for envelope in envelopes:
@@ -132,24 +132,25 @@ def run_stage(
                 if on_progress is not None and count % 64 == 0:
                     on_progress(sum(r.position for r in readers), total_bytes)
             emit(processor.finish())
-            outcome.warnings.extend(getattr(processor, "warnings", ()))
             outcome.messages_out = writer.message_count
+        stream.flush()
         missing = [topic for topic in stage.required_topics if not seen[topic]]
         if missing:
             names = ", ".join(path_names)
             raise ArtifactError(f"stage {stage.name}: no messages on {', '.join(missing)} in {names}")
         outcome.messages_in = sum(seen.values())
-        for reader in readers:
+        stored = [StoredWarning(w) for w in getattr(processor, "warnings", ())]
+        for index, reader in enumerate(readers):
             report = reader.report
             if report.truncated:
-                outcome.warnings.append(
-                    f"{report.path}: truncated at byte {report.truncated_at}; used the {report.messages} messages before it"
+                stored.append(
+                    StoredWarning(f"truncated at byte {report.truncated_at}; used the {report.messages} messages before it", index)
                 )
-            outcome.warnings.extend(f"{report.path}: skipped {chunk}" for chunk in report.skipped_chunks)
-        _replace_from(cache.store(parts, partial), output)
+            stored.extend(StoredWarning(f"skipped {chunk}", index) for chunk in report.skipped_chunks)
+        outcome.warnings = [w.render(path_names) for w in stored]
+        cache.store(parts, partial, warnings=stored)
+        os.replace(partial, output)
         cache.record_run(output, parts, path_names)
-    finally:
-        partial.unlink(missing_ok=True)
     if on_progress is not None:
         on_progress(total_bytes, total_bytes)
     return outcome
