@@ -30,10 +30,17 @@ def ensure_libusb() -> None:
 
 @functools.cache
 def open3d() -> ModuleType:
-    """The open3d module (imported on first use: it takes about a second)."""
+    """The open3d module (imported on first use: it takes about a second), limited to one thread.
+
+    open3d parallelises with oneAPI TBB, whose reductions (the normal equations of colored ICP)
+    sum in an order that depends on thread scheduling: poses then differ by about 1e-15 from one
+    run to the next, and so do the bytes of every output, and the cache keys downstream. One
+    thread makes them repeat exactly (``tests/test_reconstruct_determinism.py``).
+    """
     ensure_libusb()
     import open3d as o3d
 
+    o3d.utility.set_max_threads(1)
     return o3d
 
 
