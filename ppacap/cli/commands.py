@@ -24,7 +24,7 @@ from ppacap.errors import PpacapError
 from ppacap.evaluation.experiments import CorrelationParams, PlannersParams
 from ppacap.evaluation.scoring import FlightEvalParams, TrackingEvalParams
 from ppacap.pipeline.cache import CacheStore
-from ppacap.pipeline.graph import load_pipeline, run_pipeline
+from ppacap.pipeline.graph import OutputScope, load_pipeline, run_pipeline
 from ppacap.pipeline.runner import CachePolicy, RunOutcome, run_stage
 from ppacap.pipeline.stage import Stage
 from ppacap.stages import STAGES
@@ -192,9 +192,15 @@ def run(
     pipeline: Annotated[Path, typer.Argument(help="Pipeline file, e.g. stages/example.toml.")],
     force: Force = False,
     cache_dir: CacheDir = None,
+    output_scope: Annotated[
+        OutputScope,
+        typer.Option(
+            help="workdir: outputs only inside the pipeline's workdir (given relative to the file); anywhere: absolute paths too."
+        ),
+    ] = OutputScope.WORKDIR,
 ) -> None:
     """Run a declared pipeline of stages, skipping the ones whose cached result is up to date."""
-    loaded = load_pipeline(pipeline, stages=STAGES)
+    loaded = load_pipeline(pipeline, stages=STAGES, outputs=output_scope)
     progress_stack = contextlib.ExitStack()
 
     def on_start(node):

@@ -11,6 +11,10 @@ Format (paths relative to ``workdir``, itself relative to the pipeline file)::
 
 A stage depends on every stage whose output it names among its inputs; stages run in
 dependency order and each is skipped when its cached result is up to date.
+
+A pipeline file may come from anyone, so by default (``OutputScope.WORKDIR``) ``workdir`` must be
+a relative path and every output must lie inside it (``..`` and symlinks resolved);
+``OutputScope.ANYWHERE`` (``ppacap run --output-scope anywhere``) lifts both.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from enum import Enum
 from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
 
@@ -29,6 +34,18 @@ from ppacap.pipeline.runner import CachePolicy, ProgressCallback, RunOutcome, ru
 from ppacap.pipeline.stage import Params, Stage
 
 _KEYS = {"stage", "inputs", "output", "params"}
+
+
+_ALLOW = "ppacap run --output-scope anywhere allows it"
+
+
+class OutputScope(str, Enum):
+    """Where a pipeline may write its outputs."""
+
+    WORKDIR = "workdir"
+    """Only inside its workdir, which must be given relative to the pipeline file."""
+    ANYWHERE = "anywhere"
+    """Wherever its paths say, absolute ones included."""
 
 
 @dataclass(frozen=True)
@@ -51,9 +68,9 @@ def _validation_message(exc: ValidationError) -> str:
     return "; ".join(f"{'.'.join(str(p) for p in err['loc']) or 'params'}: {err['msg']}" for err in exc.errors())
 
 
-def load_pipeline(path: str | Path, *, stages: Mapping[str, Stage]) -> Pipeline:
+def load_pipeline(path: str | Path, *, stages: Mapping[str, Stage], outputs: OutputScope = OutputScope.WORKDIR) -> Pipeline:
     """Parse and check a pipeline file against the known ``stages`` (by name): stage names, params,
-    paths and the dependency graph."""
+    paths (outputs within ``outputs``) and the dependency graph."""
     path = Path(path)
     try:
         document = tomllib.loads(path.read_text())
@@ -61,7 +78,12 @@ def load_pipeline(path: str | Path, *, stages: Mapping[str, Stage]) -> Pipeline:
         raise PpacapError(f"{path}: no such pipeline file") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise PpacapError(f"{path}: not valid TOML: {exc}") from None
-    workdir = (path.parent / document.get("workdir", ".")).resolve()
+    declared_workdir = document.get("workdir", ".")
+    if not isinstance(declared_workdir, str):
+        raise PpacapError(f"{path}: workdir must be a path")
+    if outputs is OutputScope.WORKDIR and Path(declared_workdir).is_absolute():
+        raise PpacapError(f"{path}: workdir {declared_workdir!r} is absolute: give it relative to the pipeline file ({_ALLOW})")
+    workdir = (path.parent / declared_workdir).resolve()
     declared = document.get("stages")
     if not isinstance(declared, dict) or not declared:
         raise PpacapError(f"{path}: no [stages.NAME] tables")
@@ -85,6 +107,8 @@ def load_pipeline(path: str | Path, *, stages: Mapping[str, Stage]) -> Pipeline:
             raise PpacapError(f"{where}: inputs must be a non-empty list of paths")
         if not isinstance(table.get("output"), str):
             raise PpacapError(f"{where}: output must be a path")
+        if outputs is OutputScope.WORKDIR and not (workdir / table["output"]).resolve().is_relative_to(workdir):
+            raise PpacapError(f"{where}: output {table['output']!r} lies outside the workdir {workdir} ({_ALLOW})")
         nodes[name] = PipelineNode(
             name=name,
             stage=stage,
