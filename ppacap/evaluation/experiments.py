@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
-from pydantic import Field, NonNegativeInt
+from pydantic import Field, NonNegativeInt, field_validator
 
 from ppacap.evaluation.scoring import check_body_names
 from ppacap.geometry.camera import CameraPreset
@@ -239,7 +240,29 @@ class PlannersParams(Params):
     seeds: list[NonNegativeInt] = Field([0], description="Seeds of the views and the actor-pose noise (repeat for a sweep).")
     bodies: list[str] = Field(["average"], description="Body shapes: average, tall-male, short-female (repeat for a sweep).")
     workers: int = Field(2, ge=1, description="Local worker processes.")
-    scheduler: str | None = Field(None, description="Run the cells on this Dask cluster (tcp://HOST:PORT) instead.")
+    scheduler: str | None = Field(
+        None,
+        description="Run the cells on this Dask cluster (tcp://HOST:PORT or tls://HOST:PORT) instead; "
+        "it must be a trusted cluster: Dask unpickles what it receives, so a scheduler can run any code here.",
+    )
+
+    @field_validator("scheduler")
+    @classmethod
+    def _scheduler_address(cls, value: str | None) -> str | None:
+        return None if value is None else check_scheduler_address(value)
+
+
+_SCHEDULER = re.compile(r"(tcp|tls)://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):(\d{1,5})")
+
+
+def check_scheduler_address(address: str) -> str:
+    """The Dask scheduler address, if it has the form tcp://HOST:PORT or tls://HOST:PORT (IPv6 in brackets).
+
+    Only the form is checked: whether the cluster can be trusted is the user's call (docs/evaluation.md)."""
+    match = _SCHEDULER.fullmatch(address)
+    if match is None or not 0 < int(match.group(3)) < 65536:
+        raise ValueError(f"scheduler address {address!r} is not tcp://HOST:PORT or tls://HOST:PORT")
+    return address
 
 
 def sweep_cells(params: PlannersParams) -> list[PlannerCell]:
