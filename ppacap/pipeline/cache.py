@@ -91,12 +91,11 @@ def _writer_gone(path: Path) -> bool:
         os.close(fd)
 
 
-def remove_stale_partials(output: Path) -> list[Path]:
-    """Remove the ``.partial`` files beside ``output`` whose writers are gone; return them."""
-    stale = [p for p in output.parent.glob(f".{glob.escape(output.name)}.*{PARTIAL_SUFFIX}") if _writer_gone(p)]
-    for path in stale:
-        path.unlink(missing_ok=True)
-    return stale
+def remove_stale_partials(output: Path) -> None:
+    """Remove the ``.partial`` files beside ``output`` whose writers are gone."""
+    for path in output.parent.glob(f".{glob.escape(output.name)}.*{PARTIAL_SUFFIX}"):
+        if _writer_gone(path):
+            path.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager

@@ -76,7 +76,8 @@ def run_stage(
     """Run ``stage`` over the inputs (merged by log time) into ``output``, reusing the cache.
 
     The output is written to a temporary file and renamed into place only when complete, so an
-    interrupted run never leaves a partial output behind. Inputs are never modified.
+    interrupted run never leaves a partial output behind; such a run's temporary file is removed by
+    the next run of the same output. Inputs are never modified.
     """
     cache = cache if cache is not None else CacheStore()
     input_paths = [Path(p) for p in inputs]
