@@ -44,7 +44,7 @@ def test_frames_are_grouped_by_stamp_the_last_flushed_then_the_end_hook():
     out += stream.finish()
     assert recorder.calls == [(1, ("/a", "/b")), (2, ("/a",)), (3, ("/a", "/b")), "end"]
     assert [(e.topic, e.stamp_ns) for e in out] == [("/n", 1), ("/n", 2), ("/n", 3), ("/end", 99)]
-    assert stream.warnings is recorder.warnings
+    assert stream.warnings == recorder.warnings
 
 
 def test_the_end_hook_defaults_to_nothing_and_an_empty_input_makes_no_frame():

@@ -18,6 +18,7 @@ from __future__ import annotations
 import heapq
 import io
 import os
+import stat
 import struct
 import zlib
 from collections.abc import Callable, Iterable, Iterator
@@ -54,8 +55,15 @@ from ppacap.messages import Message
 
 MAGIC = b"\x89MCAP0\r\n"
 PROFILE = "ppacap"
-MAX_CHUNK_BYTES = 1 << 30
-"""Largest uncompressed chunk the reader accepts; a larger declared size is taken as corruption."""
+MAX_CHUNK_BYTES = 512 << 20
+"""Largest uncompressed chunk the reader accepts (room for a 16384 x 16384 8-bit image as base64
+JSON); a larger declared size is taken as corruption and the chunk is skipped undecompressed."""
+MIN_CHUNK_RECORDS = 100_000
+RECORDS_PER_COMPRESSED_BYTE = 16
+"""A chunk may hold at most max(MIN_CHUNK_RECORDS, 16 x its compressed size) records. Real data
+compresses to well over a byte per record; a decompression bomb of tiny records (tens of
+millions from a few kilobytes) is skipped after that many instead of costing minutes and
+gigabytes."""
 
 _RECORD_HEADER = struct.Struct("<BQ")
 _PARSE_ERRORS = (McapError, struct.error, UnicodeDecodeError, ValueError, KeyError, EOFError)
@@ -361,6 +369,36 @@ def _indexed_chunk_offsets(handle: BinaryIO, size: int) -> list[int]:
     return sorted(offsets)
 
 
+def _declared_spans(handle: BinaryIO, size: int) -> list[tuple[int, int]]:
+    """(start, end) log times of every chunk and unchunked message in file order, as their records
+    declare them; read from the record headers alone (nothing decompressed), up to the first damage."""
+    spans = []
+    pos = len(MAGIC)
+    while pos + _RECORD_HEADER.size <= size:
+        handle.seek(pos)
+        opcode, length = _RECORD_HEADER.unpack(handle.read(_RECORD_HEADER.size))
+        if length > size - pos - _RECORD_HEADER.size or opcode in (Opcode.DATA_END, Opcode.FOOTER):
+            break
+        if opcode == Opcode.CHUNK and length >= 16:
+            spans.append(struct.unpack("<QQ", handle.read(16)))
+        elif opcode == Opcode.MESSAGE and length >= 14:
+            (log_time,) = struct.unpack_from("<Q", handle.read(14), 6)
+            spans.append((log_time, log_time))
+        pos += _RECORD_HEADER.size + length
+    handle.seek(len(MAGIC))
+    return spans
+
+
+def _in_time_order(spans: list[tuple[int, int]]) -> bool:
+    """Whether each span starts no earlier than every span before it ends."""
+    latest = -1
+    for start, end in spans:
+        if start < latest:
+            return False
+        latest = max(latest, end)
+    return True
+
+
 class ArtifactReader:
     """Linear, damage-tolerant reader of one MCAP file.
 
@@ -372,13 +410,16 @@ class ArtifactReader:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
         try:
-            size = self.path.stat().st_size
+            status = self.path.stat()
+            if stat.S_ISDIR(status.st_mode):
+                raise ArtifactError(f"{self.path}: is a directory, not an MCAP file")
+            if not stat.S_ISREG(status.st_mode):  # a FIFO, socket or device: opening it could block forever
+                raise ArtifactError(f"{self.path}: not a regular file (a pipe or device cannot be read as MCAP)")
+            size = status.st_size
             with open(self.path, "rb") as handle:
                 head = handle.read(len(MAGIC))
         except FileNotFoundError:
             raise ArtifactError(f"{self.path}: no such file") from None
-        except IsADirectoryError:
-            raise ArtifactError(f"{self.path}: is a directory, not an MCAP file") from None
         except OSError as exc:
             raise ArtifactError(f"{self.path}: cannot read: {exc.strerror}") from None
         if not MAGIC.startswith(head):
@@ -390,7 +431,13 @@ class ArtifactReader:
         return self.messages()
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
-        """Messages of the file, optionally only those on ``topics``."""
+        """Messages of the file in log-time order, optionally only those on ``topics``.
+
+        A file whose chunks (or unchunked messages) are in time order, as ppacap writes them, is
+        read in one linear pass. One whose chunks overlap or run backwards in time is read twice:
+        once to learn every chunk's true time span (and the schemas and channels), then chunk by
+        chunk in time order, merged, so a stage that needs time order loses nothing.
+        """
         wanted = None if topics is None else set(topics)
         report = self.report
         report.messages = report.chunks = 0
@@ -399,67 +446,134 @@ class ArtifactReader:
         report.problems.clear()
         schemas: dict[int, Schema] = {}
         channels: dict[int, Channel] = {}
-        size = report.size_bytes
         with open(self.path, "rb") as handle:
             if handle.read(len(MAGIC)) != MAGIC:
                 report.truncated_at = 0
                 return
-            pos = len(MAGIC)
-            indexed: list[int] | None = None
-            while True:
-                self.position = pos
-                header = handle.read(_RECORD_HEADER.size)
-                opcode, length = _RECORD_HEADER.unpack(header) if len(header) == _RECORD_HEADER.size else (0, size)
-                if length > size - pos - _RECORD_HEADER.size:
-                    # A cut file, or a damaged length field: a file whose footer survived says
-                    # where its chunks are, so reading resumes at the next one.
-                    indexed = _indexed_chunk_offsets(handle, size) if indexed is None else indexed
-                    following = [offset for offset in indexed if offset > pos]
-                    if not following:
-                        report.truncated_at = pos
-                        break
-                    report.problems.append(
-                        f"record at byte {pos} has an impossible length; resumed at the indexed chunk at byte {following[0]}"
-                    )
-                    pos = following[0]
-                    handle.seek(pos)
-                    continue
-                content = handle.read(length)
-                record_pos, pos = pos, pos + _RECORD_HEADER.size + length
-                if opcode in (Opcode.DATA_END, Opcode.FOOTER):
-                    report.complete = True
+            if _in_time_order(_declared_spans(handle, report.size_bytes)):
+                yield from self._linear(handle, schemas, channels, wanted)
+            else:
+                yield from self._time_ordered(handle, schemas, channels, wanted)
+        self.position = report.size_bytes
+
+    def _linear(
+        self, handle: BinaryIO, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
+    ) -> Iterator[RawMessage]:
+        latest_ns = -1
+        for record_pos, batch in self._walk(handle, schemas, channels, wanted):
+            if batch and batch[0].log_time_ns < latest_ns:  # the chunk's declared times were wrong
+                self.report.problems.append(
+                    f"messages at byte {record_pos} go back in time ({batch[0].log_time_ns} ns after {latest_ns} ns) "
+                    "although the chunk times say otherwise: read in file order"
+                )
+            latest_ns = max(latest_ns, batch[-1].log_time_ns) if batch else latest_ns
+            yield from batch
+
+    def _time_ordered(
+        self, handle: BinaryIO, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
+    ) -> Iterator[RawMessage]:
+        spans = sorted(
+            (batch[0].log_time_ns, batch[-1].log_time_ns, record_pos)
+            for record_pos, batch in self._walk(handle, schemas, channels, wanted)
+            if batch
+        )
+        pending: list[tuple[int, int, RawMessage]] = []
+        order = 0
+        for index, (_, _, record_pos) in enumerate(spans):
+            self.position = record_pos
+            for message in self._read_unit(handle, record_pos, schemas, channels, wanted):
+                heapq.heappush(pending, (message.log_time_ns, order, message))
+                order += 1
+            next_start_ns = spans[index + 1][0] if index + 1 < len(spans) else None
+            while pending and (next_start_ns is None or pending[0][0] < next_start_ns):
+                yield heapq.heappop(pending)[2]
+
+    def _read_unit(
+        self, handle: BinaryIO, record_pos: int, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
+    ) -> list[RawMessage]:
+        """The messages of the chunk or message record at ``record_pos``, read once already by ``_walk``."""
+        handle.seek(record_pos)
+        opcode, length = _RECORD_HEADER.unpack(handle.read(_RECORD_HEADER.size))
+        content = handle.read(length)
+        if opcode == Opcode.CHUNK:
+            return self._chunk_messages(content, schemas, channels, wanted)
+        message = self._record(opcode, content, schemas, channels, wanted)
+        return [message] if message is not None else []
+
+    def _chunk_messages(
+        self, content: bytes, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
+    ) -> list[RawMessage]:
+        """A chunk record's messages sorted by log time; raises _Corrupt (or a parse error) when damaged."""
+        chunk = _parse(Chunk.read, content)
+        data = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
+        if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+            raise _Corrupt("CRC mismatch")
+        max_records = max(MIN_CHUNK_RECORDS, RECORDS_PER_COMPRESSED_BYTE * len(chunk.data))
+        batch = list(self._chunk_records(data, schemas, channels, wanted, max_records=max_records))
+        batch.sort(key=lambda m: m.log_time_ns)
+        return batch
+
+    def _walk(
+        self, handle: BinaryIO, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
+    ) -> Iterator[tuple[int, list[RawMessage]]]:
+        """(byte offset, messages) of every chunk and unchunked message in file order, damage reported and skipped."""
+        report = self.report
+        size = report.size_bytes
+        handle.seek(len(MAGIC))
+        pos = len(MAGIC)
+        indexed: list[int] | None = None
+        while True:
+            self.position = pos
+            header = handle.read(_RECORD_HEADER.size)
+            opcode, length = _RECORD_HEADER.unpack(header) if len(header) == _RECORD_HEADER.size else (0, size)
+            if length > size - pos - _RECORD_HEADER.size:
+                # A cut file, or a damaged length field: a file whose footer survived says
+                # where its chunks are, so reading resumes at the next one.
+                indexed = _indexed_chunk_offsets(handle, size) if indexed is None else indexed
+                following = [offset for offset in indexed if offset > pos]
+                if not following:
+                    report.truncated_at = pos
                     break
-                if opcode == Opcode.CHUNK:
-                    report.chunks += 1
-                    try:
-                        chunk = _parse(Chunk.read, content)
-                        data = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
-                        if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
-                            raise _Corrupt("CRC mismatch")
-                        batch = list(self._chunk_records(data, schemas, channels, wanted))
-                    except (_Corrupt, *_PARSE_ERRORS) as exc:
-                        report.skipped_chunks.append(f"chunk at byte {record_pos}: {exc}")
-                        continue
-                    batch.sort(key=lambda m: m.log_time_ns)
-                    report.messages += len(batch)
-                    yield from batch
-                    continue
+                report.problems.append(
+                    f"record at byte {pos} has an impossible length; resumed at the indexed chunk at byte {following[0]}"
+                )
+                pos = following[0]
+                handle.seek(pos)
+                continue
+            content = handle.read(length)
+            record_pos, pos = pos, pos + _RECORD_HEADER.size + length
+            if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+                report.complete = True
+                break
+            if opcode == Opcode.CHUNK:
+                report.chunks += 1
                 try:
-                    message = self._record(opcode, content, schemas, channels, wanted)
-                except _PARSE_ERRORS as exc:
-                    report.problems.append(f"record at byte {record_pos} (opcode {opcode:#x}): {exc}")
+                    batch = self._chunk_messages(content, schemas, channels, wanted)
+                except (_Corrupt, *_PARSE_ERRORS) as exc:
+                    report.skipped_chunks.append(f"chunk at byte {record_pos}: {exc}")
                     continue
-                if message is not None:
-                    report.messages += 1
-                    yield message
-        self.position = size
+                report.messages += len(batch)
+                yield record_pos, batch
+                continue
+            try:
+                message = self._record(opcode, content, schemas, channels, wanted)
+            except _PARSE_ERRORS as exc:
+                report.problems.append(f"record at byte {record_pos} (opcode {opcode:#x}): {exc}")
+                continue
+            if message is not None:
+                report.messages += 1
+                yield record_pos, [message]
 
     def _chunk_records(
-        self, data: bytes, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
+        self, data: bytes, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None, *, max_records: int
     ) -> Iterator[RawMessage]:
         view = memoryview(data)
         pos, end = 0, len(data)
+        records = 0
         while pos < end:
+            records += 1
+            if records > max_records:
+                raise _Corrupt(f"more than {max_records} records in {len(data)} bytes: a decompression bomb, not data")
             if end - pos < _RECORD_HEADER.size:
                 raise _Corrupt("record header cut inside chunk")
             opcode, length = _RECORD_HEADER.unpack_from(view, pos)

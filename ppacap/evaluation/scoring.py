@@ -23,7 +23,7 @@ from ppacap.geometry.camera import intrinsics
 from ppacap.geometry.metrics import PrismIndex, chamfer_parts_mm, surface_samples
 from ppacap.geometry.pointcloud import backproject
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCloud, RawImage
-from ppacap.messages.images import decode_depth, decode_mask
+from ppacap.messages.images import decode_depth_and_mask
 from ppacap.messages.pointcloud import decode_cloud
 from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, DroneState
 from ppacap.pipeline.frames import FrameGrouper, world_from_camera
@@ -124,12 +124,17 @@ def score_frames(
         index += 1
         if (index - 1) % every_n:
             return
-        k = intrinsics(calibration)
-        points = backproject(np.nan_to_num(decode_depth(depth)), k, pose, mask=decode_mask(mask))
+        try:
+            depth_m, mask_px = decode_depth_and_mask(depth, mask)
+        except PpacapError as exc:
+            raise PpacapError(f"{flight}: frame at {frame.stamp_ns} ns: {exc}") from None
+        points = backproject(np.nan_to_num(depth_m), intrinsics(calibration), pose, mask=mask_px)
         scores.append(scorer.score("frame", frame.stamp_ns, points))
 
     for raw in reader.messages(wanted):
         done = grouper.add(Envelope.from_raw(raw))
+        if grouper.skipped:  # a score over frames with a message left out would silently score less
+            raise PpacapError(f"{flight}: {grouper.skipped[0]}")
         if done is not None:
             score(done)
             if on_progress is not None:

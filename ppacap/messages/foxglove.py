@@ -6,13 +6,25 @@ Every field Foxglove requires has a default here, so a message always serializes
 
 from __future__ import annotations
 
+import math
 from enum import IntEnum
+from typing import Self
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from ppacap.messages.base import Base64Bytes, Message, Struct
 
 NS_PER_S = 1_000_000_000
+MAX_IMAGE_SIDE_PX = 16384
+"""Largest width or height of an image or calibration that readers accept (checked on decode)."""
+
+BYTES_PER_PIXEL = {"16UC1": 2, "mono16": 2, "32FC1": 4, "mono8": 1, "8UC1": 1, "rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4}
+"""Bytes per pixel of the RawImage encodings whose size is known; others need at least one byte."""
+
+
+def _check_image_size(kind: str, width: int, height: int) -> None:
+    if width > MAX_IMAGE_SIDE_PX or height > MAX_IMAGE_SIDE_PX:
+        raise ValueError(f"{kind} of {width}x{height} pixels exceeds {MAX_IMAGE_SIDE_PX}x{MAX_IMAGE_SIDE_PX}")
 
 
 class Time(Struct):
@@ -62,6 +74,14 @@ class Quaternion(Struct):
     z: float = 0.0
     w: float = 1.0
 
+    @model_validator(mode="after")
+    def _nonzero(self) -> Self:
+        """A rotation needs a quaternion that can be normalized: a zero norm is no rotation at all."""
+        norm = math.hypot(self.x, self.y, self.z, self.w)
+        if not 1e-9 < norm < math.inf:
+            raise ValueError(f"quaternion ({self.x}, {self.y}, {self.z}, {self.w}) has norm {norm}: not a rotation")
+        return self
+
 
 class Pose(Struct):
     """Position and orientation of a child frame in its parent frame (parent_from_child)."""
@@ -106,6 +126,17 @@ class RawImage(Message):
     step: int = Field(0, ge=0, description="Bytes per row")
     data: Base64Bytes = b""
 
+    @model_validator(mode="after")
+    def _sizes(self) -> Self:
+        """Width, height, step and data must agree, so no reader sizes memory by an unchecked field."""
+        _check_image_size("image", self.width, self.height)
+        row_bytes = self.width * BYTES_PER_PIXEL.get(self.encoding, 1)
+        if self.width and self.step < row_bytes:
+            raise ValueError(f"step {self.step} is less than a row of {self.width} {self.encoding} pixels ({row_bytes} bytes)")
+        if len(self.data) < self.step * self.height:
+            raise ValueError(f"{len(self.data)} bytes of data is less than step {self.step} x height {self.height}")
+        return self
+
 
 class CameraCalibration(Message):
     """Pinhole intrinsics of one camera (row-major K 3x3, R 3x3, P 3x4)."""
@@ -120,6 +151,17 @@ class CameraCalibration(Message):
     K: list[float] = Field(default_factory=lambda: [0.0] * 9)
     R: list[float] = Field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
     P: list[float] = Field(default_factory=lambda: [0.0] * 12)
+
+    @model_validator(mode="after")
+    def _matrices(self) -> Self:
+        """K and R are 3x3 and P is 3x4 (row-major); a K with values has positive focal lengths."""
+        _check_image_size("calibration", self.width, self.height)
+        for name, size in (("K", 9), ("R", 9), ("P", 12)):
+            if len(getattr(self, name)) != size:
+                raise ValueError(f"{name} has {len(getattr(self, name))} values, expected {size}")
+        if any(self.K) and not (self.K[0] > 0 and self.K[4] > 0):
+            raise ValueError(f"K has focal lengths fx={self.K[0]}, fy={self.K[4]}: both must be positive")
+        return self
 
 
 class FrameTransform(Message):
@@ -150,6 +192,12 @@ class NumericType(IntEnum):
     FLOAT64 = 8
 
 
+NUMERIC_TYPE_BYTES = {
+    NumericType.UINT8: 1, NumericType.INT8: 1, NumericType.UINT16: 2, NumericType.INT16: 2,
+    NumericType.UINT32: 4, NumericType.INT32: 4, NumericType.FLOAT32: 4, NumericType.FLOAT64: 8,
+}  # fmt: skip
+
+
 class PackedElementField(Struct):
     name: str
     offset: int = Field(0, ge=0)
@@ -166,6 +214,19 @@ class PointCloud(Message):
     point_stride: int = Field(0, ge=0)
     fields: list[PackedElementField] = Field(default_factory=list)
     data: Base64Bytes = b""
+
+    @model_validator(mode="after")
+    def _layout(self) -> Self:
+        """Every field lies inside a point, and the data is a whole number of points."""
+        if not self.data:
+            return self
+        if self.point_stride <= 0 or len(self.data) % self.point_stride:
+            raise ValueError(f"{len(self.data)} bytes of data is not a whole number of {self.point_stride}-byte points")
+        for element in self.fields:
+            end = element.offset + NUMERIC_TYPE_BYTES.get(element.type, 1)
+            if end > self.point_stride:
+                raise ValueError(f"field {element.name!r} ends at byte {end}, beyond the {self.point_stride}-byte point")
+        return self
 
 
 class PosesInFrame(Message):

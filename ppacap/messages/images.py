@@ -92,3 +92,11 @@ def decode_depth(message: RawImage) -> np.ndarray:
     depth = pixels.astype(np.float32)
     depth[~(depth > 0)] = np.nan
     return depth
+
+
+def decode_depth_and_mask(depth: RawImage, mask: CompressedImage) -> tuple[np.ndarray, np.ndarray]:
+    """Depth in metres and the boolean actor mask of one frame; refused when their sizes differ."""
+    depth_m, mask_px = decode_depth(depth), decode_mask(mask)
+    if mask_px.shape != depth_m.shape:
+        raise PpacapError(f"mask {mask_px.shape} and depth {depth_m.shape} differ in size")
+    return depth_m, mask_px

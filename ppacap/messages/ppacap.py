@@ -8,8 +8,9 @@ Times are integer nanoseconds (``stamp_ns``), equal to the MCAP log time of the 
 from __future__ import annotations
 
 from enum import IntEnum
+from typing import Self
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from ppacap.messages.base import Message, Struct
 from ppacap.messages.foxglove import Pose, Vector3
@@ -30,6 +31,12 @@ class BoundingBox(Struct):
     y_min_px: float = Field(description="Top edge")
     x_max_px: float = Field(description="Right edge")
     y_max_px: float = Field(description="Bottom edge")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Self:
+        if self.x_max_px < self.x_min_px or self.y_max_px < self.y_min_px:
+            raise ValueError(f"box edges out of order: x {self.x_min_px}..{self.x_max_px}, y {self.y_min_px}..{self.y_max_px}")
+        return self
 
 
 class Keypoint2D(Struct):
@@ -96,6 +103,13 @@ class ActorTrack(Message):
     covariance: list[float] = Field(description="Row-major covariance, len(state)^2 entries")
     status: TrackStatus = Field(description="TRACKING, COASTING (no recent update) or LOST")
     missed_updates: int = Field(0, ge=0, description="Consecutive frames without an accepted update")
+
+    @model_validator(mode="after")
+    def _square(self) -> Self:
+        n = len(self.state)
+        if len(self.state_names) != n or len(self.covariance) != n * n:
+            raise ValueError(f"{len(self.state_names)} names, {n} state entries and {len(self.covariance)} covariance entries disagree")
+        return self
 
 
 class Constraint(IntEnum):

@@ -11,7 +11,9 @@ from typing import Any, Generic, Protocol, TypeVar
 import numpy as np
 
 from ppacap import topics
+from ppacap.artifacts import ArtifactError
 from ppacap.geometry.transforms import Transform, transform_from_pose
+from ppacap.messages import Message
 from ppacap.messages.foxglove import FrameTransforms
 from ppacap.messages.ppacap import DroneState
 from ppacap.pipeline.stage import Envelope, P, Stage
@@ -33,20 +35,41 @@ class Frame:
 
 
 class FrameGrouper:
-    """Groups envelopes, fed in log-time order, into frames; a newer stamp completes a frame."""
+    """Groups envelopes, fed in log-time order, into frames; a newer stamp completes a frame.
+
+    A message that does not decode (malformed, or sizes that disagree) is left out of its frame
+    and named in ``skipped``, so one bad message costs that message, not the run; so is, once per
+    topic, a schema ppacap does not know, whose messages no stage can use.
+    """
 
     def __init__(self) -> None:
         self._frame: Frame | None = None
+        self.skipped: list[str] = []
+        self._unknown: set[tuple[str, str]] = set()
 
     def add(self, envelope: Envelope) -> Frame | None:
         """Add one message; return the frame it completes, if any."""
+        message: Message | None = None
+        try:
+            decoded = envelope.message
+        except ArtifactError as exc:
+            self.skipped.append(f"skipped a message: {exc}")
+        else:
+            if isinstance(decoded, Message):
+                message = decoded
+            elif (envelope.topic, envelope.schema_name) not in self._unknown:
+                self._unknown.add((envelope.topic, envelope.schema_name))
+                self.skipped.append(
+                    f"topic {envelope.topic}: schema {envelope.schema_name!r} is not one ppacap knows: its messages are ignored"
+                )
         done = None
         if self._frame is not None and envelope.stamp_ns != self._frame.stamp_ns:
             done = self._frame
             self._frame = None
         if self._frame is None:
             self._frame = Frame(envelope.stamp_ns)
-        self._frame.messages[envelope.topic] = envelope.message
+        if message is not None:
+            self._frame.messages[envelope.topic] = message
         return done
 
     def flush(self) -> Frame | None:
@@ -78,8 +101,8 @@ class FrameStream:
 
     @property
     def warnings(self) -> list[str]:
-        """The wrapped processor's warnings, for the run's report (none when it keeps no list)."""
-        return getattr(self.frames, "warnings", [])
+        """Messages skipped as malformed, then the wrapped processor's warnings, for the run's report."""
+        return self._grouper.skipped + getattr(self.frames, "warnings", [])
 
     def process(self, envelope: Envelope) -> list[Envelope]:
         frame = self._grouper.add(envelope)

@@ -32,7 +32,7 @@ from ppacap.messages.foxglove import (
     Time,
     Vector3,
 )
-from ppacap.messages.images import decode_depth, decode_mask
+from ppacap.messages.images import decode_depth_and_mask
 from ppacap.messages.ppacap import ActorTrack, ActorTruth, DroneState, ViewPlan
 from ppacap.pipeline.frames import Frame, FrameProcessor, Framewise, camera_position, world_from_camera
 from ppacap.pipeline.stage import Envelope, Stage
@@ -121,6 +121,7 @@ class PlanProcessor(FrameProcessor):
         self._truth_mesh: tuple[int, TruthMesh] | None = None
         self._frames_with_state = 0
         self._actor_messages = 0
+        self.warnings: list[str] = []
 
     def finish_frames(self) -> list[Envelope]:
         """Refuse an input without one actor message: there was nothing to plan on."""
@@ -154,11 +155,13 @@ class PlanProcessor(FrameProcessor):
             mask = frame.get(topics.MASK, CompressedImage)
             calibration = frame.get(topics.CALIBRATION, CameraCalibration)
             if depth is not None and mask is not None and calibration is not None and camera_pose is not None:
-                depth_m, mask_px = decode_depth(depth), decode_mask(mask)
-                if mask_px.shape != depth_m.shape:
-                    raise PpacapError(f"mask {mask_px.shape} and depth {depth_m.shape} at {frame.stamp_ns} ns differ in size")
-                k = intrinsics(calibration)
-                observed = observed_patches(np.nan_to_num(depth_m), mask_px, k, camera_pose, stride=self.params.mesh_stride)
+                try:
+                    depth_m, mask_px = decode_depth_and_mask(depth, mask)
+                    observed = observed_patches(
+                        np.nan_to_num(depth_m), mask_px, intrinsics(calibration), camera_pose, stride=self.params.mesh_stride
+                    )
+                except PpacapError as exc:  # a damaged image costs its frame's observation, not the run
+                    self.warnings.append(f"frame at {frame.stamp_ns / 1e9:.3f} s: images not used: {exc}")
         if ActorNeed.TRUTH in needs and self._truth is not None:
             if self._truth_mesh is None or self._truth_mesh[0] != self._truth.stamp_ns:
                 from ppacap.sim.actor import regenerate

@@ -74,11 +74,18 @@ class ReconstructProcessor(FrameProcessor):
             self.warnings.append(f"frame at {frame.stamp_ns / 1e9:.3f} s skipped: {exc}")
             return None
         if rgb.shape[:2] != depth_m.shape:
-            raise PpacapError(f"color {rgb.shape[:2]} and depth {depth_m.shape} at {frame.stamp_ns} ns differ in size")
+            self.warnings.append(
+                f"frame at {frame.stamp_ns / 1e9:.3f} s skipped: color {rgb.shape[:2]} and depth {depth_m.shape} differ in size"
+            )
+            return None
         mask_message = frame.get(topics.MASK, CompressedImage)
         detection = frame.get(topics.DETECTION, Detection)
         if mask_message is not None:
-            mask = decode_mask(mask_message)
+            try:
+                mask = decode_mask(mask_message)
+            except PpacapError as exc:
+                self.warnings.append(f"frame at {frame.stamp_ns / 1e9:.3f} s skipped: {exc}")
+                return None
         elif detection is not None:
             b = detection.bbox
             box = (
@@ -91,7 +98,10 @@ class ReconstructProcessor(FrameProcessor):
         else:
             return None
         if mask.shape != depth_m.shape:
-            raise PpacapError(f"mask {mask.shape} and depth {depth_m.shape} at {frame.stamp_ns} ns differ in size")
+            self.warnings.append(
+                f"frame at {frame.stamp_ns / 1e9:.3f} s skipped: mask {mask.shape} and depth {depth_m.shape} differ in size"
+            )
+            return None
         self._segmented += 1
         k = intrinsics(calibration)
         if self.params.pose_noise_m > 0 or self.params.pose_noise_deg > 0:
