@@ -16,8 +16,11 @@ from typing import Any
 import pytest
 import zstandard
 from mcap.data_stream import RecordBuilder
+from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, DataEnd, Header, Schema
 from mcap.records import Message as McapMessage
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
 from typer.testing import CliRunner
 
 from conftest import EXAMPLE, observation
@@ -272,3 +275,62 @@ def test_a_fifo_is_refused_without_being_opened(tmp_path, command):
     result = subprocess.run([sys.executable, "-m", "ppacap", *args], capture_output=True, text=True, timeout=120, cwd=tmp_path, check=False)
     assert result.returncode == 2
     assert result.stderr.strip() == f"error: {fifo}: not a regular file (a pipe or device cannot be read as MCAP)"
+
+
+def foreign(path: Path, *, compression: CompressionType, chunked: bool) -> Path:
+    """A non-ppacap MCAP as other tools write it: ros1, protobuf, cdr and schemaless channels with
+    channel metadata, publish times and sequence numbers of their own, Metadata and Attachments."""
+    with path.open("wb") as stream:
+        writer = McapWriter(stream, compression=compression, use_chunking=chunked, chunk_size=512)
+        writer.start(profile="ros1", library="a foreign recorder")
+        ros1 = writer.register_schema("std_msgs/String", "ros1msg", b"string data")
+        proto = writer.register_schema("acme.Pose", "protobuf", bytes(range(40)))
+        cdr = writer.register_schema("geometry_msgs/msg/Point", "ros2msg", b"float64 x\nfloat64 y\nfloat64 z")
+        channels = [
+            writer.register_channel("/chatter", "ros1", ros1, {"callerid": "/talker", "latching": "0"}),
+            writer.register_channel("/pose", "protobuf", proto, {}),
+            writer.register_channel("/point", "cdr", cdr, {"offered_qos_profiles": "- history: 1"}),
+            writer.register_channel("/raw", "application/octet-stream", 0, {"x": "y"}),
+        ]
+        for i in range(40):
+            channel = channels[i % len(channels)]
+            writer.add_message(channel, log_time=1_000 + i * 50_000_000, data=bytes([i]) * (i + 1), publish_time=7 + i, sequence=1000 - i)
+        writer.add_metadata("calibration", {"fx": "600", "note": "set by hand"})
+        writer.add_attachment(create_time=3, log_time=1_000, name="urdf.xml", media_type="application/xml", data=b"<robot/>" * 10)
+        writer.finish()
+    return path
+
+
+def official(path: Path) -> tuple[list[tuple], list[tuple], list[tuple]]:
+    """Messages (with schema, channel and record fields), Metadata and Attachments as the mcap library reads them."""
+    with path.open("rb") as stream:
+        reader = make_reader(stream)
+        messages = [
+            (c.topic, c.message_encoding, c.metadata, s.name if s else "", s.encoding if s else "", s.data if s else b"",
+             m.log_time, m.publish_time, m.sequence, m.data)
+            for s, c, m in reader.iter_messages(log_time_order=True)
+        ]  # fmt: skip
+        metadata = [(m.name, m.metadata) for m in reader.iter_metadata()]
+        attachments = [(a.name, a.media_type, a.log_time, a.create_time, a.data) for a in reader.iter_attachments()]
+    return messages, metadata, attachments
+
+
+@pytest.mark.parametrize("chunked", [True, False], ids=["chunked", "unchunked"])
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE], ids=lambda c: c.name.lower())
+def test_trim_copies_a_foreign_file_record_for_record(tmp_path, compression, chunked):
+    source = foreign(tmp_path / "foreign.mcap", compression=compression, chunked=chunked)
+    code, _, stderr = cli("trim", str(source), "-o", str(tmp_path / "all.mcap"))
+    assert code == 0, stderr
+    assert official(tmp_path / "all.mcap") == official(source)
+
+
+def test_trim_keeps_what_it_does_not_decode_inside_its_window(tmp_path):
+    source = foreign(tmp_path / "foreign.mcap", compression=CompressionType.ZSTD, chunked=True)
+    code, _, stderr = cli(
+        "trim", str(source), "-o", str(tmp_path / "cut.mcap"), "--start-s", "0.5", "--end-s", "1.0", "--topics", "/chatter"
+    )
+    assert code == 0, stderr
+    messages, metadata, attachments = official(source)
+    cut = official(tmp_path / "cut.mcap")
+    window = [m for m in messages if m[0] == "/chatter" and 500_000_000 <= m[6] - 1_000 <= 1_000_000_000]
+    assert window and cut == (window, metadata, attachments)

@@ -33,6 +33,8 @@ from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import (
+    Attachment,
+    AttachmentIndex,
     Channel,
     Chunk,
     ChunkIndex,
@@ -50,7 +52,7 @@ from mcap.records import Message as McapMessage
 
 from ppacap import __version__
 from ppacap.artifacts import ArtifactError
-from ppacap.artifacts.messages import MESSAGE_ENCODING, SCHEMA_ENCODING, RawMessage, encoded
+from ppacap.artifacts.messages import RawMessage, encoded
 from ppacap.messages import Message
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -114,10 +116,12 @@ class RecordingWriter:
         self._zstd = zstandard.ZstdCompressor(level=zstd_level)
         self._chunk_size_bytes = chunk_size_bytes
         self._flush_interval_ns = flush_interval_ns
-        self._schemas: dict[str, Schema] = {}
-        self._channels: dict[str, Channel] = {}
+        self._schemas: dict[tuple[str, str, bytes], Schema] = {}
+        self._channels: dict[tuple[str, str, int, tuple[tuple[str, str], ...]], Channel] = {}
+        self._topic_schemas: dict[str, str] = {}
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
         self._message_counts: dict[int, int] = {}
         self._start_ns: int | None = None
         self._end_ns = 0
@@ -127,11 +131,25 @@ class RecordingWriter:
         self._stream.write(MAGIC)
         self._emit(Header(profile=PROFILE, library=f"ppacap {__version__}"))
         if metadata:
-            offset = self._stream.tell()
-            record = Metadata(name=PROFILE, metadata=dict(metadata))
-            self._emit(record)
-            self._metadata_indexes.append(MetadataIndex(offset=offset, length=self._stream.tell() - offset, name=PROFILE))
+            self.write_metadata(Metadata(name=PROFILE, metadata=dict(metadata)))
         self._stream.flush()
+
+    def write_metadata(self, record: Metadata) -> None:
+        """Append a Metadata record (outside chunks, indexed in the summary)."""
+        offset = self._stream.tell()
+        self._emit(record)
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=self._stream.tell() - offset, name=record.name))
+
+    def write_attachment(self, record: Attachment) -> None:
+        """Append an Attachment record (outside chunks, indexed in the summary)."""
+        offset = self._stream.tell()
+        self._emit(record)
+        self._attachment_indexes.append(
+            AttachmentIndex(
+                offset=offset, length=self._stream.tell() - offset, log_time=record.log_time, create_time=record.create_time,
+                data_size=len(record.data), name=record.name, media_type=record.media_type,
+            )
+        )  # fmt: skip
 
     def __enter__(self) -> Self:
         return self
@@ -148,27 +166,34 @@ class RecordingWriter:
     def _new_chunk(self) -> None:
         self._chunk = RecordBuilder()
         self._chunk_indexes_by_channel: dict[int, MessageIndex] = {}
-        self._in_chunk: set[tuple[str, str]] = set()
+        self._in_chunk: set[int] = set()
         self._chunk_start_ns: int | None = None
         self._chunk_end_ns = 0
 
-    def _channel(self, topic: str, schema_name: str, schema_data: bytes) -> Channel:
-        schema = self._schemas.get(schema_name)
-        if schema is None:
-            schema = Schema(id=len(self._schemas) + 1, name=schema_name, encoding=SCHEMA_ENCODING, data=schema_data)
-            self._schemas[schema_name] = schema
-        channel = self._channels.get(topic)
+    def _channel(self, raw: RawMessage) -> Channel:
+        """The channel of a message's topic, schema and encodings, written into the open chunk once."""
+        schema_id = 0  # a schemaless channel, as foreign files may have
+        if raw.schema_name or raw.schema_encoding or raw.schema_data:
+            schema_key = (raw.schema_name, raw.schema_encoding, raw.schema_data)
+            schema = self._schemas.get(schema_key)
+            if schema is None:
+                schema = Schema(id=len(self._schemas) + 1, name=raw.schema_name, encoding=raw.schema_encoding, data=raw.schema_data)
+                self._schemas[schema_key] = schema
+            schema_id = schema.id
+            if -schema_id not in self._in_chunk:
+                schema.write(self._chunk)
+                self._in_chunk.add(-schema_id)
+        key = (raw.topic, raw.message_encoding, schema_id, tuple(sorted(raw.channel_metadata.items())))
+        channel = self._channels.get(key)
         if channel is None:
-            channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=schema.id, metadata={})
-            self._channels[topic] = channel
-        elif channel.schema_id != schema.id:
-            raise ValueError(f"topic {topic!r} already carries another schema than {schema_name}")
-        if ("schema", schema_name) not in self._in_chunk:
-            schema.write(self._chunk)
-            self._in_chunk.add(("schema", schema_name))
-        if ("channel", topic) not in self._in_chunk:
+            channel = Channel(
+                id=len(self._channels) + 1, topic=raw.topic, message_encoding=raw.message_encoding,
+                schema_id=schema_id, metadata=dict(raw.channel_metadata),
+            )  # fmt: skip
+            self._channels[key] = channel
+        if channel.id not in self._in_chunk:
             channel.write(self._chunk)
-            self._in_chunk.add(("channel", topic))
+            self._in_chunk.add(channel.id)
         return channel
 
     def write(self, topic: str, message: Message, *, stamp_ns: int | None = None) -> None:
@@ -177,17 +202,28 @@ class RecordingWriter:
         self.write_raw(topic, schema_name=raw.schema_name, schema_data=raw.schema_data, data=raw.data, log_time_ns=raw.log_time_ns)
 
     def write_raw(self, topic: str, *, schema_name: str, schema_data: bytes, data: bytes, log_time_ns: int) -> None:
-        """Append already-encoded JSON (used to copy messages between files without decoding)."""
+        """Append already-encoded ppacap JSON; a topic keeps the one schema it started with."""
+        if self._topic_schemas.setdefault(topic, schema_name) != schema_name:
+            raise ValueError(f"topic {topic!r} already carries another schema than {schema_name}")
+        self.copy(RawMessage(topic, schema_name, log_time_ns, data, schema_data=schema_data))
+
+    def copy(self, raw: RawMessage, *, log_time_ns: int | None = None) -> None:
+        """Append a stored message as it is: its encodings, schema, channel metadata, publish time
+        and sequence number (so trim copies foreign files faithfully); ``log_time_ns`` overrides its log time."""
         if self._closed:
             raise ValueError("write to a closed RecordingWriter")
+        log_time_ns = raw.log_time_ns if log_time_ns is None else log_time_ns
         if log_time_ns < 0:
             raise ValueError(f"negative log time {log_time_ns}")
         if self._chunk_start_ns is not None and log_time_ns - self._chunk_start_ns >= self._flush_interval_ns:
             self.flush()
-        channel = self._channel(topic, schema_name, schema_data)
+        channel = self._channel(raw)
         index = self._chunk_indexes_by_channel.setdefault(channel.id, MessageIndex(channel_id=channel.id, records=[]))
         index.records.append((log_time_ns, self._chunk.count))
-        McapMessage(channel_id=channel.id, sequence=0, log_time=log_time_ns, publish_time=log_time_ns, data=data).write(self._chunk)
+        publish_time_ns = log_time_ns if raw.publish_time_ns is None else raw.publish_time_ns
+        McapMessage(channel_id=channel.id, sequence=raw.sequence, log_time=log_time_ns, publish_time=publish_time_ns, data=raw.data).write(
+            self._chunk
+        )
         self.message_count += 1
         self._message_counts[channel.id] = self._message_counts.get(channel.id, 0) + 1
         self._start_ns = log_time_ns if self._start_ns is None else min(self._start_ns, log_time_ns)
@@ -251,7 +287,7 @@ class RecordingWriter:
         builder = RecordBuilder()
         offsets = []
         statistics = Statistics(
-            attachment_count=0,
+            attachment_count=len(self._attachment_indexes),
             channel_count=len(self._channels),
             channel_message_counts=dict(self._message_counts),
             chunk_count=len(self._chunk_indexes),
@@ -267,6 +303,7 @@ class RecordingWriter:
             (Opcode.STATISTICS, [statistics]),
             (Opcode.CHUNK_INDEX, self._chunk_indexes),
             (Opcode.METADATA_INDEX, self._metadata_indexes),
+            (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
         )
         for opcode, records in groups:
             if records:
@@ -305,6 +342,10 @@ class ReadReport:
     truncated_at: int | None = None
     skipped_chunks: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
+    metadata: list[Metadata] = field(default_factory=list)
+    """Metadata records, in file order (``trim`` copies them)."""
+    attachments: list[Attachment] = field(default_factory=list)
+    """Attachment records, in file order (``trim`` copies them)."""
 
     @property
     def truncated(self) -> bool:
@@ -444,6 +485,8 @@ class ArtifactReader:
         report.complete, report.truncated_at = False, None
         report.skipped_chunks.clear()
         report.problems.clear()
+        report.metadata.clear()
+        report.attachments.clear()
         schemas: dict[int, Schema] = {}
         channels: dict[int, Channel] = {}
         with open(self.path, "rb") as handle:
@@ -616,7 +659,14 @@ class ArtifactReader:
                 message_encoding=channel.message_encoding,
                 schema_encoding=schema.encoding if schema else "",
                 schema_data=schema.data if schema else b"",
+                publish_time_ns=record.publish_time,
+                sequence=record.sequence,
+                channel_metadata=channel.metadata,
             )
+        elif opcode == Opcode.METADATA:
+            self.report.metadata.append(_parse(Metadata.read, content))
+        elif opcode == Opcode.ATTACHMENT:
+            self.report.attachments.append(_parse(Attachment.read, content))
         return None
 
 

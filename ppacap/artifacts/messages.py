@@ -9,7 +9,7 @@ the message's own stamp.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 from pydantic import ValidationError
@@ -45,7 +45,7 @@ def encoded(topic: str, message: Message, *, stamp_ns: int | None = None) -> Raw
 
 @dataclass
 class RawMessage:
-    """One message as stored: topic, schema, log time and JSON payload."""
+    """One message as stored: topic, schema, log time and payload, with what its record and channel carry besides."""
 
     topic: str
     schema_name: str
@@ -54,6 +54,10 @@ class RawMessage:
     message_encoding: str = MESSAGE_ENCODING
     schema_encoding: str = SCHEMA_ENCODING
     schema_data: bytes = b""
+    publish_time_ns: int | None = None
+    """The record's publish time; None: the log time (as ppacap writes it)."""
+    sequence: int = 0
+    channel_metadata: dict[str, str] = field(default_factory=dict)
 
     def decode(self) -> Message | dict[str, Any]:
         """The message as its pydantic type, or a plain dict for a schema ppacap does not know."""

@@ -117,14 +117,7 @@ def run_stage(
             def emit(envelopes) -> None:
                 for envelope in envelopes:
                     stage.check_output(envelope)
-                    raw = envelope.raw
-                    writer.write_raw(
-                        envelope.topic,
-                        schema_name=raw.schema_name,
-                        schema_data=raw.schema_data,
-                        data=raw.data,
-                        log_time_ns=envelope.stamp_ns,
-                    )
+                    writer.copy(envelope.raw, log_time_ns=envelope.stamp_ns)
 
             for count, raw in enumerate(merged(readers, stage.input_topics or None)):
                 seen[raw.topic] += 1
@@ -132,6 +125,12 @@ def run_stage(
                 if on_progress is not None and count % 64 == 0:
                     on_progress(sum(r.position for r in readers), total_bytes)
             emit(processor.finish())
+            if stage.output_topics is None:  # a stage that passes its input through (trim) keeps the files' other records
+                for reader in readers:
+                    for metadata in reader.report.metadata:
+                        writer.write_metadata(metadata)
+                    for attachment in reader.report.attachments:
+                        writer.write_attachment(attachment)
             outcome.warnings.extend(getattr(processor, "warnings", ()))
             outcome.messages_out = writer.message_count
         missing = [topic for topic in stage.required_topics if not seen[topic]]
@@ -146,6 +145,7 @@ def run_stage(
                     f"{report.path}: truncated at byte {report.truncated_at}; used the {report.messages} messages before it"
                 )
             outcome.warnings.extend(f"{report.path}: skipped {chunk}" for chunk in report.skipped_chunks)
+            outcome.warnings.extend(f"{report.path}: {problem}" for problem in report.problems)
         _replace_from(cache.store(parts, partial), output)
         cache.record_run(output, parts, path_names)
     finally:
