@@ -156,8 +156,10 @@ def test_a_malformed_message_costs_that_message_and_is_named(tmp_path):
             )
         },
         {"/camera/calibration": (0, lambda d: d.update(K=d["K"][:8]))},
+        {"/camera/calibration": (0, lambda d: d.update(K=[0.0] * 9))},
+        {"/actor/truth": (0, lambda d: d.update(pose_params=d["pose_params"][:9]))},
     ],
-    ids=["mask sized differently from depth", "calibration K with 8 values"],
+    ids=["mask sized differently from depth", "calibration K with 8 values", "uncalibrated K of zeros", "truth with too few pose_params"],
 )
 def test_eval_flight_refuses_malformed_frames_with_one_clear_line(tmp_path, mutations):
     flight = mutated_example(tmp_path / "flight.mcap", mutations)

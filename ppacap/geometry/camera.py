@@ -10,6 +10,7 @@ from enum import Enum
 
 import numpy as np
 
+from ppacap.errors import PpacapError
 from ppacap.messages.foxglove import CameraCalibration, Time
 
 
@@ -110,5 +111,10 @@ class CameraPreset(str, Enum):
 
 
 def intrinsics(calibration: CameraCalibration) -> np.ndarray:
-    """K (3, 3) of a recorded calibration (its row-major K field)."""
-    return np.asarray(calibration.K, dtype=float).reshape(3, 3)
+    """K (3, 3) of a recorded calibration (its row-major K field); refused when it has no focal lengths."""
+    k = np.asarray(calibration.K, dtype=float).reshape(3, 3)
+    if not (k[0, 0] > 0 and k[1, 1] > 0):
+        raise PpacapError(
+            f"camera calibration {calibration.frame_id!r} at {calibration.timestamp.to_ns()} ns has no focal lengths (K is {calibration.K})"
+        )
+    return k

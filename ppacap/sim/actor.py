@@ -12,10 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ppacap.errors import PpacapError
 from ppacap.geometry.transforms import make_transform, matrix_from_quat, pose_from_transform, quat_from_yaw, transform_from_pose
 from ppacap.messages.foxglove import Pose
 from ppacap.messages.ppacap import ActorTruth
-from ppacap.sim.body import BodyModel, BodyShape, anny_version, body_model, triangle_normals
+from ppacap.sim.body import DRIVEN_BONES, BodyModel, BodyShape, anny_version, body_model, triangle_normals
 from ppacap.sim.gait import gait_pose
 from ppacap.sim.path import ActorPath, ActorState, SegmentKind
 
@@ -131,6 +132,11 @@ def regenerate_many(truths: list[ActorTruth]) -> list[TruthFrame]:
     found: dict[int, TruthFrame] = {}
     by_shape: dict[BodyShape, list[int]] = {}
     for index, truth in enumerate(truths):
+        if len(truth.pose_params) != 3 * len(DRIVEN_BONES):
+            raise PpacapError(
+                f"ActorTruth at {truth.stamp_ns} ns holds {len(truth.pose_params)} pose_params; "
+                f"the body model takes {3 * len(DRIVEN_BONES)} (a rotation vector per driven bone)"
+            )
         recent = _RECENT.get(truth.to_json_bytes())
         if recent is not None:
             found[index] = recent
