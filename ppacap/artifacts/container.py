@@ -61,10 +61,11 @@ MAX_CHUNK_BYTES = 512 << 20
 """Largest uncompressed chunk the reader accepts (room for a 16384 x 16384 8-bit image as base64
 JSON); a larger declared size is taken as corruption and the chunk is skipped undecompressed."""
 MIN_CHUNK_RECORDS = 100_000
-RECORDS_PER_COMPRESSED_BYTE = 16
-"""A chunk may hold at most max(MIN_CHUNK_RECORDS, 16 x its compressed size) records. Real data
-compresses to well over a byte per record; a decompression bomb of tiny records (tens of
-millions from a few kilobytes) is skipped after that many instead of costing minutes and
+RECORDS_PER_COMPRESSED_BYTE = 4
+"""A chunk may hold at most max(MIN_CHUNK_RECORDS, 4 x its compressed size) records. Real data
+has far fewer (tiny messages with changing times and sequence numbers: 0.12 to 0.2 records per
+zstd byte at levels 1 to 19); a decompression bomb of tiny records (tens of millions from a few
+kilobytes) is given up after that many, as it decompresses, instead of costing minutes and
 gigabytes."""
 
 _RECORD_HEADER = struct.Struct("<BQ")
@@ -356,23 +357,38 @@ class _Corrupt(Exception):
     pass
 
 
-def _decompress(compression: str, data: bytes, uncompressed_size: int) -> bytes:
+_PIECE_BYTES = 1 << 20
+
+
+def _decompressed(compression: str, data: bytes, uncompressed_size: int) -> Iterator[bytes]:
+    """A chunk's data decompressed piece by piece, never past one byte more than it declares, so
+    a reader can stop early without having expanded all of it."""
     if uncompressed_size > MAX_CHUNK_BYTES:
         raise _Corrupt(f"declared size {uncompressed_size} exceeds {MAX_CHUNK_BYTES}")
+    limit = uncompressed_size + 1
     try:
         if compression == "":
-            out = data
+            for start in range(0, min(len(data), limit), _PIECE_BYTES):
+                yield data[start : min(start + _PIECE_BYTES, limit)]
         elif compression == "zstd":
-            out = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)).read(uncompressed_size + 1)
+            reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data))
+            while limit > 0 and (piece := reader.read(min(_PIECE_BYTES, limit))):
+                limit -= len(piece)
+                yield piece
         elif compression == "lz4":
-            out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=uncompressed_size + 1)
+            decompressor = lz4.frame.LZ4FrameDecompressor()
+            pending = data
+            while limit > 0 and not decompressor.eof:
+                piece = decompressor.decompress(pending, max_length=min(_PIECE_BYTES, limit))
+                pending = b""
+                if not piece and decompressor.needs_input:
+                    break
+                limit -= len(piece)
+                yield piece
         else:
             raise _Corrupt(f"unknown compression {compression!r}")
     except (zstandard.ZstdError, RuntimeError, ValueError, OSError) as exc:
         raise _Corrupt(f"{compression} decompression failed: {exc}") from None
-    if len(out) != uncompressed_size:
-        raise _Corrupt(f"decompressed {len(out)} bytes, header says {uncompressed_size}")
-    return out
 
 
 def _parse(read: Callable[..., R], content: bytes, *extra: int) -> R:
@@ -546,13 +562,38 @@ class ArtifactReader:
     def _chunk_messages(
         self, content: bytes, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
     ) -> list[RawMessage]:
-        """A chunk record's messages sorted by log time; raises _Corrupt (or a parse error) when damaged."""
+        """A chunk record's messages sorted by log time; raises _Corrupt (or a parse error) when damaged.
+
+        Records are parsed as the data decompresses, so a chunk of more records than its
+        compressed size makes plausible (a decompression bomb) is given up after that many.
+        """
         chunk = _parse(Chunk.read, content)
-        data = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
-        if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
-            raise _Corrupt("CRC mismatch")
         max_records = max(MIN_CHUNK_RECORDS, RECORDS_PER_COMPRESSED_BYTE * len(chunk.data))
-        batch = list(self._chunk_records(data, schemas, channels, wanted, max_records=max_records))
+        buffer, batch = bytearray(), []
+        records = crc = total = 0
+        for piece in _decompressed(chunk.compression, chunk.data, chunk.uncompressed_size):
+            crc, total = zlib.crc32(piece, crc), total + len(piece)
+            buffer += piece
+            pos = 0
+            while len(buffer) - pos >= _RECORD_HEADER.size:
+                opcode, length = _RECORD_HEADER.unpack_from(buffer, pos)
+                end = pos + _RECORD_HEADER.size + length
+                if end > len(buffer):
+                    break
+                records += 1
+                if records > max_records:
+                    raise _Corrupt(f"more than {max_records} records in {len(chunk.data)} compressed bytes: a decompression bomb, not data")
+                message = self._record(opcode, bytes(buffer[pos + _RECORD_HEADER.size : end]), schemas, channels, wanted)
+                if message is not None:
+                    batch.append(message)
+                pos = end
+            del buffer[:pos]
+        if total != chunk.uncompressed_size:
+            raise _Corrupt(f"decompressed {total} bytes, header says {chunk.uncompressed_size}")
+        if chunk.uncompressed_crc and crc != chunk.uncompressed_crc:
+            raise _Corrupt("CRC mismatch")
+        if buffer:
+            raise _Corrupt("the last record runs past the end of its chunk")
         batch.sort(key=lambda m: m.log_time_ns)
         return batch
 
@@ -606,27 +647,6 @@ class ArtifactReader:
             if message is not None:
                 report.messages += 1
                 yield record_pos, [message]
-
-    def _chunk_records(
-        self, data: bytes, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None, *, max_records: int
-    ) -> Iterator[RawMessage]:
-        view = memoryview(data)
-        pos, end = 0, len(data)
-        records = 0
-        while pos < end:
-            records += 1
-            if records > max_records:
-                raise _Corrupt(f"more than {max_records} records in {len(data)} bytes: a decompression bomb, not data")
-            if end - pos < _RECORD_HEADER.size:
-                raise _Corrupt("record header cut inside chunk")
-            opcode, length = _RECORD_HEADER.unpack_from(view, pos)
-            start = pos + _RECORD_HEADER.size
-            if length > end - start:
-                raise _Corrupt("record runs past the end of its chunk")
-            pos = start + length
-            message = self._record(opcode, bytes(view[start:pos]), schemas, channels, wanted)
-            if message is not None:
-                yield message
 
     def _record(
         self,
