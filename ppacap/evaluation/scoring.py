@@ -22,6 +22,7 @@ from ppacap.errors import PpacapError
 from ppacap.geometry.camera import intrinsics
 from ppacap.geometry.metrics import PrismIndex, chamfer_parts_mm, surface_samples
 from ppacap.geometry.pointcloud import backproject
+from ppacap.messages import Message
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCloud, RawImage
 from ppacap.messages.images import decode_depth_and_mask
 from ppacap.messages.pointcloud import decode_cloud
@@ -132,9 +133,11 @@ def score_frames(
         scores.append(scorer.score("frame", frame.stamp_ns, points))
 
     for raw in reader.messages(wanted):
-        done = grouper.add(Envelope.from_raw(raw))
-        if grouper.skipped:  # a score over frames with a message left out would silently score less
-            raise PpacapError(f"{flight}: {grouper.skipped[0]}")
+        envelope = Envelope.from_raw(raw)
+        message = envelope.message  # a malformed message is refused here (ArtifactError names topic and time), not left out
+        if not isinstance(message, Message):
+            raise PpacapError(f"{flight}: topic {raw.topic} carries {raw.schema_name!r}, a schema ppacap does not know")
+        done = grouper.add(envelope)
         if done is not None:
             score(done)
             if on_progress is not None:
