@@ -18,6 +18,7 @@ from __future__ import annotations
 import heapq
 import io
 import os
+import stat
 import struct
 import zlib
 from collections.abc import Callable, Iterable, Iterator
@@ -32,6 +33,8 @@ from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import (
+    Attachment,
+    AttachmentIndex,
     Channel,
     Chunk,
     ChunkIndex,
@@ -49,13 +52,21 @@ from mcap.records import Message as McapMessage
 
 from ppacap import __version__
 from ppacap.artifacts import ArtifactError
-from ppacap.artifacts.messages import MESSAGE_ENCODING, SCHEMA_ENCODING, RawMessage, encoded
+from ppacap.artifacts.messages import RawMessage, encoded
 from ppacap.messages import Message
 
 MAGIC = b"\x89MCAP0\r\n"
 PROFILE = "ppacap"
-MAX_CHUNK_BYTES = 1 << 30
-"""Largest uncompressed chunk the reader accepts; a larger declared size is taken as corruption."""
+MAX_CHUNK_BYTES = 512 << 20
+"""Largest uncompressed chunk the reader accepts (room for a 16384 x 16384 8-bit image as base64
+JSON); a larger declared size is taken as corruption and the chunk is skipped undecompressed."""
+MIN_CHUNK_RECORDS = 100_000
+RECORDS_PER_COMPRESSED_BYTE = 4
+"""A chunk may hold at most max(MIN_CHUNK_RECORDS, 4 x its compressed size) records. Real data
+has far fewer (tiny messages with changing times and sequence numbers: 0.12 to 0.2 records per
+zstd byte at levels 1 to 19); a decompression bomb of tiny records (tens of millions from a few
+kilobytes) is given up after that many, as it decompresses, instead of costing minutes and
+gigabytes."""
 
 _RECORD_HEADER = struct.Struct("<BQ")
 _PARSE_ERRORS = (McapError, struct.error, UnicodeDecodeError, ValueError, KeyError, EOFError)
@@ -106,10 +117,12 @@ class RecordingWriter:
         self._zstd = zstandard.ZstdCompressor(level=zstd_level)
         self._chunk_size_bytes = chunk_size_bytes
         self._flush_interval_ns = flush_interval_ns
-        self._schemas: dict[str, Schema] = {}
-        self._channels: dict[str, Channel] = {}
+        self._schemas: dict[tuple[str, str, bytes], Schema] = {}
+        self._channels: dict[tuple[str, str, int, tuple[tuple[str, str], ...]], Channel] = {}
+        self._topic_schemas: dict[str, str] = {}
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
         self._message_counts: dict[int, int] = {}
         self._start_ns: int | None = None
         self._end_ns = 0
@@ -119,11 +132,25 @@ class RecordingWriter:
         self._stream.write(MAGIC)
         self._emit(Header(profile=PROFILE, library=f"ppacap {__version__}"))
         if metadata:
-            offset = self._stream.tell()
-            record = Metadata(name=PROFILE, metadata=dict(metadata))
-            self._emit(record)
-            self._metadata_indexes.append(MetadataIndex(offset=offset, length=self._stream.tell() - offset, name=PROFILE))
+            self.write_metadata(Metadata(name=PROFILE, metadata=dict(metadata)))
         self._stream.flush()
+
+    def write_metadata(self, record: Metadata) -> None:
+        """Append a Metadata record (outside chunks, indexed in the summary)."""
+        offset = self._stream.tell()
+        self._emit(record)
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=self._stream.tell() - offset, name=record.name))
+
+    def write_attachment(self, record: Attachment) -> None:
+        """Append an Attachment record (outside chunks, indexed in the summary)."""
+        offset = self._stream.tell()
+        self._emit(record)
+        self._attachment_indexes.append(
+            AttachmentIndex(
+                offset=offset, length=self._stream.tell() - offset, log_time=record.log_time, create_time=record.create_time,
+                data_size=len(record.data), name=record.name, media_type=record.media_type,
+            )
+        )  # fmt: skip
 
     def __enter__(self) -> Self:
         return self
@@ -140,27 +167,34 @@ class RecordingWriter:
     def _new_chunk(self) -> None:
         self._chunk = RecordBuilder()
         self._chunk_indexes_by_channel: dict[int, MessageIndex] = {}
-        self._in_chunk: set[tuple[str, str]] = set()
+        self._in_chunk: set[int] = set()
         self._chunk_start_ns: int | None = None
         self._chunk_end_ns = 0
 
-    def _channel(self, topic: str, schema_name: str, schema_data: bytes) -> Channel:
-        schema = self._schemas.get(schema_name)
-        if schema is None:
-            schema = Schema(id=len(self._schemas) + 1, name=schema_name, encoding=SCHEMA_ENCODING, data=schema_data)
-            self._schemas[schema_name] = schema
-        channel = self._channels.get(topic)
+    def _channel(self, raw: RawMessage) -> Channel:
+        """The channel of a message's topic, schema and encodings, written into the open chunk once."""
+        schema_id = 0  # a schemaless channel, as foreign files may have
+        if raw.schema_name or raw.schema_encoding or raw.schema_data:
+            schema_key = (raw.schema_name, raw.schema_encoding, raw.schema_data)
+            schema = self._schemas.get(schema_key)
+            if schema is None:
+                schema = Schema(id=len(self._schemas) + 1, name=raw.schema_name, encoding=raw.schema_encoding, data=raw.schema_data)
+                self._schemas[schema_key] = schema
+            schema_id = schema.id
+            if -schema_id not in self._in_chunk:
+                schema.write(self._chunk)
+                self._in_chunk.add(-schema_id)
+        key = (raw.topic, raw.message_encoding, schema_id, tuple(sorted(raw.channel_metadata.items())))
+        channel = self._channels.get(key)
         if channel is None:
-            channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=schema.id, metadata={})
-            self._channels[topic] = channel
-        elif channel.schema_id != schema.id:
-            raise ValueError(f"topic {topic!r} already carries another schema than {schema_name}")
-        if ("schema", schema_name) not in self._in_chunk:
-            schema.write(self._chunk)
-            self._in_chunk.add(("schema", schema_name))
-        if ("channel", topic) not in self._in_chunk:
+            channel = Channel(
+                id=len(self._channels) + 1, topic=raw.topic, message_encoding=raw.message_encoding,
+                schema_id=schema_id, metadata=dict(raw.channel_metadata),
+            )  # fmt: skip
+            self._channels[key] = channel
+        if channel.id not in self._in_chunk:
             channel.write(self._chunk)
-            self._in_chunk.add(("channel", topic))
+            self._in_chunk.add(channel.id)
         return channel
 
     def write(self, topic: str, message: Message, *, stamp_ns: int | None = None) -> None:
@@ -169,17 +203,28 @@ class RecordingWriter:
         self.write_raw(topic, schema_name=raw.schema_name, schema_data=raw.schema_data, data=raw.data, log_time_ns=raw.log_time_ns)
 
     def write_raw(self, topic: str, *, schema_name: str, schema_data: bytes, data: bytes, log_time_ns: int) -> None:
-        """Append already-encoded JSON (used to copy messages between files without decoding)."""
+        """Append already-encoded ppacap JSON; a topic keeps the one schema it started with."""
+        if self._topic_schemas.setdefault(topic, schema_name) != schema_name:
+            raise ValueError(f"topic {topic!r} already carries another schema than {schema_name}")
+        self.copy(RawMessage(topic, schema_name, log_time_ns, data, schema_data=schema_data))
+
+    def copy(self, raw: RawMessage, *, log_time_ns: int | None = None) -> None:
+        """Append a stored message as it is: its encodings, schema, channel metadata, publish time
+        and sequence number (so trim copies foreign files faithfully); ``log_time_ns`` overrides its log time."""
         if self._closed:
             raise ValueError("write to a closed RecordingWriter")
+        log_time_ns = raw.log_time_ns if log_time_ns is None else log_time_ns
         if log_time_ns < 0:
             raise ValueError(f"negative log time {log_time_ns}")
         if self._chunk_start_ns is not None and log_time_ns - self._chunk_start_ns >= self._flush_interval_ns:
             self.flush()
-        channel = self._channel(topic, schema_name, schema_data)
+        channel = self._channel(raw)
         index = self._chunk_indexes_by_channel.setdefault(channel.id, MessageIndex(channel_id=channel.id, records=[]))
         index.records.append((log_time_ns, self._chunk.count))
-        McapMessage(channel_id=channel.id, sequence=0, log_time=log_time_ns, publish_time=log_time_ns, data=data).write(self._chunk)
+        publish_time_ns = log_time_ns if raw.publish_time_ns is None else raw.publish_time_ns
+        McapMessage(channel_id=channel.id, sequence=raw.sequence, log_time=log_time_ns, publish_time=publish_time_ns, data=raw.data).write(
+            self._chunk
+        )
         self.message_count += 1
         self._message_counts[channel.id] = self._message_counts.get(channel.id, 0) + 1
         self._start_ns = log_time_ns if self._start_ns is None else min(self._start_ns, log_time_ns)
@@ -243,7 +288,7 @@ class RecordingWriter:
         builder = RecordBuilder()
         offsets = []
         statistics = Statistics(
-            attachment_count=0,
+            attachment_count=len(self._attachment_indexes),
             channel_count=len(self._channels),
             channel_message_counts=dict(self._message_counts),
             chunk_count=len(self._chunk_indexes),
@@ -259,6 +304,7 @@ class RecordingWriter:
             (Opcode.STATISTICS, [statistics]),
             (Opcode.CHUNK_INDEX, self._chunk_indexes),
             (Opcode.METADATA_INDEX, self._metadata_indexes),
+            (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
         )
         for opcode, records in groups:
             if records:
@@ -297,6 +343,10 @@ class ReadReport:
     truncated_at: int | None = None
     skipped_chunks: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
+    metadata: list[Metadata] = field(default_factory=list)
+    """Metadata records, in file order (``trim`` copies them)."""
+    attachments: list[Attachment] = field(default_factory=list)
+    """Attachment records, in file order (``trim`` copies them)."""
 
     @property
     def truncated(self) -> bool:
@@ -307,23 +357,38 @@ class _Corrupt(Exception):
     pass
 
 
-def _decompress(compression: str, data: bytes, uncompressed_size: int) -> bytes:
+_PIECE_BYTES = 1 << 20
+
+
+def _decompressed(compression: str, data: bytes, uncompressed_size: int) -> Iterator[bytes]:
+    """A chunk's data decompressed piece by piece, never past one byte more than it declares, so
+    a reader can stop early without having expanded all of it."""
     if uncompressed_size > MAX_CHUNK_BYTES:
         raise _Corrupt(f"declared size {uncompressed_size} exceeds {MAX_CHUNK_BYTES}")
+    limit = uncompressed_size + 1
     try:
         if compression == "":
-            out = data
+            for start in range(0, min(len(data), limit), _PIECE_BYTES):
+                yield data[start : min(start + _PIECE_BYTES, limit)]
         elif compression == "zstd":
-            out = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)).read(uncompressed_size + 1)
+            reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data))
+            while limit > 0 and (piece := reader.read(min(_PIECE_BYTES, limit))):
+                limit -= len(piece)
+                yield piece
         elif compression == "lz4":
-            out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=uncompressed_size + 1)
+            decompressor = lz4.frame.LZ4FrameDecompressor()
+            pending = data
+            while limit > 0 and not decompressor.eof:
+                piece = decompressor.decompress(pending, max_length=min(_PIECE_BYTES, limit))
+                pending = b""
+                if not piece and decompressor.needs_input:
+                    break
+                limit -= len(piece)
+                yield piece
         else:
             raise _Corrupt(f"unknown compression {compression!r}")
     except (zstandard.ZstdError, RuntimeError, ValueError, OSError) as exc:
         raise _Corrupt(f"{compression} decompression failed: {exc}") from None
-    if len(out) != uncompressed_size:
-        raise _Corrupt(f"decompressed {len(out)} bytes, header says {uncompressed_size}")
-    return out
 
 
 def _parse(read: Callable[..., R], content: bytes, *extra: int) -> R:
@@ -361,6 +426,36 @@ def _indexed_chunk_offsets(handle: BinaryIO, size: int) -> list[int]:
     return sorted(offsets)
 
 
+def _declared_spans(handle: BinaryIO, size: int) -> list[tuple[int, int]]:
+    """(start, end) log times of every chunk and unchunked message in file order, as their records
+    declare them; read from the record headers alone (nothing decompressed), up to the first damage."""
+    spans = []
+    pos = len(MAGIC)
+    while pos + _RECORD_HEADER.size <= size:
+        handle.seek(pos)
+        opcode, length = _RECORD_HEADER.unpack(handle.read(_RECORD_HEADER.size))
+        if length > size - pos - _RECORD_HEADER.size or opcode in (Opcode.DATA_END, Opcode.FOOTER):
+            break
+        if opcode == Opcode.CHUNK and length >= 16:
+            spans.append(struct.unpack("<QQ", handle.read(16)))
+        elif opcode == Opcode.MESSAGE and length >= 14:
+            (log_time,) = struct.unpack_from("<Q", handle.read(14), 6)
+            spans.append((log_time, log_time))
+        pos += _RECORD_HEADER.size + length
+    handle.seek(len(MAGIC))
+    return spans
+
+
+def _in_time_order(spans: list[tuple[int, int]]) -> bool:
+    """Whether each span starts no earlier than every span before it ends."""
+    latest = -1
+    for start, end in spans:
+        if start < latest:
+            return False
+        latest = max(latest, end)
+    return True
+
+
 class ArtifactReader:
     """Linear, damage-tolerant reader of one MCAP file.
 
@@ -372,13 +467,16 @@ class ArtifactReader:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
         try:
-            size = self.path.stat().st_size
+            status = self.path.stat()
+            if stat.S_ISDIR(status.st_mode):
+                raise ArtifactError(f"{self.path}: is a directory, not an MCAP file")
+            if not stat.S_ISREG(status.st_mode):  # a FIFO, socket or device: opening it could block forever
+                raise ArtifactError(f"{self.path}: not a regular file (a pipe or device cannot be read as MCAP)")
+            size = status.st_size
             with open(self.path, "rb") as handle:
                 head = handle.read(len(MAGIC))
         except FileNotFoundError:
             raise ArtifactError(f"{self.path}: no such file") from None
-        except IsADirectoryError:
-            raise ArtifactError(f"{self.path}: is a directory, not an MCAP file") from None
         except OSError as exc:
             raise ArtifactError(f"{self.path}: cannot read: {exc.strerror}") from None
         if not MAGIC.startswith(head):
@@ -390,86 +488,165 @@ class ArtifactReader:
         return self.messages()
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
-        """Messages of the file, optionally only those on ``topics``."""
+        """Messages of the file in log-time order, optionally only those on ``topics``.
+
+        A file whose chunks (or unchunked messages) are in time order, as ppacap writes them, is
+        read in one linear pass. One whose chunks overlap or run backwards in time is read twice:
+        once to learn every chunk's true time span (and the schemas and channels), then chunk by
+        chunk in time order, merged, so a stage that needs time order loses nothing.
+        """
         wanted = None if topics is None else set(topics)
         report = self.report
         report.messages = report.chunks = 0
         report.complete, report.truncated_at = False, None
         report.skipped_chunks.clear()
         report.problems.clear()
+        report.metadata.clear()
+        report.attachments.clear()
         schemas: dict[int, Schema] = {}
         channels: dict[int, Channel] = {}
-        size = report.size_bytes
         with open(self.path, "rb") as handle:
             if handle.read(len(MAGIC)) != MAGIC:
                 report.truncated_at = 0
                 return
-            pos = len(MAGIC)
-            indexed: list[int] | None = None
-            while True:
-                self.position = pos
-                header = handle.read(_RECORD_HEADER.size)
-                opcode, length = _RECORD_HEADER.unpack(header) if len(header) == _RECORD_HEADER.size else (0, size)
-                if length > size - pos - _RECORD_HEADER.size:
-                    # A cut file, or a damaged length field: a file whose footer survived says
-                    # where its chunks are, so reading resumes at the next one.
-                    indexed = _indexed_chunk_offsets(handle, size) if indexed is None else indexed
-                    following = [offset for offset in indexed if offset > pos]
-                    if not following:
-                        report.truncated_at = pos
-                        break
-                    report.problems.append(
-                        f"record at byte {pos} has an impossible length; resumed at the indexed chunk at byte {following[0]}"
-                    )
-                    pos = following[0]
-                    handle.seek(pos)
-                    continue
-                content = handle.read(length)
-                record_pos, pos = pos, pos + _RECORD_HEADER.size + length
-                if opcode in (Opcode.DATA_END, Opcode.FOOTER):
-                    report.complete = True
-                    break
-                if opcode == Opcode.CHUNK:
-                    report.chunks += 1
-                    try:
-                        chunk = _parse(Chunk.read, content)
-                        data = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
-                        if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
-                            raise _Corrupt("CRC mismatch")
-                        batch = list(self._chunk_records(data, schemas, channels, wanted))
-                    except (_Corrupt, *_PARSE_ERRORS) as exc:
-                        report.skipped_chunks.append(f"chunk at byte {record_pos}: {exc}")
-                        continue
-                    batch.sort(key=lambda m: m.log_time_ns)
-                    report.messages += len(batch)
-                    yield from batch
-                    continue
-                try:
-                    message = self._record(opcode, content, schemas, channels, wanted)
-                except _PARSE_ERRORS as exc:
-                    report.problems.append(f"record at byte {record_pos} (opcode {opcode:#x}): {exc}")
-                    continue
-                if message is not None:
-                    report.messages += 1
-                    yield message
-        self.position = size
+            if _in_time_order(_declared_spans(handle, report.size_bytes)):
+                yield from self._linear(handle, schemas, channels, wanted)
+            else:
+                yield from self._time_ordered(handle, schemas, channels, wanted)
+        self.position = report.size_bytes
 
-    def _chunk_records(
-        self, data: bytes, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
+    def _linear(
+        self, handle: BinaryIO, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
     ) -> Iterator[RawMessage]:
-        view = memoryview(data)
-        pos, end = 0, len(data)
-        while pos < end:
-            if end - pos < _RECORD_HEADER.size:
-                raise _Corrupt("record header cut inside chunk")
-            opcode, length = _RECORD_HEADER.unpack_from(view, pos)
-            start = pos + _RECORD_HEADER.size
-            if length > end - start:
-                raise _Corrupt("record runs past the end of its chunk")
-            pos = start + length
-            message = self._record(opcode, bytes(view[start:pos]), schemas, channels, wanted)
+        latest_ns = -1
+        for record_pos, batch in self._walk(handle, schemas, channels, wanted):
+            if batch and batch[0].log_time_ns < latest_ns:  # the chunk's declared times were wrong
+                self.report.problems.append(
+                    f"messages at byte {record_pos} go back in time ({batch[0].log_time_ns} ns after {latest_ns} ns) "
+                    "although the chunk times say otherwise: read in file order"
+                )
+            latest_ns = max(latest_ns, batch[-1].log_time_ns) if batch else latest_ns
+            yield from batch
+
+    def _time_ordered(
+        self, handle: BinaryIO, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
+    ) -> Iterator[RawMessage]:
+        spans = sorted(
+            (batch[0].log_time_ns, batch[-1].log_time_ns, record_pos)
+            for record_pos, batch in self._walk(handle, schemas, channels, wanted)
+            if batch
+        )
+        pending: list[tuple[int, int, RawMessage]] = []
+        order = 0
+        for index, (_, _, record_pos) in enumerate(spans):
+            self.position = record_pos
+            for message in self._read_unit(handle, record_pos, schemas, channels, wanted):
+                heapq.heappush(pending, (message.log_time_ns, order, message))
+                order += 1
+            next_start_ns = spans[index + 1][0] if index + 1 < len(spans) else None
+            while pending and (next_start_ns is None or pending[0][0] < next_start_ns):
+                yield heapq.heappop(pending)[2]
+
+    def _read_unit(
+        self, handle: BinaryIO, record_pos: int, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
+    ) -> list[RawMessage]:
+        """The messages of the chunk or message record at ``record_pos``, read once already by ``_walk``."""
+        handle.seek(record_pos)
+        opcode, length = _RECORD_HEADER.unpack(handle.read(_RECORD_HEADER.size))
+        content = handle.read(length)
+        if opcode == Opcode.CHUNK:
+            return self._chunk_messages(content, schemas, channels, wanted)
+        message = self._record(opcode, content, schemas, channels, wanted)
+        return [message] if message is not None else []
+
+    def _chunk_messages(
+        self, content: bytes, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
+    ) -> list[RawMessage]:
+        """A chunk record's messages sorted by log time; raises _Corrupt (or a parse error) when damaged.
+
+        Records are parsed as the data decompresses, so a chunk of more records than its
+        compressed size makes plausible (a decompression bomb) is given up after that many.
+        """
+        chunk = _parse(Chunk.read, content)
+        max_records = max(MIN_CHUNK_RECORDS, RECORDS_PER_COMPRESSED_BYTE * len(chunk.data))
+        buffer, batch = bytearray(), []
+        records = crc = total = 0
+        for piece in _decompressed(chunk.compression, chunk.data, chunk.uncompressed_size):
+            crc, total = zlib.crc32(piece, crc), total + len(piece)
+            buffer += piece
+            pos = 0
+            while len(buffer) - pos >= _RECORD_HEADER.size:
+                opcode, length = _RECORD_HEADER.unpack_from(buffer, pos)
+                end = pos + _RECORD_HEADER.size + length
+                if end > len(buffer):
+                    break
+                records += 1
+                if records > max_records:
+                    raise _Corrupt(f"more than {max_records} records in {len(chunk.data)} compressed bytes: a decompression bomb, not data")
+                message = self._record(opcode, bytes(buffer[pos + _RECORD_HEADER.size : end]), schemas, channels, wanted)
+                if message is not None:
+                    batch.append(message)
+                pos = end
+            del buffer[:pos]
+        if total != chunk.uncompressed_size:
+            raise _Corrupt(f"decompressed {total} bytes, header says {chunk.uncompressed_size}")
+        if chunk.uncompressed_crc and crc != chunk.uncompressed_crc:
+            raise _Corrupt("CRC mismatch")
+        if buffer:
+            raise _Corrupt("the last record runs past the end of its chunk")
+        batch.sort(key=lambda m: m.log_time_ns)
+        return batch
+
+    def _walk(
+        self, handle: BinaryIO, schemas: dict[int, Schema], channels: dict[int, Channel], wanted: set[str] | None
+    ) -> Iterator[tuple[int, list[RawMessage]]]:
+        """(byte offset, messages) of every chunk and unchunked message in file order, damage reported and skipped."""
+        report = self.report
+        size = report.size_bytes
+        handle.seek(len(MAGIC))
+        pos = len(MAGIC)
+        indexed: list[int] | None = None
+        while True:
+            self.position = pos
+            header = handle.read(_RECORD_HEADER.size)
+            opcode, length = _RECORD_HEADER.unpack(header) if len(header) == _RECORD_HEADER.size else (0, size)
+            if length > size - pos - _RECORD_HEADER.size:
+                # A cut file, or a damaged length field: a file whose footer survived says
+                # where its chunks are, so reading resumes at the next one.
+                indexed = _indexed_chunk_offsets(handle, size) if indexed is None else indexed
+                following = [offset for offset in indexed if offset > pos]
+                if not following:
+                    report.truncated_at = pos
+                    break
+                report.problems.append(
+                    f"record at byte {pos} has an impossible length; resumed at the indexed chunk at byte {following[0]}"
+                )
+                pos = following[0]
+                handle.seek(pos)
+                continue
+            content = handle.read(length)
+            record_pos, pos = pos, pos + _RECORD_HEADER.size + length
+            if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+                report.complete = True
+                break
+            if opcode == Opcode.CHUNK:
+                report.chunks += 1
+                try:
+                    batch = self._chunk_messages(content, schemas, channels, wanted)
+                except (_Corrupt, *_PARSE_ERRORS) as exc:
+                    report.skipped_chunks.append(f"chunk at byte {record_pos}: {exc}")
+                    continue
+                report.messages += len(batch)
+                yield record_pos, batch
+                continue
+            try:
+                message = self._record(opcode, content, schemas, channels, wanted)
+            except _PARSE_ERRORS as exc:
+                report.problems.append(f"record at byte {record_pos} (opcode {opcode:#x}): {exc}")
+                continue
             if message is not None:
-                yield message
+                report.messages += 1
+                yield record_pos, [message]
 
     def _record(
         self,
@@ -502,7 +679,14 @@ class ArtifactReader:
                 message_encoding=channel.message_encoding,
                 schema_encoding=schema.encoding if schema else "",
                 schema_data=schema.data if schema else b"",
+                publish_time_ns=record.publish_time,
+                sequence=record.sequence,
+                channel_metadata=channel.metadata,
             )
+        elif opcode == Opcode.METADATA:
+            self.report.metadata.append(_parse(Metadata.read, content))
+        elif opcode == Opcode.ATTACHMENT:
+            self.report.attachments.append(_parse(Attachment.read, content))
         return None
 
 

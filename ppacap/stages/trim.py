@@ -46,7 +46,7 @@ class TrimProcessor:
 
 TRIM = Stage(
     name="trim",
-    version=1,
+    version=2,
     summary="Cut a recording to a time window and a set of topics.",
     params_model=TrimParams,
     factory=TrimProcessor,
