@@ -199,3 +199,28 @@ def test_fly_rides_out_a_vehicle_that_reports_nan_and_a_climb_to_60_m(tmp_path):
     actions = [step.action for step in steps]
     last_silent = len(actions) - 1 - actions[::-1].index("silent")
     assert actions[last_silent + 1 :].count("fly") >= 10, "flying resumed once the reports were plausible again"
+
+
+def test_a_garbage_flood_and_a_spoofer_of_another_system_change_nothing():
+    """1,000 datagrams a second of random bytes and LOCAL_POSITION_NED from system 9 claiming 60 m up:
+    the vehicle's position, the link and the setpoint stream stay as they were."""
+    port = free_port()
+    rng = np.random.default_rng(7)
+    with VehicleEmulator(port) as vehicle, MavlinkDrone(f"udpin:127.0.0.1:{port}") as drone:
+        drone.wait_for_position(2.0)
+        drone.hold()
+        assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
+        sent = drone.setpoints_sent
+        spoofer = mavutil_module().mavlink.MAVLink(None, srcSystem=9, srcComponent=1)
+        lie = spoofer.local_position_ned_encode(0, 0.0, 0.0, -60.0, 0.0, 0.0, 0.0).pack(spoofer)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as flood:
+            deadline = time.monotonic() + 1.0
+            while time.monotonic() < deadline:
+                for _ in range(10):
+                    flood.sendto(rng.bytes(int(rng.integers(1, 280))), ("127.0.0.1", port))
+                flood.sendto(lie, ("127.0.0.1", port))
+                time.sleep(0.01)
+        assert drone.fault == "" and drone.link_state is LinkState.COMMANDING
+        assert np.allclose(drone.position_m, [0.0, 0.0, 2.0], atol=0.05)
+        assert drone.setpoints_sent - sent >= 10, "the setpoint stream went on"
+    assert all(-target[2] <= 20.0 for target in vehicle.targets_ned_m)
