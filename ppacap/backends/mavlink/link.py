@@ -313,7 +313,7 @@ class MavlinkDrone:
         def recv(n: int | None = None) -> bytes | str:
             try:
                 data, self._sender = port.recvfrom(65535)
-            except BlockingIOError:
+            except (BlockingIOError, ConnectionRefusedError):  # as pymavlink's own recv: nothing to read
                 return ""
             return data
 
