@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from scipy.stats import spearmanr
 
 from ppacap.geometry.camera import CameraPreset, CameraSpec
+from ppacap.geometry.pointcloud import backproject_grid
 from ppacap.geometry.transforms import camera_pose
 from ppacap.messages.ppacap import Constraint, PlanStatus
 from ppacap.planning.models import ActorPose, Patches, cuboid_patches, mesh_patches, observed_patches
@@ -148,6 +149,46 @@ def test_ppa_mesh_plans_on_an_observed_view(body):
     assert np.all(facing >= 0)
     result = plan_view(start, ActorModel(pose, observed=observed), PlanParams(planner=Planner.PPA_MESH), camera=spec)
     assert result.status is PlanStatus.PLANNED and result.value_after > result.value_before
+
+
+def reference_observed_patches(depth_m, mask, intrinsics, world_from_camera, *, stride, max_edge_m=0.05) -> Patches:
+    """The original triangulation over every block of the whole image: the reference the fast one must reproduce."""
+    points, valid = backproject_grid(depth_m[::stride, ::stride], intrinsics, world_from_camera, stride=stride)
+    valid &= mask[::stride, ::stride]
+    h, w = valid.shape
+    index = np.arange(h * w).reshape(h, w)
+    tl, tr, bl, br = (c.ravel() for c in (index[:-1, :-1], index[:-1, 1:], index[1:, :-1], index[1:, 1:]))
+    triangles = np.concatenate([np.stack([tl, bl, tr], 1), np.stack([tr, bl, br], 1)])
+    triangles = triangles[valid.ravel()[triangles].all(axis=1)]
+    flat = points.reshape(-1, 3)
+    a, b, c = (flat[triangles[:, i]] for i in range(3))
+    limit = max_edge_m * stride
+    short = (np.linalg.norm(b - a, axis=1) <= limit) & (np.linalg.norm(c - b, axis=1) <= limit) & (np.linalg.norm(a - c, axis=1) <= limit)
+    patches = mesh_patches(flat, triangles[short])
+    facing = np.einsum("ij,ij->i", patches.normals, world_from_camera[:3, 3] - patches.centres_m) >= 0
+    return Patches(patches.centres_m, np.where(facing[:, None], patches.normals, -patches.normals), patches.areas_m2)
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3])
+def test_observed_patches_equal_the_whole_image_triangulation(body, stride):
+    """Cropping to the mask and sharing edges changes nothing: same triangles in the same order, same geometry."""
+    pose = ActorPose(0.3, -0.2, 0.0, height_m=body.height_m)
+    vertices, _ = body.pose(standing_pose().rotvecs[None])
+    spec = CameraPreset.D435.spec()
+    rng = np.random.default_rng(3)
+    for start in (np.array([4.5, 1.0, 2.0]), np.array([-2.5, 2.0, 1.2])):
+        world_from_camera = camera_pose(start, pose.look_at_m)
+        view = render(spec, world_from_camera, vertices[0], body.triangles, body.vertex_colors)
+        noisy = np.where(view.depth_m > 0, view.depth_m + rng.normal(scale=0.02, size=view.depth_m.shape), 0.0)  # edges over the limit
+        for depth in (view.depth_m, noisy):
+            fast = observed_patches(depth, view.mask, spec.intrinsics, world_from_camera, stride=stride)
+            reference = reference_observed_patches(depth, view.mask, spec.intrinsics, world_from_camera, stride=stride)
+            assert len(fast) == len(reference) > 100
+            np.testing.assert_allclose(fast.centres_m, reference.centres_m, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(fast.normals, reference.normals, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(fast.areas_m2, reference.areas_m2, rtol=1e-12, atol=0)
+    empty = observed_patches(view.depth_m, np.zeros_like(view.mask), spec.intrinsics, world_from_camera, stride=stride)
+    assert len(empty) == 0
 
 
 @pytest.mark.parametrize("objective", list(Objective))

@@ -115,29 +115,39 @@ def observed_patches(
     stride: int = 1,
     max_edge_m: float = 0.05,
 ) -> Patches:
-    """Triangulate the actor's depth pixels into patches (the partial mesh of the current view).
+    """Triangulate the actor's depth pixels (H, W) into patches (the partial mesh of the current view, world frame).
 
     Each 2x2 block of valid actor pixels on the grid (every ``stride``-th pixel) gives two
-    triangles; a triangle with an edge longer than ``max_edge_m`` (times the stride) spans a
-    depth discontinuity and is dropped. Normals face the camera: the side that was seen.
+    triangles, (top-left, bottom-left, top-right) and (top-right, bottom-left, bottom-right),
+    all of the first kind in row-major block order, then all of the second; a triangle with an
+    edge longer than ``max_edge_m`` (times the stride) spans a depth discontinuity and is
+    dropped. Normals face the camera: the side that was seen. Only the mask's bounding box is
+    back-projected, and each grid edge's length is computed once for the two triangles sharing it,
+    so the cost follows the actor's size in the image, not the image's.
     """
-    points, valid = backproject_grid(depth_m[::stride, ::stride], intrinsics, world_from_camera, stride=stride)
-    valid &= mask[::stride, ::stride]
-    h, w = valid.shape
-    if h < 2 or w < 2:
+    grid_mask = mask[::stride, ::stride]
+    rows, cols = np.flatnonzero(grid_mask.any(axis=1)), np.flatnonzero(grid_mask.any(axis=0))
+    if len(rows) == 0 or rows[-1] == rows[0] or cols[-1] == cols[0]:
         return Patches.empty()
-    index = np.arange(h * w).reshape(h, w)
-    corners = [index[:-1, :-1], index[:-1, 1:], index[1:, :-1], index[1:, 1:]]
-    tl, tr, bl, br = (c.ravel() for c in corners)
-    triangles = np.concatenate([np.stack([tl, bl, tr], 1), np.stack([tr, bl, br], 1)])
-    flat_valid = valid.ravel()
-    triangles = triangles[flat_valid[triangles].all(axis=1)]
-    flat = points.reshape(-1, 3)
-    a, b, c = (flat[triangles[:, i]] for i in range(3))
+    r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    k = np.array(intrinsics, dtype=float)
+    k[0, 2] -= c0 * stride  # the crop's own principal point: its pixel (0, 0) is the grid's (r0, c0)
+    k[1, 2] -= r0 * stride
+    points, valid = backproject_grid(depth_m[::stride, ::stride][r0:r1, c0:c1], k, world_from_camera, stride=stride)
+    valid &= grid_mask[r0:r1, c0:c1]
     limit = max_edge_m * stride
-    short = (np.linalg.norm(b - a, axis=1) <= limit) & (np.linalg.norm(c - b, axis=1) <= limit) & (np.linalg.norm(a - c, axis=1) <= limit)
-    patches = mesh_patches(flat, triangles[short])
-    eye = world_from_camera[:3, 3]
-    facing = np.einsum("ij,ij->i", patches.normals, eye - patches.centres_m) >= 0
-    normals = np.where(facing[:, None], patches.normals, -patches.normals)
-    return Patches(centres_m=patches.centres_m, normals=normals, areas_m2=patches.areas_m2)
+    across = np.linalg.norm(points[:, 1:] - points[:, :-1], axis=2) <= limit  # (h, w-1): left-right edges
+    down = np.linalg.norm(points[1:] - points[:-1], axis=2) <= limit  # (h-1, w): top-bottom edges
+    diagonal = np.linalg.norm(points[1:, :-1] - points[:-1, 1:], axis=2) <= limit  # (h-1, w-1): top-right to bottom-left
+    tl, tr, bl, br = valid[:-1, :-1], valid[:-1, 1:], valid[1:, :-1], valid[1:, 1:]
+    first = tl & bl & tr & down[:, :-1] & diagonal & across[:-1]
+    second = tr & bl & br & diagonal & across[1:] & down[:, 1:]
+    a = np.concatenate([points[:-1, :-1][first], points[:-1, 1:][second]])
+    b = np.concatenate([points[1:, :-1][first], points[1:, :-1][second]])
+    c = np.concatenate([points[:-1, 1:][first], points[1:, 1:][second]])
+    normals = np.cross(b - a, c - a)
+    length = np.linalg.norm(normals, axis=1)
+    keep = length > 0
+    centres, normals, length = ((a + b + c) / 3)[keep], normals[keep] / length[keep, None], length[keep]
+    facing = np.einsum("ij,ij->i", normals, world_from_camera[:3, 3] - centres) >= 0
+    return Patches(centres_m=centres, normals=np.where(facing[:, None], normals, -normals), areas_m2=0.5 * length)
