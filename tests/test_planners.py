@@ -103,7 +103,7 @@ def test_degenerate_input_holds_with_a_reason(planner):
         result = plan_view(start, model, params, camera=SMALL_CAMERA)
         assert result.status is PlanStatus.HOLD and result.reason
         assert np.all(np.isfinite(result.position_m))
-    if planner is Planner.PPA_MESH:
+    if planner in (Planner.PPA_MESH, Planner.PPA_OBSERVED):
         for observed in (None, Patches.empty(), Patches(np.full((3, 3), np.nan), np.ones((3, 3)), np.ones(3))):
             result = plan_view(np.array([6.0, 0.0, 2.0]), ActorModel(pose, observed=observed), params)
             assert result.status is PlanStatus.HOLD and "patches" in result.reason

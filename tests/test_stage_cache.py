@@ -159,7 +159,7 @@ STAGE_KEYS = {
     "localize": "a4d202a038b3fab2373c50ffa6b52e63bfc969ca6e7f8b1b47e1ca1cd0c87693",
     "heading": "3a56ddb7d3d98d14df0ca3c16d0f9cc56588e675c386c5681d9b21b9b4bbdc7e",
     "track": "39d5199b635a0a72311930f43dfe3cea18f5cb3f596e9fb7c5436ceabe913258",
-    "plan": "de5d2697b7e229643e72af4f73594ac81c65812568b471b0042a0052b13b187f",  # version 2: the enumeration bounds (issue 15)
+    "plan": "3d8fed892a4fb0a455735ef15094a57caa39304942ac1f80bc3d02c51ee6220b",  # version 2: the enumeration bounds; box_depth_tolerance_m (ppa-observed, issue 15)
     "reconstruct": "77bc95f750f0099d5953fc682c2cb94f080c8fc0aa7f56225fc1a9511e02837b",
 }
 """Every stage's key with its default parameters: a refactoring that changes one (a renamed or

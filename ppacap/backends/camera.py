@@ -49,6 +49,9 @@ class Capture:
     """Simulator only: the actor's true ground position (2,), world frame."""
     world_from_actor: np.ndarray | None = None
     """Simulator only: the actor's true pose (4x4), recorded on /tf."""
+    depth: Callable[[], Message] | None = None
+    """The depth image (/camera/depth) for a live loop that plans on it, made when first asked and
+    then also what ``record`` writes; a loop that does not ask leaves the work to the recorder thread."""
 
     def write(self, writer: RecordingWriter, extra: Sequence[tuple[str, Message]] = ()) -> None:
         """Record the whole frame, plus ``extra`` messages of the same instant (transforms, the loop's outputs)."""

@@ -9,6 +9,7 @@ recorders write (2.54 does), and rosbag2 ``.db3``, which newer ones write (2.59 
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +23,7 @@ from ppacap.artifacts.container import RecordingWriter
 from ppacap.backends.camera import ActorGround, CameraEnded, Capture
 from ppacap.errors import PpacapError
 from ppacap.geometry.o3d import ensure_libusb
-from ppacap.messages.foxglove import CameraCalibration, Time
+from ppacap.messages.foxglove import CameraCalibration, RawImage, Time
 from ppacap.messages.images import color_message, depth_message
 
 PLAYBACK_POLL_MS = 20
@@ -98,10 +99,14 @@ def capture_from_arrays(color_rgb: np.ndarray, depth_m: np.ndarray, calibration:
     color = color_message(color_rgb, stamp_ns=stamp_ns, frame_id=calibration.frame_id)
     calibration = calibration.model_copy(update={"timestamp": Time.from_ns(stamp_ns)})
 
-    def record(writer: RecordingWriter) -> None:
-        writer.write(topics.DEPTH, depth_message(depth_m, stamp_ns=stamp_ns, frame_id=calibration.frame_id), stamp_ns=stamp_ns)
+    @functools.cache
+    def depth() -> RawImage:
+        return depth_message(depth_m, stamp_ns=stamp_ns, frame_id=calibration.frame_id)
 
-    return Capture(stamp_ns=stamp_ns, messages=[(topics.CALIBRATION, calibration), (topics.COLOR, color)], record=record)
+    def record(writer: RecordingWriter) -> None:
+        writer.write(topics.DEPTH, depth(), stamp_ns=stamp_ns)
+
+    return Capture(stamp_ns=stamp_ns, messages=[(topics.CALIBRATION, calibration), (topics.COLOR, color)], record=record, depth=depth)
 
 
 @dataclass

@@ -39,6 +39,7 @@ class FlyPlanner(str, Enum):
     by the live loop, or the simulator's scripted follow behaviour (tests keep the two in step)."""
 
     PPA_CUBOID = "ppa-cuboid"
+    PPA_OBSERVED = "ppa-observed"
     GREEDY = "greedy"
     NONE = "none"
     FOLLOW = "follow"
@@ -48,9 +49,10 @@ class LivePlanParams(Params):
     """The live loop's planner; its safety radius, step and altitude limits are the safety module's."""
 
     planner: FlyPlanner = Field(
-        FlyPlanner.PPA_CUBOID, description="The live loop's planner (ppa-cuboid, greedy, none) or follow (scripted, sim camera only)"
+        FlyPlanner.PPA_CUBOID,
+        description="The live loop's planner (ppa-cuboid, ppa-observed, greedy, none) or follow (scripted, sim camera only)",
     )
-    objective: Objective = Field(Objective.FRONT_COS, description="ppa-cuboid: the PPA term (front-cos, abs-cos or pixel-density)")
+    objective: Objective = Field(Objective.FRONT_COS, description="ppa-*: the PPA term (front-cos, abs-cos or pixel-density)")
     actor_height_m: float = Field(1.7, gt=0.3, le=2.5, description="Actor height for the planner's cuboid")
     margin_m: float = Field(
         0.5, ge=0.0, description="The planner keeps this much more than the safety radius, so tracking error stays outside it"

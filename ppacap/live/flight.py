@@ -232,8 +232,9 @@ def _fly(
             transforms.append(Transform(capture.world_from_actor, dst="world", src="actor").to_message(stamp_ns))
         messages += [(topics.TF, FrameTransforms(transforms=transforms)), (topics.DRONE_STATE, drone.state(stamp_ns))]
         if loop is not None:
+            depth = [(topics.DEPTH, capture.depth())] if loop.plans_on_depth and capture.depth is not None else []
             result = loop.step(
-                Frame(stamp_ns, dict(capture.messages + messages)),
+                Frame(stamp_ns, dict(capture.messages + messages + depth)),
                 current_m=world_from_camera[:3, 3],
                 dt_s=dt_s,
                 drone_fault=drone.fault,

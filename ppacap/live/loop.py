@@ -20,7 +20,7 @@ from ppacap.messages.ppacap import ActorTrack, LoopStep, PlanStatus, TrackStatus
 from ppacap.perception.track import TrackParams
 from ppacap.pipeline.frames import Frame, frame_processor
 from ppacap.pipeline.stage import Envelope, Params
-from ppacap.planning.planners import warm_up
+from ppacap.planning.planners import PLANNERS, ActorNeed, warm_up
 from ppacap.stages import STAGES
 from ppacap.stages.perception import DetectParams, HeadingParams, LocalizeParams
 from ppacap.stages.plan import PlanStageParams
@@ -62,6 +62,8 @@ class LiveLoop:
         self._actor_m: np.ndarray | None = None  # the tracked actor's ground point (world), for the holds
         given: dict[str, Params | None] = {"detect": detect, "localize": localize, "heading": heading, "track": track, "plan": plan}
         self.chain = [frame_processor(STAGES[name], given[name]) for name in LIVE_CHAIN]
+        self.plans_on_depth = ActorNeed.OBSERVED in PLANNERS[plan.planner].needs
+        """The planner reads the frame's depth image, which a camera then makes on the loop's thread."""
         warm_up(plan)
 
     def step(self, frame: Frame, *, current_m: np.ndarray, dt_s: float, drone_fault: str = "") -> StepResult:

@@ -41,7 +41,9 @@ class Planner(str, Enum):
     PPA_CUBOID = "ppa-cuboid"
     """Local_VP on the cuboid built from the actor's ground-plane pose (the paper's method)."""
     PPA_MESH = "ppa-mesh"
-    """Local_VP on the patches triangulated from the current depth view of the actor."""
+    """Local_VP on the patches triangulated from the current depth view of the actor, its pixels from the simulator's mask."""
+    PPA_OBSERVED = "ppa-observed"
+    """ppa-mesh as a real flight can fly it: the actor's pixels are the detector's box cut to the actor's depth, not the mask."""
     ENUM_COVERAGE = "enum-coverage"
     """Upper bound on the other planners: the view in reach with the best coverage of the true mesh
     among shell candidates projected onto the feasible set and every other planner's end point, refined locally."""
@@ -52,7 +54,7 @@ class Planner(str, Enum):
 class PlanParams(Params):
     """Parameters of the planners; the ``plan`` stage's options and cache key."""
 
-    planner: Planner = Field(Planner.PPA_CUBOID, description="none, greedy, ppa-cuboid, ppa-mesh, enum-coverage or enum-cd")
+    planner: Planner = Field(Planner.PPA_CUBOID, description="none, greedy, ppa-cuboid, ppa-mesh, ppa-observed, enum-coverage or enum-cd")
     objective: Objective = Field(
         Objective.FRONT_COS,
         description="PPA term: front-cos (back faces count 0), abs-cos (the paper's released code) or pixel-density (f^2 cos/d^2)",
@@ -63,7 +65,10 @@ class PlanParams(Params):
     min_altitude_m: float = Field(1.0, ge=0.0, description="The camera never plans below this height")
     max_evaluations: int = Field(64, ge=1, le=10000, description="Objective evaluations allowed per planning step")
     actor_height_m: float = Field(1.7, gt=0.3, le=2.5, description="Actor height for the cuboid when the input has none")
-    mesh_stride: int = Field(2, ge=1, le=16, description="ppa-mesh: use every n-th depth pixel of the actor")
+    mesh_stride: int = Field(2, ge=1, le=16, description="ppa-mesh, ppa-observed: use every n-th depth pixel of the actor")
+    box_depth_tolerance_m: float = Field(
+        0.5, gt=0.0, description="ppa-observed: keep the detection box's pixels this close to the actor's depth (the box's median)"
+    )
     enum_directions: int = Field(32, ge=4, le=1000, description="enum-*: candidate directions on each shell around the drone")
     enum_shells: int = Field(2, ge=1, le=10, description="enum-*: candidate shells, at radii T, T/2, ... (plus the current view)")
     cd_samples: int = Field(20000, ge=100, description="enum-cd: points sampled on the true surface for the Chamfer distance")
@@ -80,6 +85,15 @@ class ActorNeed(str, Enum):
     """Patches triangulated from the current depth view of the actor."""
     TRUTH = "truth"
     """The simulation's true mesh."""
+
+
+class ActorPixels(str, Enum):
+    """Where a planner that needs the observed patches finds the actor's pixels in the depth view."""
+
+    MASK = "mask"
+    """The simulator's actor mask (/actor/mask): exact, and only a simulation has it."""
+    DETECTION = "detection"
+    """The detector's box (/actor/detection), keeping the pixels near the actor's depth: what a real flight has."""
 
 
 @dataclass(frozen=True)
@@ -214,8 +228,10 @@ def fibonacci_directions(count: int) -> np.ndarray:
 
 
 def warm_up(params: PlanParams) -> None:
-    """Plan once for a standing actor, so numba loads (or compiles) the kernels now, not on the first live frame (about 0.6 s)."""
-    plan_view(np.array([6.0, 0.0, 2.0]), ActorModel(ActorPose(0.0, 0.0, 0.0)), params)
+    """Plan once for a standing actor (its cuboid's faces standing in for observed patches), so numba loads
+    (or compiles) the kernels now, not on the first live frame (about 0.6 s)."""
+    pose = ActorPose(0.0, 0.0, 0.0)
+    plan_view(np.array([6.0, 0.0, 2.0]), ActorModel(pose, observed=cuboid_patches(pose)), params)
 
 
 def plan_view(drone_m: np.ndarray, actor: ActorModel, params: PlanParams, *, camera: CameraSpec | None = None) -> PlanResult:
@@ -394,6 +410,8 @@ class PlannerSpec:
     """The PlanParams fields it reads beyond the constraints (SHARED_PARAMS)."""
     live: bool = False
     """``ppacap fly`` may fly it: it needs nothing a real flight lacks and plans within a frame."""
+    pixels: ActorPixels = ActorPixels.MASK
+    """With ActorNeed.OBSERVED: where the plan stage finds the actor's pixels of the depth view."""
     moves: bool = True
     """False for a planner that never moves (no recovery out of the safety radius either)."""
 
@@ -414,6 +432,13 @@ PLANNERS: dict[Planner, PlannerSpec] = {
     Planner.GREEDY: PlannerSpec(_greedy, live=True),
     Planner.PPA_CUBOID: PlannerSpec(_local_vp, params=(*_PPA, "camera_preset"), live=True),
     Planner.PPA_MESH: PlannerSpec(_local_vp, frozenset({ActorNeed.OBSERVED}), params=(*_PPA, "mesh_stride", "camera_preset")),
+    Planner.PPA_OBSERVED: PlannerSpec(
+        _local_vp,
+        frozenset({ActorNeed.OBSERVED}),
+        params=(*_PPA, "mesh_stride", "box_depth_tolerance_m", "camera_preset"),
+        live=True,
+        pixels=ActorPixels.DETECTION,
+    ),
     Planner.ENUM_COVERAGE: PlannerSpec(_enumerate, frozenset({ActorNeed.TRUTH, ActorNeed.OBSERVED}), params=(*_ENUM, *_PPA)),
     Planner.ENUM_CD: PlannerSpec(
         _enumerate, frozenset({ActorNeed.TRUTH, ActorNeed.OBSERVED}), params=(*_ENUM, *_PPA, "cd_samples", "seed")

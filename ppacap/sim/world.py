@@ -8,6 +8,7 @@ truth detector and the evaluation.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 
@@ -19,12 +20,12 @@ from ppacap.artifacts.container import RecordingWriter
 from ppacap.backends.camera import ActorGround, CameraEnded, Capture
 from ppacap.geometry.camera import CameraSpec
 from ppacap.geometry.transforms import ns_from_seconds
-from ppacap.messages.foxglove import Color, CompressedImage, Point3, SceneEntity, SceneUpdate, Time, TriangleListPrimitive
+from ppacap.messages.foxglove import Color, CompressedImage, Point3, RawImage, SceneEntity, SceneUpdate, Time, TriangleListPrimitive
 from ppacap.messages.images import color_message, depth_message
 from ppacap.sim.actor import Actor, ActorFrame
 from ppacap.sim.body import POSE_BATCH, BodyModel, BodyShape, body_model
 from ppacap.sim.path import ActorPath, Scenario
-from ppacap.sim.render import NoiseSampler, compose, render_actor
+from ppacap.sim.render import NoiseSampler, RenderOutput, compose, render_actor
 
 
 def mask_message(mask: np.ndarray, stamp_ns: int) -> CompressedImage:
@@ -120,12 +121,19 @@ class SimCamera:
         if self._mesh_period and self.index % self._mesh_period == 0:
             messages.append((topics.ACTOR_MESH, _mesh_message(frame, self.body)))
 
-        def record(writer: RecordingWriter) -> None:
-            """Compose the view, add sensor noise, encode and write colour and depth (recorder thread)."""
+        @functools.cache
+        def composed() -> tuple[RenderOutput, RawImage]:
+            """Compose the view, add sensor noise and encode the depth, once: on the loop thread when
+            the loop plans on depth (every frame, so the noise is drawn in frame order), else on the recorder's."""
             view = compose(spec, world_from_camera, layer, rays_camera=self._rays)
             depth = view.depth_m if self._noise is None else self._noise.apply(view.depth_m, spec.focal_px)
+            return view, depth_message(depth, stamp_ns=stamp_ns, frame_id="camera")
+
+        def record(writer: RecordingWriter) -> None:
+            """Write colour and depth (recorder thread)."""
+            view, depth = composed()
             writer.write(topics.COLOR, color_message(view.color, stamp_ns=stamp_ns, frame_id="camera"))
-            writer.write(topics.DEPTH, depth_message(depth, stamp_ns=stamp_ns, frame_id="camera"))
+            writer.write(topics.DEPTH, depth)
 
         return Capture(
             stamp_ns,
@@ -134,6 +142,7 @@ class SimCamera:
             actor_fraction=layer.pixels / (spec.width_px * spec.height_px),
             actor_xy_m=frame.state.xy_m,
             world_from_actor=frame.world_from_actor,
+            depth=lambda: composed()[1],
         )
 
     def close(self) -> None:

@@ -3,7 +3,8 @@
 Messages are grouped into frames by log time (everything stamped alike belongs to one frame);
 a frame with a drone state gets a plan from the latest actor estimate at or before it: an
 ActorTrack, or with ``--actor truth`` the simulation's ActorTruth. ppa-mesh triangulates the
-frame's depth and mask; the enumeration planners regenerate the true mesh from ActorTruth.
+frame's depth inside its mask, ppa-observed inside its detection box near the actor's depth (what a
+real flight has); the enumeration planners regenerate the true mesh from ActorTruth.
 """
 
 from __future__ import annotations
@@ -32,12 +33,13 @@ from ppacap.messages.foxglove import (
     Time,
     Vector3,
 )
-from ppacap.messages.images import decode_depth_and_mask
-from ppacap.messages.ppacap import ActorTrack, ActorTruth, DroneState, ViewPlan
+from ppacap.messages.images import decode_depth, decode_depth_and_mask
+from ppacap.messages.ppacap import ActorTrack, ActorTruth, BoundingBox, Detection, DroneState, ViewPlan
 from ppacap.pipeline.frames import Frame, FrameProcessor, Framewise, camera_position, world_from_camera
 from ppacap.pipeline.stage import Envelope, Stage
-from ppacap.planning.models import DEPTH_PER_HEIGHT, WIDTH_PER_HEIGHT, ActorPose, observed_patches
-from ppacap.planning.planners import PLANNERS, ActorModel, ActorNeed, PlanParams, PlanResult, TruthMesh, plan_view
+from ppacap.planning.models import DEPTH_PER_HEIGHT, WIDTH_PER_HEIGHT, ActorPose, Patches, observed_patches
+from ppacap.planning.planners import PLANNERS, ActorModel, ActorNeed, ActorPixels, PlanParams, PlanResult, TruthMesh, plan_view
+from ppacap.reconstruction.fusion import segment_box
 
 
 class ActorSource(str, Enum):
@@ -76,6 +78,11 @@ def _spec_from_calibration(calibration: CameraCalibration) -> CameraSpec:
     if not (focal > 0 and calibration.width > 0 and calibration.height > 0):
         raise PpacapError(f"camera calibration with focal length {focal} and size {calibration.width}x{calibration.height} is unusable")
     return CameraSpec(calibration.width, calibration.height, 2 * math.atan(calibration.width / 2 / focal), 0.0)
+
+
+def _box_px(box: BoundingBox) -> tuple[int, int, int, int]:
+    """A detection box as whole pixels (col_min, row_min, col_max, row_max), end-exclusive, covering it."""
+    return max(math.floor(box.x_min_px), 0), max(math.floor(box.y_min_px), 0), math.ceil(box.x_max_px), math.ceil(box.y_max_px)
 
 
 def _scene(result: PlanResult, pose: ActorPose, camera_m: np.ndarray, stamp_ns: int) -> SceneUpdate:
@@ -148,21 +155,14 @@ class PlanProcessor(FrameProcessor):
             self._actor_messages += 1
 
     def _actor_model(self, pose: ActorPose, camera_pose: np.ndarray | None, frame: Frame) -> ActorModel:
-        needs = PLANNERS[self.params.planner].needs
+        spec = PLANNERS[self.params.planner]
         observed = truth = None
-        if ActorNeed.OBSERVED in needs:
-            depth = frame.get(topics.DEPTH, RawImage)
-            mask = frame.get(topics.MASK, CompressedImage)
-            calibration = frame.get(topics.CALIBRATION, CameraCalibration)
-            if depth is not None and mask is not None and calibration is not None and camera_pose is not None:
-                try:
-                    depth_m, mask_px = decode_depth_and_mask(depth, mask)
-                    observed = observed_patches(
-                        np.nan_to_num(depth_m), mask_px, intrinsics(calibration), camera_pose, stride=self.params.mesh_stride
-                    )
-                except PpacapError as exc:  # a damaged image costs its frame's observation, not the run
-                    self.warnings.append(f"frame at {frame.stamp_ns / 1e9:.3f} s: images not used: {exc}")
-        if ActorNeed.TRUTH in needs and self._truth is not None:
+        if ActorNeed.OBSERVED in spec.needs and camera_pose is not None:
+            try:
+                observed = self._observed(frame, camera_pose, spec.pixels)
+            except PpacapError as exc:  # a damaged image costs its frame's observation, not the run
+                self.warnings.append(f"frame at {frame.stamp_ns / 1e9:.3f} s: images not used: {exc}")
+        if ActorNeed.TRUTH in spec.needs and self._truth is not None:
             if self._truth_mesh is None or self._truth_mesh[0] != self._truth.stamp_ns:
                 from ppacap.sim.actor import regenerate
 
@@ -170,6 +170,26 @@ class PlanProcessor(FrameProcessor):
                 self._truth_mesh = (self._truth.stamp_ns, TruthMesh(vertices, triangles))
             truth = self._truth_mesh[1]
         return ActorModel(pose, observed=observed, truth=truth)
+
+    def _observed(self, frame: Frame, camera_pose: np.ndarray, pixels: ActorPixels) -> Patches | None:
+        """The patches of the frame's depth view of the actor; None when the frame lacks an image they take."""
+        depth = frame.get(topics.DEPTH, RawImage)
+        calibration = frame.get(topics.CALIBRATION, CameraCalibration)
+        if depth is None or calibration is None:
+            return None
+        if pixels is ActorPixels.MASK:
+            mask = frame.get(topics.MASK, CompressedImage)
+            if mask is None:
+                return None
+            depth_m, mask_px = decode_depth_and_mask(depth, mask)
+            depth_m = np.nan_to_num(depth_m)
+        else:
+            detection = frame.get(topics.DETECTION, Detection)
+            if detection is None:
+                return None
+            depth_m = np.nan_to_num(decode_depth(depth))
+            mask_px = segment_box(depth_m, _box_px(detection.bbox), tolerance_m=self.params.box_depth_tolerance_m)
+        return observed_patches(depth_m, mask_px, intrinsics(calibration), camera_pose, stride=self.params.mesh_stride)
 
     def on_frame(self, frame: Frame) -> list[Envelope]:
         """Plan on one complete frame now (also the live loop's entry)."""
@@ -213,6 +233,7 @@ PLAN = Stage(
         topics.ACTOR_TRUTH,
         topics.DEPTH,
         topics.MASK,
+        topics.DETECTION,
         topics.CALIBRATION,
     ),
     required_topics=(topics.DRONE_STATE,),
