@@ -428,13 +428,16 @@ _PLANNERS_NAMES = {"seeds": "--seed", "bodies": "--body"}
 def eval_planners(**values: Any) -> None:
     """The paper's Table I: coverage and Chamfer distance after one planning step, per planner.
 
-    From each sampled view (for each body shape and seed) every planner (none, greedy,
-    ppa-cuboid, ppa-mesh, enum-coverage, enum-cd) takes one step, without and with noise on the actor pose it is given (N(0, 0.5) on
-    x, y in m and yaw in rad); the planned view is rendered and scored against the true actor.
-    Cells run on a local process pool, or on a Dask cluster with --scheduler; either way the
-    results are the same. Writes planners.csv (means), planner_cells.csv and planners.md.
+    From each start view (sampled, or the released preset's fixed grid of 48; for each body
+    shape and seed) every planner (none, greedy, ppa-cuboid, ppa-mesh, enum-coverage, enum-cd)
+    takes one step, without and with noise on what it is given: the actor pose (N(0, 0.5) on x, y
+    in m and yaw in rad; paper, d435, quick) or the camera position (N(0, 0.6) on x, y, z in m;
+    released). The planned view is rendered and scored against the true actor. Cells run on a
+    local process pool, or on a Dask cluster with --scheduler; either way the results are the
+    same. Writes planners.csv (means), planner_cells.csv and planners.md (the table, its Kendall
+    tau against the paper's Table I and ppa-cuboid - greedy with a bootstrap 95 % interval).
     """
-    from ppacap.evaluation.experiments import markdown_table, run_cells, summarize_planners, sweep_cells
+    from ppacap.evaluation.experiments import run_cells, summarize_planners, sweep_cells, table_i_markdown
     from ppacap.evaluation.scoring import write_csv
 
     params = build_params(PlannersParams, values, names=_PLANNERS_NAMES)
@@ -445,9 +448,10 @@ def eval_planners(**values: Any) -> None:
     summary = summarize_planners(rows)
     write_csv(out / "planner_cells.csv", rows)
     write_csv(out / "planners.csv", summary)
-    table = markdown_table(summary)
+    table = table_i_markdown(rows)
+    views = len({c.view for c in cells})
     (out / "planners.md").write_text(
-        f"# Planners, preset {params.preset.value}, {params.views} views, seeds {params.seeds}, bodies {sorted({c.body for c in cells})}\n\n{table}"
+        f"# Planners, preset {params.preset.value}, {views} views, seeds {params.seeds}, bodies {sorted({c.body for c in cells})}\n\n{table}"
     )
     typer.echo(table, nl=False)
     typer.echo(f"wrote {out}/planners.csv, planner_cells.csv ({len(rows)} cells) and planners.md")

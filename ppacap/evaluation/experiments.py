@@ -18,9 +18,10 @@ from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
-from pydantic import Field, NonNegativeInt, field_validator
+from pydantic import Field, NonNegativeInt, field_validator, model_validator
 
 from ppacap.evaluation.scoring import check_body_names
+from ppacap.evaluation.statistics import bootstrap_mean_ci, kendall_tau
 from ppacap.geometry.camera import CameraPreset
 from ppacap.geometry.metrics import PrismIndex, chamfer_mm, surface_samples
 from ppacap.geometry.transforms import camera_pose
@@ -31,18 +32,60 @@ from ppacap.planning.planners import PLANNERS, ActorModel, ActorNeed, Planner, P
 from ppacap.planning.ppa import Objective, ppa_values
 from ppacap.sim.render import actor_points, render
 
-NOISE_SIGMA = 0.5
-"""The paper's sensitivity test: Gaussian noise on the actor position (m) and yaw (rad)."""
 CD_SAMPLES = 20000
+
+
+class NoiseTarget(str, Enum):
+    """Where the sensitivity test's Gaussian noise goes: what the planner is given wrong."""
+
+    ACTOR = "actor"
+    """The paper (Sec. VI-B): N(0, sigma) on the actor's x, y (m) and yaw (rad); the camera starts where it is."""
+    CAMERA = "camera"
+    """The released code: N(0, sigma) on the camera's x, y, z (m); the camera flies to the view planned from there."""
+
+
+class ViewOrigin(str, Enum):
+    """The point a preset's start views are placed around."""
+
+    CENTRE = "centre"
+    """The actor's centre, the point the camera aims at."""
+    GROUND = "ground"
+    """The actor's ground point, the centre of the safety hemisphere (so a view R_safe away lies on it)."""
 
 
 class Preset(str, Enum):
     PAPER = "paper"
     """The paper's setting: R_safe 8 m, T 1 m, a 90 degree 1920x1080 camera, views 8-12 m away."""
+    RELEASED = "released"
+    """The released code's experiment: the paper's camera and R_safe, a fixed grid of 48 starts, T 2 m, camera noise."""
     D435 = "d435"
     """ppacap's flights: R_safe 4 m, T 1 m, the D435 at 640x480, views 4-8 m away."""
     QUICK = "quick"
     """For tests: the D435's 424x240 mode, R_safe 3 m, views 3-5 m away, few enumeration candidates."""
+
+
+@dataclass(frozen=True)
+class StartGrid:
+    """Fixed start views: every range x elevation x azimuth, azimuths evenly spaced from the actor's heading (+x)."""
+
+    ranges_m: tuple[float, ...]
+    elevations_deg: tuple[float, ...]
+    azimuths: int
+
+    def positions_m(self) -> np.ndarray:
+        """The views (ranges x elevations x azimuths, 3), range-major, relative to the grid's origin."""
+        r, elevation, azimuth = (
+            np.array(axis, dtype=float).reshape(-1)
+            for axis in np.meshgrid(
+                self.ranges_m, np.radians(self.elevations_deg), 2 * math.pi * np.arange(self.azimuths) / self.azimuths, indexing="ij"
+            )
+        )
+        return r[:, None] * np.stack([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)], 1)
+
+
+RELEASED_GRID = StartGrid(ranges_m=(8.0, 9.0), elevations_deg=(30.0, 60.0), azimuths=12)
+"""The released code's starts (``vp_sample.sample_views`` with r = R_safe, step 1 m, 30 degree steps):
+8 and 9 m from the actor's ground point, so the 24 at 8 m lie on R_safe."""
 
 
 @dataclass(frozen=True)
@@ -51,15 +94,45 @@ class PresetSpec:
     safe_radius_m: float
     max_step_m: float
     range_m: tuple[float, float]
+    """Where sampled views lie (from the actor's centre); a preset with a start grid plans from that instead."""
     enum_directions: int
+    noise: NoiseTarget = NoiseTarget.ACTOR
+    noise_sigma: float = 0.5
+    """Standard deviation of the noise, m (and rad for the actor's yaw)."""
+    start_grid: StartGrid | None = None
+    views_from: ViewOrigin = ViewOrigin.CENTRE
 
 
 PRESETS = {
     Preset.PAPER: PresetSpec(CameraPreset.PAPER, 8.0, 1.0, (8.0, 12.0), 32),
+    Preset.RELEASED: PresetSpec(
+        CameraPreset.PAPER,
+        8.0,
+        2.0,
+        (8.0, 9.0),
+        32,
+        noise=NoiseTarget.CAMERA,
+        noise_sigma=0.6,
+        start_grid=RELEASED_GRID,
+        views_from=ViewOrigin.GROUND,
+    ),
     Preset.D435: PresetSpec(CameraPreset.D435, 4.0, 1.0, (4.0, 8.0), 32),
     Preset.QUICK: PresetSpec(CameraPreset.D435_424, 3.0, 1.0, (3.0, 5.0), 8),
 }
 ELEVATION_RAD = (math.radians(5.0), math.radians(60.0))
+
+PAPER_TABLE_I: dict[tuple[str, bool], dict[Planner, float]] = {
+    (metric, noise): dict(zip(Planner, values, strict=True))
+    for (metric, noise), values in {
+        ("coverage_pct", False): (12.6, 12.8, 12.9, 13.7, 14.2, 13.8),
+        ("cd_mm", False): (45.36, 44.72, 44.65, 44.24, 43.65, 43.10),
+        ("coverage_pct", True): (12.6, 12.9, 13.0, 13.6, 14.1, 13.6),
+        ("cd_mm", True): (45.36, 45.25, 45.08, 44.46, 43.80, 43.13),
+    }.items()
+}
+"""The paper's Table I (AirSim, its Mixamo actor), (metric, noise) -> planner -> value: coverage %, Chamfer
+distance mm, in the order none, greedy, ppa-cuboid, ppa-mesh, enum-coverage, enum-cd (its "No Plan" with noise
+repeats the noiseless figure)."""
 
 
 def sample_views(count: int, *, seed: int, range_m: tuple[float, float]) -> np.ndarray:
@@ -90,9 +163,9 @@ class World:
         self.samples = surface_samples(self.vertices_m, self.triangles, CD_SAMPLES, seed=0)
         self.mesh = mesh_patches(self.vertices_m, self.triangles)
 
-    def offset(self, view_m: np.ndarray) -> np.ndarray:
-        """A view sampled around the actor's centre, in the world."""
-        return self.pose.look_at_m + view_m
+    def offset(self, view_m: np.ndarray, *, origin: ViewOrigin = ViewOrigin.CENTRE) -> np.ndarray:
+        """A view (3,) placed around the actor's centre or its ground point, in the world."""
+        return (self.pose.look_at_m if origin is ViewOrigin.CENTRE else self.pose.ground_m) + view_m
 
     def observe(self, eye_m: np.ndarray, target_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Exact-depth actor points (N, 3) and their triangle ids (N,) seen from eye aimed at target."""
@@ -180,19 +253,33 @@ class PlannerCell:
     body: str = "average"
 
 
+def planner_inputs(cell: PlannerCell, w: World) -> tuple[np.ndarray, np.ndarray, ActorPose]:
+    """The camera's true start (3,), the start the planner is given (3,) and the actor pose it is given, world frame.
+
+    Without noise both are the truth; with it, the preset's noise (``NoiseTarget``, the same draw
+    for every planner at this view and seed) is on the actor's x, y and yaw or on the camera's x, y, z.
+    """
+    spec = PRESETS[cell.preset]
+    start = w.offset(np.asarray(cell.view_m), origin=spec.views_from)
+    if not cell.noise:
+        return start, start, w.pose
+    rng = np.random.default_rng([cell.seed, cell.view])
+    if spec.noise is NoiseTarget.CAMERA:
+        return start, start + rng.normal(0.0, spec.noise_sigma, 3), w.pose
+    dx, dy, dyaw = rng.normal(0.0, spec.noise_sigma, 3)
+    return start, start, ActorPose(w.pose.x_m + dx, w.pose.y_m + dy, w.pose.yaw_rad + dyaw, height_m=w.pose.height_m)
+
+
 def planner_cell(cell: PlannerCell) -> dict:
     """Plan one step from the cell's view and score the view planned (a pure function of the cell).
 
-    With noise, the planner sees the actor's position and yaw with N(0, 0.5) errors (the same
-    draw for every planner at this view); it is scored against the true actor.
+    With noise the planner is given a wrong actor pose or camera position (``planner_inputs``);
+    the depth view it may plan on is taken from the true start, the camera flies to the view
+    it plans, and that view is scored against the true actor.
     """
     spec = PRESETS[cell.preset]
     w = world(spec.camera, cell.body)
-    start = w.offset(np.asarray(cell.view_m))
-    estimate = w.pose
-    if cell.noise:
-        dx, dy, dyaw = np.random.default_rng([cell.seed, cell.view]).normal(0.0, NOISE_SIGMA, 3)
-        estimate = ActorPose(dx, dy, dyaw, height_m=w.pose.height_m)
+    start, given, estimate = planner_inputs(cell, w)
     observed = None
     if ActorNeed.OBSERVED in PLANNERS[cell.planner].needs:
         view = render(w.spec, camera_pose(start, estimate.look_at_m), w.vertices_m, w.triangles, w.body.vertex_colors, rays_camera=w.rays)
@@ -201,7 +288,7 @@ def planner_cell(cell: PlannerCell) -> dict:
         planner=cell.planner, safe_radius_m=spec.safe_radius_m, max_step_m=spec.max_step_m,
         enum_directions=spec.enum_directions, enum_shells=1, cd_samples=CD_SAMPLES, camera_preset=spec.camera,
     )  # fmt: skip
-    result = plan_view(start, ActorModel(estimate, observed=observed, truth=w.truth), params, camera=w.spec)
+    result = plan_view(given, ActorModel(estimate, observed=observed, truth=w.truth), params, camera=w.spec)
     points, _ = w.observe(result.position_m, result.look_at_m)
     score = w.score(points)
     return {
@@ -219,25 +306,56 @@ def planner_cell(cell: PlannerCell) -> dict:
     }
 
 
+def start_views(preset: Preset, views: int | None, *, seed: int) -> np.ndarray:
+    """A preset's start views (N, 3) around its ``views_from`` point: its fixed grid, or ``views`` sampled with ``seed``."""
+    spec = PRESETS[preset]
+    if spec.start_grid is not None:
+        return spec.start_grid.positions_m()
+    return sample_views(DEFAULT_VIEWS if views is None else views, seed=seed, range_m=spec.range_m)
+
+
 def planner_cells(
-    preset: Preset, views: int, *, seed: int, body: str = "average", planners: Iterable[Planner] = tuple(Planner)
+    preset: Preset,
+    views: int | None,
+    *,
+    seed: int,
+    body: str = "average",
+    planners: Iterable[Planner] = tuple(Planner),
+    subset: Iterable[int] | None = None,
 ) -> list[PlannerCell]:
-    """The cells of one (seed, body) slice of a sweep: views x planners x (without, with noise)."""
-    positions = sample_views(views, seed=seed, range_m=PRESETS[preset].range_m)
+    """The cells of one (seed, body) slice of a sweep: views x planners x (without, with noise);
+    ``subset`` keeps only the start views with those indices (a reduced grid)."""
+    positions = start_views(preset, views, seed=seed)
+    indices = range(len(positions)) if subset is None else subset
     return [
-        PlannerCell(preset, index, (float(position[0]), float(position[1]), float(position[2])), planner, noise, seed, body)
-        for index, position in enumerate(positions)
+        PlannerCell(
+            preset, index, (float(positions[index][0]), float(positions[index][1]), float(positions[index][2])), planner, noise, seed, body
+        )
+        for index in indices
         for planner in planners
         for noise in (False, True)
     ]
 
 
+DEFAULT_VIEWS = 50
+
+
 class PlannersParams(Params):
     """The sweep ``ppacap eval planners`` runs (presets, views, seeds, body shapes) and where its cells run."""
 
-    views: int = Field(50, ge=1, description="Initial views sampled around the actor.")
-    preset: Preset = Field(Preset.D435, description="paper (R_safe 8 m, 90 degree 1920x1080), d435 (R_safe 4 m) or quick.")
-    seeds: list[NonNegativeInt] = Field([0], description="Seeds of the views and the actor-pose noise (repeat for a sweep).")
+    views: int | None = Field(
+        None,
+        ge=1,
+        description=f"Initial views sampled around the actor (default {DEFAULT_VIEWS}); released refuses it: it starts from its fixed grid of 48.",
+    )
+    preset: Preset = Field(
+        Preset.D435,
+        description="paper (R_safe 8 m, T 1 m, 90 degree 1920x1080, noise on the actor), released (the released code: the paper's "
+        "camera and R_safe, 48 fixed starts, T 2 m, noise on the camera), d435 (R_safe 4 m) or quick.",
+    )
+    seeds: list[NonNegativeInt] = Field(
+        [0], description="Seeds of the sampled views and of the pose noise (released: of the noise only); repeat for a sweep."
+    )
     bodies: list[str] = Field(["average"], description="Body shapes: average, tall-male, short-female (repeat for a sweep).")
     workers: int = Field(2, ge=1, description="Local worker processes.")
     scheduler: str | None = Field(
@@ -250,6 +368,13 @@ class PlannersParams(Params):
     @classmethod
     def _scheduler_address(cls, value: str | None) -> str | None:
         return None if value is None else check_scheduler_address(value)
+
+    @model_validator(mode="after")
+    def _grid_or_views(self) -> PlannersParams:
+        grid = PRESETS[self.preset].start_grid
+        if grid is not None and self.views is not None:
+            raise ValueError(f"--views: preset {self.preset.value} starts from its fixed grid of {len(grid.positions_m())} views")
+        return self
 
 
 _SCHEDULER = re.compile(r"(tcp|tls)://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):(\d{1,5})")
@@ -334,3 +459,82 @@ def markdown_table(summary: list[dict]) -> str:
         values = [f"{lookup[(p, noise)][key]:.2f}" if (p, noise) in lookup else "" for p in planners]
         lines.append(f"| {label} | " + " | ".join(values) + " |")
     return "\n".join(lines) + "\n"
+
+
+METRICS = (("coverage_pct", "Coverage [%]"), ("cd_mm", "CD [mm]"))
+"""The Table I metrics: row key and label."""
+
+
+def kendall_taus(summary: list[dict]) -> list[dict]:
+    """Kendall's tau-b of ppacap's planner ordering (rows of ``summarize_planners``) against the
+    paper's Table I, per metric and noise setting, over the planners in both."""
+    lookup = {(s["planner"], s["noise"]): s for s in summary}
+    out = []
+    for (metric, noise), paper in PAPER_TABLE_I.items():
+        planners = [p for p in Planner if (p.value, noise) in lookup]
+        if len(planners) >= 2:
+            ours = [lookup[(p.value, noise)][metric] for p in planners]
+            out.append(
+                {
+                    "metric": metric,
+                    "noise": noise,
+                    "kendall_tau": kendall_tau([paper[p] for p in planners], ours),
+                    "planners": len(planners),
+                }
+            )
+    return out
+
+
+def paired_differences(
+    rows: list[dict], *, minuend: Planner = Planner.PPA_CUBOID, subtrahend: Planner = Planner.GREEDY, seed: int = 0
+) -> list[dict]:
+    """Per metric and noise setting, minuend's score minus subtrahend's from the same start (view,
+    seed, body): the mean and its seeded 95 % bootstrap interval (an interval off zero is a difference)."""
+    by_start = {(r["planner"], r["noise"], r["seed"], r["body"], r["view"]): r for r in rows}
+    out = []
+    for noise in (False, True):
+        pairs = []
+        for r in rows:
+            other = by_start.get((minuend.value, noise, r["seed"], r["body"], r["view"]))
+            if r["planner"] == subtrahend.value and r["noise"] == noise and other is not None:
+                pairs.append((other, r))
+        for metric, _ in METRICS if pairs else ():
+            mean, low, high = bootstrap_mean_ci(np.array([a[metric] - b[metric] for a, b in pairs]), seed=seed)
+            out.append({
+                "minuend": minuend.value, "subtrahend": subtrahend.value, "metric": metric, "noise": noise,
+                "mean": mean, "ci_low": low, "ci_high": high, "pairs": len(pairs),
+            })  # fmt: skip
+    return out
+
+
+def agreement_markdown(taus: list[dict], differences: list[dict]) -> str:
+    """The Kendall taus against the paper and the paired differences with their intervals, as two markdown tables."""
+    setting = {False: "without noise", True: "with noise"}
+    lines = [
+        "| Kendall tau vs the paper's Table I | " + " | ".join(label for _, label in METRICS) + " |",
+        "| --- |" + " --- |" * len(METRICS),
+    ]
+    tau = {(t["metric"], t["noise"]): t["kendall_tau"] for t in taus}
+    for noise in (False, True):
+        lines.append(
+            f"| {setting[noise]} | " + " | ".join(f"{tau[(m, noise)]:.2f}" if (m, noise) in tau else "" for m, _ in METRICS) + " |"
+        )
+    if differences:
+        name = f"{differences[0]['minuend']} - {differences[0]['subtrahend']}"
+        lines += [
+            "",
+            f"| {name}, mean [95 % bootstrap CI] | " + " | ".join(label for _, label in METRICS) + " |",
+            "| --- |" + " --- |" * len(METRICS),
+        ]
+        diff = {(d["metric"], d["noise"]): d for d in differences}
+        for noise in (False, True):
+            cells = [diff.get((m, noise)) for m, _ in METRICS]
+            text = [f"{d['mean']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}]" if d else "" for d in cells]
+            lines.append(f"| {setting[noise]} ({cells[0]['pairs'] if cells[0] else 0} starts) | " + " | ".join(text) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def table_i_markdown(rows: list[dict]) -> str:
+    """Table I of the cells' rows, then its Kendall taus against the paper's and ppa-cuboid - greedy with its interval."""
+    summary = summarize_planners(rows)
+    return markdown_table(summary) + "\n" + agreement_markdown(kendall_taus(summary), paired_differences(rows))
