@@ -218,7 +218,10 @@ class CorrelationParams(Params):
     """The views ``ppacap eval correlation`` samples and the camera that films them."""
 
     views: int = Field(100, ge=3, description="Views sampled uniformly in range, azimuth and elevation.")
-    preset: Preset = Field(Preset.D435, description="Camera and view ranges: paper, d435 or quick.")
+    preset: Preset = Field(
+        Preset.D435,
+        description="Camera and view ranges: paper, released (sampled 8-9 m from the actor's centre, not its grid), d435 or quick.",
+    )
     seed: int = Field(0, ge=0, description="Seed of the sampled views.")
 
 
@@ -461,8 +464,8 @@ def markdown_table(summary: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-METRICS = (("coverage_pct", "Coverage [%]"), ("cd_mm", "CD [mm]"))
-"""The Table I metrics: row key and label."""
+METRICS = ("coverage_pct", "cd_mm")
+"""The Table I metrics, as keys of a cell's row."""
 
 
 def kendall_taus(summary: list[dict]) -> list[dict]:
@@ -498,7 +501,7 @@ def paired_differences(
             other = by_start.get((minuend.value, noise, r["seed"], r["body"], r["view"]))
             if r["planner"] == subtrahend.value and r["noise"] == noise and other is not None:
                 pairs.append((other, r))
-        for metric, _ in METRICS if pairs else ():
+        for metric in METRICS if pairs else ():
             mean, low, high = bootstrap_mean_ci(np.array([a[metric] - b[metric] for a, b in pairs]), seed=seed)
             out.append({
                 "minuend": minuend.value, "subtrahend": subtrahend.value, "metric": metric, "noise": noise,
@@ -510,27 +513,18 @@ def paired_differences(
 def agreement_markdown(taus: list[dict], differences: list[dict]) -> str:
     """The Kendall taus against the paper and the paired differences with their intervals, as two markdown tables."""
     setting = {False: "without noise", True: "with noise"}
-    lines = [
-        "| Kendall tau vs the paper's Table I | " + " | ".join(label for _, label in METRICS) + " |",
-        "| --- |" + " --- |" * len(METRICS),
-    ]
-    tau = {(t["metric"], t["noise"]): t["kendall_tau"] for t in taus}
-    for noise in (False, True):
-        lines.append(
-            f"| {setting[noise]} | " + " | ".join(f"{tau[(m, noise)]:.2f}" if (m, noise) in tau else "" for m, _ in METRICS) + " |"
-        )
+    tau = {(t["metric"], t["noise"]): f"{t['kendall_tau']:.2f}" for t in taus}
+    lines = ["| Kendall tau vs the paper's Table I | Coverage | CD |", "| --- | --- | --- |"]
+    lines += [f"| {setting[noise]} | " + " | ".join(tau.get((m, noise), "") for m in METRICS) + " |" for noise in (False, True)]
     if differences:
         name = f"{differences[0]['minuend']} - {differences[0]['subtrahend']}"
-        lines += [
-            "",
-            f"| {name}, mean [95 % bootstrap CI] | " + " | ".join(label for _, label in METRICS) + " |",
-            "| --- |" + " --- |" * len(METRICS),
-        ]
+        lines += ["", f"| {name}, mean [95 % bootstrap CI] | Coverage [% points] | CD [mm] | pairs |", "| --- | --- | --- | --- |"]
         diff = {(d["metric"], d["noise"]): d for d in differences}
         for noise in (False, True):
-            cells = [diff.get((m, noise)) for m, _ in METRICS]
-            text = [f"{d['mean']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}]" if d else "" for d in cells]
-            lines.append(f"| {setting[noise]} ({cells[0]['pairs'] if cells[0] else 0} starts) | " + " | ".join(text) + " |")
+            found = [diff[(m, noise)] for m in METRICS if (m, noise) in diff]
+            text = [f"{d['mean']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}]" for d in found]
+            if found:
+                lines.append(f"| {setting[noise]} | " + " | ".join(text) + f" | {found[0]['pairs']} |")
     return "\n".join(lines) + "\n"
 
 
