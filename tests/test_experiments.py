@@ -204,7 +204,8 @@ def test_eval_planners_released_runs_end_to_end_on_a_reduced_grid(tmp_path, monk
     moved = {(c["planner"], c["noise"]): float(c["moved_m"]) for c in cells}
     assert moved[("none", "False")] == 0.0 and moved[("greedy", "False")] == 0.0, "the start lies on R_safe"
     assert moved[("none", "True")] > 0.0, "with camera noise, even staying scores the camera where the planner was told it is"
-    assert max(moved.values()) <= 2.0 + 3 * 0.6 * 3, "one step of T = 2 m from the given start"
+    noiseless = [moved[(p.value, "False")] for p in Planner]
+    assert max(noiseless) <= 2.0 + 1e-9 and max(noiseless) > 1.0 + 1e-6, "one step of T = 2 m, longer than the paper's 1 m"
     report = (tmp_path / "planners.md").read_text()
     for fragment in ("| Coverage [%] |", "| Kendall tau vs the paper's Table I |", "| ppa-cuboid - greedy, mean [95 % bootstrap CI] |"):
         assert fragment in report and fragment in result.output
