@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from test_cli import invoke
 
-from ppacap.evaluation.experiments import PlannerCell, Preset, planner_cells, run_cells, summarize_planners
+from ppacap.evaluation.experiments import TABLE_I_PLANNERS, PlannerCell, Preset, planner_cells, run_cells, summarize_planners
 from ppacap.geometry.camera import CameraPreset
 from ppacap.planning.models import ActorPose
 from ppacap.planning.planners import Planner
@@ -65,7 +65,7 @@ def test_eval_planners_writes_the_table(tmp_path):
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     summary = list(csv.DictReader((tmp_path / "planners.csv").open()))
-    assert [(r["planner"], r["noise"]) for r in summary] == [(p.value, n) for p in Planner for n in ("False", "True")]
+    assert [(r["planner"], r["noise"]) for r in summary] == [(p.value, n) for p in TABLE_I_PLANNERS for n in ("False", "True")]
     assert all(r["count"] == "2" for r in summary), "one view for each of two bodies"
     cells = list(csv.DictReader((tmp_path / "planner_cells.csv").open()))
     assert {c["body"] for c in cells} == {"average", "short-female"}
@@ -149,7 +149,7 @@ def test_kendall_tau_is_1_for_the_papers_ordering_and_minus_1_for_its_reverse():
     for sign, expected in ((1.0, 1.0), (-1.0, -1.0)):
         summary = [
             {"planner": p.value, "noise": noise, metric: sign * values[p], "count": 1}
-            for (metric, noise), values in PAPER_TABLE_I.items() for p in Planner
+            for (metric, noise), values in PAPER_TABLE_I.items() for p in TABLE_I_PLANNERS
         ]  # fmt: skip
         merged: dict[tuple[str, bool], dict] = {}
         for row in summary:
@@ -204,7 +204,7 @@ def test_eval_planners_released_runs_end_to_end_on_a_reduced_grid(tmp_path, monk
     moved = {(c["planner"], c["noise"]): float(c["moved_m"]) for c in cells}
     assert moved[("none", "False")] == 0.0 and moved[("greedy", "False")] == 0.0, "the start lies on R_safe"
     assert moved[("none", "True")] > 0.0, "with camera noise, even staying scores the camera where the planner was told it is"
-    noiseless = [moved[(p.value, "False")] for p in Planner]
+    noiseless = [moved[(p.value, "False")] for p in TABLE_I_PLANNERS]
     assert max(noiseless) <= 2.0 + 1e-9 and max(noiseless) > 1.0 + 1e-6, "one step of T = 2 m, longer than the paper's 1 m"
     report = (tmp_path / "planners.md").read_text()
     for fragment in ("| Coverage [%] |", "| Kendall tau vs the paper's Table I |", "| ppa-cuboid - greedy, mean [95 % bootstrap CI] |"):

@@ -121,8 +121,12 @@ PRESETS = {
 }
 ELEVATION_RAD = (math.radians(5.0), math.radians(60.0))
 
+TABLE_I_PLANNERS = (Planner.NONE, Planner.GREEDY, Planner.PPA_CUBOID, Planner.PPA_MESH, Planner.ENUM_COVERAGE, Planner.ENUM_CD)
+"""The paper's Table I columns: the planners ``eval planners`` compares (ppa-observed, the live form of
+ppa-mesh, plans on the same patches here and would repeat its column)."""
+
 PAPER_TABLE_I: dict[tuple[str, bool], dict[Planner, float]] = {
-    (metric, noise): dict(zip(Planner, values, strict=True))
+    (metric, noise): dict(zip(TABLE_I_PLANNERS, values, strict=True))
     for (metric, noise), values in {
         ("coverage_pct", False): (12.6, 12.8, 12.9, 13.7, 14.2, 13.8),
         ("cd_mm", False): (45.36, 44.72, 44.65, 44.24, 43.65, 43.10),
@@ -323,7 +327,7 @@ def planner_cells(
     *,
     seed: int,
     body: str = "average",
-    planners: Iterable[Planner] = tuple(Planner),
+    planners: Iterable[Planner] = TABLE_I_PLANNERS,
     subset: Iterable[int] | None = None,
 ) -> list[PlannerCell]:
     """The cells of one (seed, body) slice of a sweep: views x planners x (without, with noise);
@@ -474,7 +478,7 @@ def kendall_taus(summary: list[dict]) -> list[dict]:
     lookup = {(s["planner"], s["noise"]): s for s in summary}
     out = []
     for (metric, noise), paper in PAPER_TABLE_I.items():
-        planners = [p for p in Planner if (p.value, noise) in lookup]
+        planners = [p for p in TABLE_I_PLANNERS if (p.value, noise) in lookup]
         if len(planners) >= 2:
             ours = [lookup[(p.value, noise)][metric] for p in planners]
             out.append(
