@@ -22,6 +22,7 @@ from ppacap.cli import app
 from ppacap.cli.params import INPUTS, OUT, build_params, params_signature, with_signature
 from ppacap.errors import PpacapError
 from ppacap.evaluation.experiments import CorrelationParams, PlannersParams
+from ppacap.evaluation.flights import FlightsParams
 from ppacap.evaluation.scoring import FlightEvalParams, TrackingEvalParams
 from ppacap.pipeline.cache import CacheStore
 from ppacap.pipeline.graph import OutputScope, load_pipeline, run_pipeline
@@ -497,6 +498,58 @@ eval_app.command("tracking")(
         [
             _eval_out("eval-tracking", "Directory for tracking.csv."),
             *params_signature(TrackingEvalParams, names=_TRACKING_NAMES),
+        ],
+    )
+)
+
+
+_FLIGHTS_NAMES = {
+    "planners": "--planner", "objectives": "--objective", "scenarios": "--scenario", "bodies": "--body", "seeds": "--seed",
+    "duration_s": "--duration", "cache_dir": "--cache-dir",
+}  # fmt: skip
+
+
+def eval_flights(**values: Any) -> None:
+    """The closed-loop study: whole flights of every live planner, scored against the truth.
+
+    Each cell (planner and PPA objective, scenario, body, seed) flies the simulator with the live
+    loop, reconstructs the flight and scores it: mean per-view and cumulative coverage, window
+    coverage and Chamfer distance, actor in view, closest approach, holds. Cells are cached by
+    their parameters, so a rerun flies only new ones. Writes flights.csv (one row per flight),
+    flights_summary.csv and flights.md (paired differences to greedy and to follow, bootstrap
+    95 % intervals) and a box plot PNG per metric.
+    """
+    from ppacap.evaluation.flights import METRICS, markdown_table, run_study, summary_rows
+    from ppacap.evaluation.plots import flights_box_figure
+    from ppacap.evaluation.scoring import write_csv
+
+    params = build_params(FlightsParams, values, names=_FLIGHTS_NAMES)
+    out: Path = values["out"]
+    start_s = time.perf_counter()
+    with _count_progress("flying and scoring", "cells", plain_every_s=5.0) as on_progress:
+        study = run_study(params, on_progress=on_progress)
+    wall_s = time.perf_counter() - start_s
+    summaries = summary_rows(study.rows, seed=params.bootstrap_seed)
+    write_csv(out / "flights.csv", study.rows)
+    write_csv(out / "flights_summary.csv", summaries)
+    figures = [flights_box_figure(study.rows, metric, label, out / f"flights_{metric}.png") for metric, label in METRICS.items()]
+    table = markdown_table(summaries)
+    computed = len(study.rows) - study.reused
+    timing = (
+        f"{len(study.rows)} flights ({study.reused} reused from the cache, {computed} flown) in {wall_s:.0f} s; "
+        f"{study.computed_s + study.cached_s:.0f} cell-seconds in all"
+    )
+    (out / "flights.md").write_text(f"# Closed-loop flights, preset {params.preset.value}\n\n{timing}\n\n{table}")
+    typer.echo(table, nl=False)
+    typer.echo(f"{timing}\nwrote {out}/flights.csv, flights_summary.csv, flights.md and {len(figures)} PNGs")
+
+
+eval_app.command("flights")(
+    with_signature(
+        eval_flights,
+        [
+            _eval_out("eval-flights", "Directory for flights.csv, flights_summary.csv, flights.md and the box plots."),
+            *params_signature(FlightsParams, names=_FLIGHTS_NAMES),
         ],
     )
 )

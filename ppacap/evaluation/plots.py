@@ -83,3 +83,22 @@ def trajectory_figure(drone_xy: np.ndarray, actor_xy: np.ndarray, path: Path) ->
     axis.legend()
     axis.grid(alpha=0.3)
     return _save(figure, path)
+
+
+def flights_box_figure(rows: list[dict], metric: str, label: str, path: Path) -> Path:
+    """The closed-loop study's box plot of one per-flight metric: one panel per scenario, one box per planner."""
+    plt = _pyplot()
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    planners = list(dict.fromkeys(r["label"] for r in rows))
+    figure, axes = plt.subplots(
+        1, len(scenarios), figsize=(max(6.5, 1.2 + 0.5 * len(planners) * len(scenarios)), 5.0), sharey=True, squeeze=False
+    )
+    for axis, scenario in zip(axes[0], scenarios, strict=True):
+        values = [[r[metric] for r in rows if r["scenario"] == scenario and r["label"] == p and np.isfinite(r[metric])] for p in planners]
+        axis.boxplot(values, showmeans=True)
+        axis.set_xticks(range(1, len(planners) + 1), planners, rotation=60, ha="right", fontsize=8)
+        axis.set_title(f"scenario {scenario}", fontsize=10)
+        axis.grid(axis="y", alpha=0.3)
+    axes[0][0].set_ylabel(label)
+    figure.suptitle(f"Closed-loop planner study: {label}\n{len(rows)} flights; box: quartiles, triangle: mean", fontsize=11)
+    return _save(figure, path)

@@ -1,0 +1,369 @@
+"""``ppacap eval flights``: the closed-loop planner study (issue 15).
+
+Whole simulated flights of every live planner (``ppacap.live.config.FlyPlanner``, each PPA objective
+separately) over scenarios, body shapes and seeds. A cell is one flight, a pure function of its
+parameters; its scores are cached on disk as one JSON file named by a hash of the cell and
+``STUDY_VERSION``, so a rerun or an extended study flies only the cells it has not seen. Planners
+are compared by paired differences over the same (scenario, body, seed) cells, with seeded
+bootstrap confidence intervals.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field, NonNegativeInt, field_validator
+
+from ppacap import topics
+from ppacap.artifacts.container import ArtifactReader
+from ppacap.evaluation.experiments import check_scheduler_address
+from ppacap.evaluation.scoring import TruthScorer, ViewScore, check_body_names, score_frames, score_windows
+from ppacap.evaluation.statistics import bootstrap_mean_ci
+from ppacap.geometry.camera import CameraPreset
+from ppacap.geometry.metrics import PrismIndex, chamfer_parts_mm, surface_samples
+from ppacap.live.config import FlyPlanner
+from ppacap.messages.ppacap import LoopStep
+from ppacap.pipeline.cache import default_cache_dir
+from ppacap.pipeline.runner import ProgressCallback
+from ppacap.pipeline.stage import Params
+from ppacap.planning.planners import PLANNERS, Planner
+from ppacap.planning.ppa import Objective
+from ppacap.sim.body import NAMED_SHAPES
+from ppacap.sim.path import Scenario
+
+STUDY_VERSION = 1
+"""Part of every cell's cache key: bump it when what a cell computes changes, so old results are not reused."""
+
+
+class FlightsPreset(str, Enum):
+    FULL = "full"
+    """The issue's study: 30 s flights with the D435 at 640x480, 4 scenarios x 3 bodies x 3 seeds."""
+    QUICK = "quick"
+    """A few minutes: 3 s flights at 424x240, 2 scenarios x 1 body x 2 seeds."""
+
+
+@dataclass(frozen=True)
+class FlightsPresetSpec:
+    duration_s: float
+    camera: CameraPreset
+    scenarios: tuple[Scenario, ...]
+    bodies: tuple[str, ...]
+    seeds: tuple[int, ...]
+
+
+FLIGHTS_PRESETS = {
+    FlightsPreset.FULL: FlightsPresetSpec(30.0, CameraPreset.D435, tuple(Scenario), tuple(NAMED_SHAPES), (0, 1, 2)),
+    FlightsPreset.QUICK: FlightsPresetSpec(3.0, CameraPreset.D435_424, (Scenario.LINE, Scenario.STOP_AND_TURN), ("average",), (0, 1)),
+}
+
+
+def uses_objective(planner: FlyPlanner) -> bool:
+    """Whether the live planner reads the PPA objective (so each objective is its own planner in the study)."""
+    return planner.value in Planner._value2member_map_ and "objective" in PLANNERS[Planner(planner.value)].params
+
+
+class FlightsParams(Params):
+    """The flights ``ppacap eval flights`` flies and scores, where its cells run and where their results are cached."""
+
+    preset: FlightsPreset = Field(FlightsPreset.QUICK, description="full (30 s, d435, 4 scenarios x 3 bodies x 3 seeds) or quick.")
+    planners: list[FlyPlanner] = Field([], description="Live planners to fly (repeat; default: every one ppacap fly knows).")
+    objectives: list[Objective] = Field(
+        list(Objective), min_length=1, description="PPA objectives, each flown as its own planner (repeat)."
+    )
+    scenarios: list[Scenario] = Field([], description="Actor paths (repeat; default: the preset's).")
+    bodies: list[str] = Field([], description="Body shapes: average, tall-male, short-female (repeat; default: the preset's).")
+    seeds: list[NonNegativeInt] = Field([], description="Flight seeds (repeat; default: the preset's).")
+    duration_s: float | None = Field(None, gt=0.0, le=600.0, description="Seconds per flight (default: the preset's).")
+    bootstrap_seed: int = Field(0, ge=0, description="Seed of the bootstrap confidence intervals.")
+    workers: int = Field(2, ge=1, description="Local worker processes.")
+    scheduler: str | None = Field(
+        None,
+        description="Run the cells on this Dask cluster (tcp://HOST:PORT or tls://HOST:PORT) instead; "
+        "it must be a trusted cluster: Dask unpickles what it receives, so a scheduler can run any code here.",
+    )
+    cache_dir: Path | None = Field(None, description="Cell results go under DIR/flights (default: ppacap's cache directory).")
+
+    @field_validator("scheduler")
+    @classmethod
+    def _scheduler_address(cls, value: str | None) -> str | None:
+        return None if value is None else check_scheduler_address(value)
+
+
+@dataclass(frozen=True)
+class FlightCell:
+    """One flight of the study: everything its scores depend on."""
+
+    planner: str
+    objective: str
+    """The PPA objective, or empty for a planner that has none."""
+    scenario: str
+    body: str
+    seed: int
+    duration_s: float
+    camera: str
+
+    @property
+    def label(self) -> str:
+        """The planner as the study names it: ``ppa-cuboid/front-cos`` for a planner with an objective."""
+        return f"{self.planner}/{self.objective}" if self.objective else self.planner
+
+    @property
+    def key(self) -> str:
+        text = json.dumps({"study_version": STUDY_VERSION, **asdict(self)}, sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def study_cells(params: FlightsParams) -> list[FlightCell]:
+    """Every cell of the study, scenario by scenario, body by body, seed by seed, planner by planner."""
+    spec = FLIGHTS_PRESETS[params.preset]
+    planners = params.planners or list(FlyPlanner)
+    objectives = [objective.value for objective in params.objectives]
+    labels = [(p.value, objective) for p in planners for objective in (objectives if uses_objective(p) else [""])]
+    duration_s = params.duration_s if params.duration_s is not None else spec.duration_s
+    return [
+        FlightCell(planner, objective, scenario.value, body, seed, duration_s, spec.camera.value)
+        for scenario in params.scenarios or spec.scenarios
+        for body in check_body_names(params.bodies or spec.bodies)
+        for seed in params.seeds or spec.seeds
+        for planner, objective in labels
+    ]
+
+
+class _CoverageUnion(TruthScorer):
+    """Scores views like ``TruthScorer`` and keeps the true triangles (by index) that any of them covered."""
+
+    def __init__(self, truths: dict, **kwargs) -> None:
+        super().__init__(truths, **kwargs)
+        self.covered: np.ndarray | None = None
+
+    def score(self, source: str, stamp_ns: int, points_m: np.ndarray) -> ViewScore:
+        from ppacap.sim.actor import regenerate
+
+        vertices, triangles = regenerate(self._truths[stamp_ns])
+        covered = PrismIndex(vertices, triangles).counts(points_m) > 0
+        self.covered = covered if self.covered is None else self.covered | covered
+        forward, backward = chamfer_parts_mm(points_m, surface_samples(vertices, triangles, self._samples, seed=self._seed))
+        return ViewScore(source, stamp_ns, len(points_m), float(covered.mean()), 0.5 * (forward + backward), forward, backward)
+
+
+def flight_cell(cell: FlightCell) -> dict:
+    """Fly the cell, reconstruct it and score it against the truth (a pure function of the cell)."""
+    from ppacap.live.config import BodyParams, FlightParams, LivePlanParams, SimCameraConfig
+    from ppacap.live.flight import run_flight
+    from ppacap.pipeline.cache import CacheStore
+    from ppacap.pipeline.runner import run_stage
+    from ppacap.reconstruction.fusion import ReconstructParams
+    from ppacap.stages.reconstruct import RECONSTRUCT
+
+    plan = LivePlanParams(planner=FlyPlanner(cell.planner), **({"objective": Objective(cell.objective)} if cell.objective else {}))
+    camera = SimCameraConfig(
+        duration_s=cell.duration_s, scenario=Scenario(cell.scenario), mesh_rate_hz=0.0, body=BodyParams.of(NAMED_SHAPES[cell.body])
+    )
+    with tempfile.TemporaryDirectory(prefix="ppacap-flights-") as directory:
+        work = Path(directory)
+        flight, recon = work / "flight.mcap", work / "recon.mcap"
+        summary = run_flight(FlightParams(camera=camera, seed=cell.seed, camera_preset=CameraPreset(cell.camera), plan=plan), flight)
+        scorer = _CoverageUnion.from_flight(flight)
+        assert isinstance(scorer, _CoverageUnion)
+        views = score_frames(flight, scorer)
+        run_stage(RECONSTRUCT, ReconstructParams(), [flight], recon, cache=CacheStore(work / "cache"))
+        has_windows = any(True for _ in ArtifactReader(recon).messages([topics.RECON_CLOUD]))
+        windows = score_windows(recon, scorer) if has_windows else []
+        holds = sum(raw.decode_as(LoopStep).action == "hold" for raw in ArtifactReader(flight).messages([topics.LOOP_STEP]))
+    return {
+        **asdict(cell),
+        "label": cell.label,
+        "frames": summary.frames,
+        "view_coverage_pct": 100.0 * _mean([v.coverage for v in views]),
+        "cumulative_coverage_pct": 100.0 * float(scorer.covered.mean()) if scorer.covered is not None else 0.0,
+        "view_cd_mm": _mean([v.chamfer_mm for v in views]),
+        "windows": len(windows),
+        "window_coverage_pct": 100.0 * _mean([w.coverage for w in windows]),
+        "window_cd_mm": _mean([w.chamfer_mm for w in windows]),
+        "actor_in_view_pct": 100.0 * summary.actor_in_view,
+        "closest_approach_m": summary.min_distance_m,
+        "holds": int(holds),
+    }
+
+
+def _mean(values: Sequence[float]) -> float:
+    return float(np.mean(values)) if len(values) else math.nan
+
+
+def _timed_cell(cell: FlightCell) -> tuple[dict, float]:
+    """A cell's row and the seconds it took to compute (kept beside the row in the cache, not in it)."""
+    start = time.perf_counter()
+    row = flight_cell(cell)
+    return row, time.perf_counter() - start
+
+
+def _cache_path(cache_dir: Path, cell: FlightCell) -> Path:
+    return cache_dir / "flights" / f"{cell.key}.json"
+
+
+def _cached(cache_dir: Path, cell: FlightCell) -> dict | None:
+    """The cached entry of a cell, or None when there is none (or an unreadable one, computed again)."""
+    try:
+        entry = json.loads(_cache_path(cache_dir, cell).read_text())
+    except (OSError, ValueError):
+        return None
+    return entry if entry.get("cell") == asdict(cell) and entry.get("study_version") == STUDY_VERSION else None
+
+
+def _store(cache_dir: Path, cell: FlightCell, row: dict, compute_s: float) -> None:
+    """Write a cell's entry atomically (a temporary file renamed into place), so readers never see half of one."""
+    path = _cache_path(cache_dir, cell)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    entry = {"study_version": STUDY_VERSION, "cell": asdict(cell), "row": row, "compute_s": compute_s}
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-", suffix=".json")
+    with os.fdopen(handle, "w") as out:
+        json.dump(entry, out)
+    os.replace(temporary, path)
+
+
+@dataclass(frozen=True)
+class StudyRun:
+    """The study's rows in cell order, how many came from the cache, and the compute seconds of the cells."""
+
+    rows: list[dict]
+    reused: int
+    computed_s: float
+    """Seconds the newly computed cells took, summed over the workers."""
+    cached_s: float
+    """Seconds the reused cells took when they were computed."""
+
+
+def run_study(params: FlightsParams, *, on_progress: ProgressCallback | None = None) -> StudyRun:
+    """Every cell's row: from the cache where present, else flown on a process pool or the Dask cluster and cached."""
+    cells = study_cells(params)
+    cache_dir = params.cache_dir if params.cache_dir is not None else default_cache_dir()
+    rows: dict[int, dict] = {}
+    computed_s = cached_s = 0.0
+    todo: list[int] = []
+    for index, cell in enumerate(cells):
+        entry = _cached(cache_dir, cell)
+        if entry is None:
+            todo.append(index)
+        else:
+            rows[index] = entry["row"]
+            cached_s += entry["compute_s"]
+    reused = len(rows)
+    if on_progress is not None:
+        on_progress(len(rows), len(cells))
+
+    def finished(index: int, row: dict, compute_s: float) -> None:
+        nonlocal computed_s
+        _store(cache_dir, cells[index], row, compute_s)
+        rows[index] = row
+        computed_s += compute_s
+        if on_progress is not None:
+            on_progress(len(rows), len(cells))
+
+    _map_cells([cells[i] for i in todo], lambda position, result: finished(todo[position], *result), params=params)
+    return StudyRun([rows[index] for index in range(len(cells))], reused, computed_s, cached_s)
+
+
+def _map_cells(cells: list[FlightCell], finished: Callable[[int, tuple[dict, float]], None], *, params: FlightsParams) -> None:
+    """``_timed_cell`` of every cell, reported as each finishes: on one process, a local pool or the Dask cluster."""
+    if not cells:
+        return
+    if params.scheduler is not None:
+        from distributed import Client, as_completed
+
+        with Client(params.scheduler) as client:
+            futures = client.map(_timed_cell, cells, pure=False)
+            position_of = {future.key: i for i, future in enumerate(futures)}
+            for future in as_completed(futures):
+                finished(position_of[future.key], future.result())
+    elif params.workers <= 1 or len(cells) == 1:
+        for position, cell in enumerate(cells):
+            finished(position, _timed_cell(cell))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import as_completed as completed
+
+        # Forked workers would inherit warp's and torch's threads; spawn starts them clean.
+        with ProcessPoolExecutor(max_workers=params.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(_timed_cell, cell): position for position, cell in enumerate(cells)}
+            for future in completed(futures):
+                finished(futures[future], future.result())
+
+
+METRICS = {
+    "cumulative_coverage_pct": "cumulative coverage [%]",
+    "view_coverage_pct": "mean per-view coverage [%]",
+    "window_coverage_pct": "window coverage [%]",
+    "window_cd_mm": "window Chamfer distance [mm]",
+    "actor_in_view_pct": "actor in view [%]",
+    "closest_approach_m": "closest approach [m]",
+}
+"""The per-flight metrics the figures show, with their axis labels."""
+TABLE_METRICS = ("cumulative_coverage_pct", "window_cd_mm")
+BASELINES = ("greedy", "follow")
+ALL_SCENARIOS = "all"
+
+
+def paired_difference(rows: list[dict], label: str, baseline: str, metric: str, *, seed: int) -> tuple[float, float, float, int]:
+    """Mean of ``label`` minus ``baseline`` over the cells both flew (same scenario, body, seed) where both
+    have a finite value, its bootstrap 95 % interval, and the number of pairs (nan and 0 pairs when none)."""
+    by_cell = {(r["scenario"], r["body"], r["seed"], r["label"]): r[metric] for r in rows}
+    pairs = [
+        value - by_cell[(s, b, seed_, baseline)]
+        for (s, b, seed_, name), value in by_cell.items()
+        if name == label and (s, b, seed_, baseline) in by_cell and math.isfinite(value) and math.isfinite(by_cell[(s, b, seed_, baseline)])
+    ]
+    if not pairs:
+        return math.nan, math.nan, math.nan, 0
+    return (*bootstrap_mean_ci(np.array(pairs), seed=seed), len(pairs))
+
+
+def summary_rows(rows: list[dict], *, seed: int) -> list[dict]:
+    """Per (planner, scenario, and all scenarios together): flights, the mean of each table metric, and its
+    paired difference to each baseline with the bootstrap interval."""
+    labels = list(dict.fromkeys(r["label"] for r in rows))
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    out = []
+    for scenario in [*scenarios, ALL_SCENARIOS] if len(scenarios) > 1 else scenarios:
+        chosen = [r for r in rows if scenario in (ALL_SCENARIOS, r["scenario"])]
+        for label in labels:
+            mine = [r for r in chosen if r["label"] == label]
+            summary: dict = {"label": label, "scenario": scenario, "flights": len(mine)}
+            for metric in TABLE_METRICS:
+                summary[metric] = _mean([r[metric] for r in mine if math.isfinite(r[metric])])
+                for baseline in BASELINES:
+                    mean, low, high, pairs = paired_difference(chosen, label, baseline, metric, seed=seed)
+                    summary |= {f"{metric}_vs_{baseline}": mean, f"{metric}_vs_{baseline}_low": low, f"{metric}_vs_{baseline}_high": high}
+                    summary[f"{metric}_vs_{baseline}_pairs"] = pairs
+            out.append(summary)
+    return out
+
+
+def _difference_text(summary: dict, metric: str, baseline: str) -> str:
+    """``+1.23 [+0.50, +2.00]``: the paired difference and its interval; empty for the baseline itself or without pairs."""
+    key = f"{metric}_vs_{baseline}"
+    if summary["label"] == baseline or not math.isfinite(summary[key]):
+        return ""
+    return f"{summary[key]:+.2f} [{summary[key + '_low']:+.2f}, {summary[key + '_high']:+.2f}]"
+
+
+def markdown_table(summaries: list[dict]) -> str:
+    """Planner x scenario: cumulative coverage and window CD, with the paired differences to greedy and to follow."""
+    header = ["planner", "scenario", "flights", "cum. coverage [%]", "window CD [mm]"]
+    header += [f"{name} vs {baseline}" for baseline in BASELINES for name in ("Δ cum. coverage [pp]", "Δ window CD [mm]")]
+    lines = ["| " + " | ".join(header) + " |", "| --- | --- |" + " ---: |" * (len(header) - 2)]
+    for s in summaries:
+        cells = [s["label"], s["scenario"], str(s["flights"]), f"{s['cumulative_coverage_pct']:.2f}", f"{s['window_cd_mm']:.2f}"]
+        cells += [_difference_text(s, metric, baseline) for baseline in BASELINES for metric in TABLE_METRICS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,111 @@
+"""The closed-loop planner study (`ppacap eval flights`): cells, their cache, the paired statistics."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+from test_cli import assert_clean_error, run
+
+from ppacap.evaluation.flights import FlightsParams, FlightsPreset, markdown_table, paired_difference, study_cells, summary_rows
+from ppacap.evaluation.statistics import bootstrap_mean_ci
+from ppacap.live.config import FlyPlanner
+from ppacap.planning.ppa import Objective
+
+TINY = ("--scenario", "line", "--body", "average", "--seed", "0", "--duration", "1", "--workers", "1")
+
+
+def _flights(directory) -> list[dict]:
+    return list(csv.DictReader((directory / "flights.csv").open()))
+
+
+def test_a_tiny_study_runs_end_to_end_and_its_cache_flies_only_new_cells(tmp_path):
+    cache = str(tmp_path / "cache")
+    first = run("eval", "flights", "--planner", "greedy", "--planner", "follow", *TINY, "--cache-dir", cache, "-o", str(tmp_path / "a"))
+    assert first.returncode == 0, first.stderr
+    assert "2 flights (0 reused from the cache, 2 flown)" in first.stdout
+    rows = _flights(tmp_path / "a")
+    assert [r["label"] for r in rows] == ["greedy", "follow"]
+    for row in rows:
+        view, cumulative = float(row["view_coverage_pct"]), float(row["cumulative_coverage_pct"])
+        assert 0.0 < view <= cumulative <= 100.0, row
+        assert 15 <= int(row["frames"]) <= 16 and int(row["windows"]) > 0 and float(row["window_cd_mm"]) > 0.0
+        assert 0.0 <= float(row["actor_in_view_pct"]) <= 100.0 and float(row["closest_approach_m"]) > 0.0
+    assert "| greedy | line | 1 |" in (tmp_path / "a" / "flights.md").read_text()
+    assert len(list((tmp_path / "a").glob("flights_*.png"))) == 6
+
+    again = run("eval", "flights", "--planner", "greedy", "--planner", "follow", *TINY, "--cache-dir", cache, "-o", str(tmp_path / "b"))
+    assert "2 flights (2 reused from the cache, 0 flown)" in again.stdout, again.stdout
+    assert _flights(tmp_path / "b") == rows
+
+    extended = run("eval", "flights", "--planner", "greedy", "--planner", "follow", "--planner", "none", *TINY, "--cache-dir", cache,
+                   "-o", str(tmp_path / "c"))  # fmt: skip
+    assert "3 flights (2 reused from the cache, 1 flown)" in extended.stdout, extended.stdout
+    assert _flights(tmp_path / "c")[:2] == rows and _flights(tmp_path / "c")[2]["label"] == "none"
+
+
+def test_every_live_planner_joins_the_study_and_each_ppa_objective_is_its_own_planner():
+    cells = study_cells(FlightsParams(preset=FlightsPreset.QUICK))
+    labels = list(dict.fromkeys(c.label for c in cells))
+    assert {c.planner for c in cells} == {p.value for p in FlyPlanner}
+    assert {f"ppa-cuboid/{o.value}" for o in Objective} <= set(labels) and "greedy" in labels and "greedy/front-cos" not in labels
+    assert len(cells) == len(labels) * 2 * 1 * 2, "the quick preset: 2 scenarios x 1 body x 2 seeds"
+    full = study_cells(FlightsParams(preset=FlightsPreset.FULL, planners=[FlyPlanner.GREEDY]))
+    assert len(full) == 4 * 3 * 3 and {c.duration_s for c in full} == {30.0} and {c.camera for c in full} == {"d435"}
+    assert len({c.key for c in full}) == len(full), "every cell has its own cache entry"
+    assert full[0].key != study_cells(FlightsParams(preset=FlightsPreset.FULL, planners=[FlyPlanner.GREEDY], duration_s=29.0))[0].key
+
+
+def test_the_bootstrap_interval_is_reproducible_with_its_seed_and_contains_the_mean():
+    values = np.random.default_rng(7).normal(1.0, 2.0, 12)
+    mean, low, high = bootstrap_mean_ci(values, seed=3)
+    assert math.isclose(mean, float(values.mean()), rel_tol=1e-12)
+    assert low < mean < high
+    assert bootstrap_mean_ci(values, seed=3) == (mean, low, high)
+    assert bootstrap_mean_ci(values, seed=4) != (mean, low, high)
+    narrow = bootstrap_mean_ci(values, seed=3, confidence=0.5)
+    assert low < narrow[1] < narrow[2] < high
+
+
+def _row(label: str, seed: int, coverage: float, cd: float, scenario: str = "line") -> dict:
+    return {"label": label, "scenario": scenario, "body": "average", "seed": seed, "cumulative_coverage_pct": coverage, "window_cd_mm": cd}
+
+
+def test_paired_differences_pair_the_same_cells_and_skip_missing_values():
+    rows = [
+        _row("greedy", 0, 10.0, 30.0), _row("greedy", 1, 12.0, 31.0), _row("greedy", 2, 11.0, 32.0),
+        _row("ppa", 0, 13.0, math.nan), _row("ppa", 1, 13.0, 29.0), _row("ppa", 2, 15.0, 30.0), _row("ppa", 3, 99.0, 1.0),
+    ]  # fmt: skip
+    mean, low, high, pairs = paired_difference(rows, "ppa", "greedy", "cumulative_coverage_pct", seed=0)
+    assert pairs == 3 and math.isclose(mean, (3.0 + 1.0 + 4.0) / 3) and low <= mean <= high
+    mean, _, _, pairs = paired_difference(rows, "ppa", "greedy", "window_cd_mm", seed=0)
+    assert pairs == 2 and math.isclose(mean, -2.0)
+    assert paired_difference(rows, "ppa", "follow", "window_cd_mm", seed=0)[3] == 0
+
+
+def test_the_table_has_a_row_per_planner_and_scenario_and_all_scenarios_together():
+    rows = [_row(label, seed, 10.0 + seed + (label == "ppa"), 30.0, scenario) for scenario in ("line", "circle") for seed in (0, 1)
+            for label in ("greedy", "follow", "ppa")]  # fmt: skip
+    summaries = summary_rows(rows, seed=0)
+    assert [(s["label"], s["scenario"]) for s in summaries][-3:] == [("greedy", "all"), ("follow", "all"), ("ppa", "all")]
+    ppa_all = summaries[-1]
+    assert ppa_all["flights"] == 4 and ppa_all["cumulative_coverage_pct_vs_greedy_pairs"] == 4
+    assert math.isclose(ppa_all["cumulative_coverage_pct_vs_greedy"], 1.0) and math.isclose(
+        ppa_all["cumulative_coverage_pct_vs_follow"], 1.0
+    )
+    table = markdown_table(summaries)
+    assert len(table.splitlines()) == 2 + 9 and "| ppa | all | 4 | 11.50 | 30.00 | +1.00 [+1.00, +1.00] |" in table
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (("--body", "nobody"), "unknown body shape nobody"),
+        (("--scheduler", "http://example.org"), "--scheduler"),
+        (("--duration", "0"), "--duration: Input should be greater than 0"),
+    ],
+)
+def test_bad_study_options_are_one_error_line(tmp_path, args, fragment):
+    assert_clean_error(run("eval", "flights", *args, "--cache-dir", str(tmp_path), "-o", str(tmp_path / "out")), fragment)
