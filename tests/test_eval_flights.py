@@ -11,8 +11,11 @@ from test_cli import assert_clean_error, run
 
 from ppacap.evaluation.flights import FlightsParams, FlightsPreset, markdown_table, paired_difference, study_cells, summary_rows
 from ppacap.evaluation.statistics import bootstrap_mean_ci
-from ppacap.live.config import FlyPlanner
+from ppacap.geometry.camera import CameraPreset
+from ppacap.live.config import BodyParams, FlyPlanner
 from ppacap.planning.ppa import Objective
+from ppacap.sim.body import NAMED_SHAPES
+from ppacap.sim.path import Scenario
 
 TINY = ("--scenario", "line", "--body", "average", "--seed", "0", "--duration", "1", "--workers", "1")
 
@@ -56,6 +59,20 @@ def test_every_live_planner_joins_the_study_and_each_ppa_objective_is_its_own_pl
     assert len(full) == 4 * 3 * 3 and {c.duration_s for c in full} == {30.0} and {c.camera for c in full} == {"d435"}
     assert len({c.key for c in full}) == len(full), "every cell has its own cache entry"
     assert full[0].key != study_cells(FlightsParams(preset=FlightsPreset.FULL, planners=[FlyPlanner.GREEDY], duration_s=29.0))[0].key
+
+
+def test_a_cell_flies_its_planner_objective_scenario_body_and_seed():
+    ppa, greedy = (c for c in study_cells(FlightsParams(planners=[FlyPlanner.PPA_CUBOID, FlyPlanner.GREEDY], objectives=[Objective.PIXEL_DENSITY],
+                                                         scenarios=[Scenario.CIRCLE], bodies=["tall-male"], seeds=[4])))  # fmt: skip
+    flight = ppa.flight_params()
+    assert (
+        flight.plan.planner is FlyPlanner.PPA_CUBOID
+        and flight.plan.objective is Objective.PIXEL_DENSITY
+        and ppa.label == "ppa-cuboid/pixel-density"
+    )
+    assert flight.camera.scenario is Scenario.CIRCLE and flight.seed == 4 and flight.camera_preset is CameraPreset.D435_424
+    assert flight.camera.body == BodyParams.of(NAMED_SHAPES["tall-male"]) and flight.camera.duration_s == 3.0
+    assert greedy.flight_params().plan.planner is FlyPlanner.GREEDY and greedy.objective == ""
 
 
 def test_the_bootstrap_interval_is_reproducible_with_its_seed_and_contains_the_mean():

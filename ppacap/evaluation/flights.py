@@ -31,7 +31,7 @@ from ppacap.evaluation.scoring import TruthScorer, ViewScore, check_body_names, 
 from ppacap.evaluation.statistics import bootstrap_mean_ci
 from ppacap.geometry.camera import CameraPreset
 from ppacap.geometry.metrics import PrismIndex, chamfer_parts_mm, surface_samples
-from ppacap.live.config import FlyPlanner
+from ppacap.live.config import BodyParams, FlightParams, FlyPlanner, LivePlanParams, SimCameraConfig
 from ppacap.messages.ppacap import LoopStep
 from ppacap.pipeline.cache import default_cache_dir
 from ppacap.pipeline.runner import ProgressCallback
@@ -69,7 +69,8 @@ FLIGHTS_PRESETS = {
 
 def uses_objective(planner: FlyPlanner) -> bool:
     """Whether the live planner reads the PPA objective (so each objective is its own planner in the study)."""
-    return planner.value in Planner._value2member_map_ and "objective" in PLANNERS[Planner(planner.value)].params
+    spec = next((PLANNERS[p] for p in Planner if p.value == planner.value), None)
+    return spec is not None and "objective" in spec.params
 
 
 class FlightsParams(Params):
@@ -117,6 +118,16 @@ class FlightCell:
         """The planner as the study names it: ``ppa-cuboid/front-cos`` for a planner with an objective."""
         return f"{self.planner}/{self.objective}" if self.objective else self.planner
 
+    def flight_params(self) -> FlightParams:
+        """The simulated flight this cell flies (no mesh preview: the study does not look at it)."""
+        plan = LivePlanParams(planner=FlyPlanner(self.planner))
+        if self.objective:
+            plan = plan.model_copy(update={"objective": Objective(self.objective)})
+        camera = SimCameraConfig(
+            duration_s=self.duration_s, scenario=Scenario(self.scenario), mesh_rate_hz=0.0, body=BodyParams.of(NAMED_SHAPES[self.body])
+        )
+        return FlightParams(camera=camera, seed=self.seed, camera_preset=CameraPreset(self.camera), plan=plan)
+
     @property
     def key(self) -> str:
         text = json.dumps({"study_version": STUDY_VERSION, **asdict(self)}, sort_keys=True)
@@ -158,21 +169,16 @@ class _CoverageUnion(TruthScorer):
 
 def flight_cell(cell: FlightCell) -> dict:
     """Fly the cell, reconstruct it and score it against the truth (a pure function of the cell)."""
-    from ppacap.live.config import BodyParams, FlightParams, LivePlanParams, SimCameraConfig
     from ppacap.live.flight import run_flight
     from ppacap.pipeline.cache import CacheStore
     from ppacap.pipeline.runner import run_stage
     from ppacap.reconstruction.fusion import ReconstructParams
     from ppacap.stages.reconstruct import RECONSTRUCT
 
-    plan = LivePlanParams(planner=FlyPlanner(cell.planner), **({"objective": Objective(cell.objective)} if cell.objective else {}))
-    camera = SimCameraConfig(
-        duration_s=cell.duration_s, scenario=Scenario(cell.scenario), mesh_rate_hz=0.0, body=BodyParams.of(NAMED_SHAPES[cell.body])
-    )
     with tempfile.TemporaryDirectory(prefix="ppacap-flights-") as directory:
         work = Path(directory)
         flight, recon = work / "flight.mcap", work / "recon.mcap"
-        summary = run_flight(FlightParams(camera=camera, seed=cell.seed, camera_preset=CameraPreset(cell.camera), plan=plan), flight)
+        summary = run_flight(cell.flight_params(), flight)
         scorer = _CoverageUnion.from_flight(flight)
         assert isinstance(scorer, _CoverageUnion)
         views = score_frames(flight, scorer)
