@@ -151,7 +151,8 @@ def study_cells(params: FlightsParams) -> list[FlightCell]:
 
 
 class _CoverageUnion(TruthScorer):
-    """Scores views like ``TruthScorer`` and keeps the true triangles (by index) that any of them covered."""
+    """Scores like ``TruthScorer`` and keeps the true triangles (by index) that any recorded view
+    covered (not the windows: cumulative coverage is what the camera saw)."""
 
     def __init__(self, truths: dict, **kwargs) -> None:
         super().__init__(truths, **kwargs)
@@ -162,7 +163,8 @@ class _CoverageUnion(TruthScorer):
 
         vertices, triangles = regenerate(self._truths[stamp_ns])
         covered = PrismIndex(vertices, triangles).counts(points_m) > 0
-        self.covered = covered if self.covered is None else self.covered | covered
+        if source == "frame":
+            self.covered = covered if self.covered is None else self.covered | covered
         forward, backward = chamfer_parts_mm(points_m, surface_samples(vertices, triangles, self._samples, seed=self._seed))
         return ViewScore(source, stamp_ns, len(points_m), float(covered.mean()), 0.5 * (forward + backward), forward, backward)
 
