@@ -16,7 +16,7 @@ from ppacap.artifacts.container import RecordingWriter
 from ppacap.cli import app
 
 COMMANDS = [
-    "fly", "detect", "localize", "heading", "track", "plan", "run", "reconstruct", "eval", "eval flight",
+    "fly", "detect", "localize", "heading", "track", "plan", "run", "reconstruct", "eval", "eval flight", "eval flights",
     "info", "train-heading", "trim", "drone-path",
 ]  # fmt: skip
 

@@ -1,4 +1,4 @@
-"""Small statistics for the experiment tables: bootstrap confidence intervals and rank agreement."""
+"""Statistics shared by the evaluation studies: bootstrap confidence intervals and rank agreement."""
 
 from __future__ import annotations
 
