@@ -10,7 +10,7 @@ from pydantic import ValidationError
 from test_cli import assert_clean_error, run
 
 from ppacap.errors import PpacapError
-from ppacap.evaluation.experiments import PlannersParams, Preset, spearman_table, sweep_cells
+from ppacap.evaluation.experiments import TABLE_I_PLANNERS, PlannersParams, Preset, spearman_table, sweep_cells
 from ppacap.evaluation.scoring import (
     TrackingEvalParams,
     TrackingScore,
@@ -19,7 +19,6 @@ from ppacap.evaluation.scoring import (
     summarize_scores,
     tracking_totals,
 )
-from ppacap.planning.planners import Planner
 from ppacap.planning.ppa import Objective
 from ppacap.sim.body import NAMED_SHAPES
 
@@ -94,7 +93,7 @@ def test_unknown_body_names_are_a_user_error_naming_them():
 def test_sweep_cells_run_seed_by_seed_and_body_by_body():
     params = PlannersParams(views=1, preset=Preset.QUICK, seeds=[3, 1], bodies=["short-female", "average"])
     cells = sweep_cells(params)
-    per_slice = 2 * len(Planner)
+    per_slice = 2 * len(TABLE_I_PLANNERS)
     assert len(cells) == 2 * 2 * per_slice
     assert [(c.seed, c.body) for c in cells[::per_slice]] == [(3, "short-female"), (3, "average"), (1, "short-female"), (1, "average")]
     with pytest.raises(PpacapError, match="unknown body shape tall"):
