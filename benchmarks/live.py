@@ -1,12 +1,13 @@
-"""Live-loop latency: frame to setpoint, truth detector, d435 (640x480) frames at 15 Hz.
+"""Live-loop latency: frame to setpoint, d435 (640x480) frames at 15 Hz, per detector.
 
-Prints one JSON object per figure: {"bench": NAME, "value": V, "unit": U}. Each planner flies
-the line, circle and waypoints walks for --duration s, paced to the wall clock (frames arrive
-at 15 Hz, as from the camera, while the recorder encodes and writes on the other core); p50
-and p99 are over all frames of the three flights. The baseline in the same run is the loop
-with planner none (detect, localize, heading, track and safety, no planning).
+Prints one JSON object per figure: {"bench": NAME, "value": V, "unit": U}. The ppa-cuboid
+planner flies the line, circle and waypoints walks for --duration s with each --detector,
+paced to the wall clock (frames arrive at 15 Hz, as from the camera, while the recorder encodes
+and writes on the other core); p50 and p99 are over all frames of the three flights. The
+baselines in the same run: the loop with planner none (detect, localize, heading, track and
+safety, no planning) and the truth detector, and the truth detector with ppa-cuboid.
 
-    python benchmarks/live.py [--duration 30]
+    python benchmarks/live.py [--duration 30] [--detector truth --detector pose]
 """
 
 from __future__ import annotations
@@ -24,14 +25,16 @@ from ppacap.live.config import FlightParams, FlyPlanner, LivePlanParams, SimCame
 from ppacap.live.flight import run_flight
 from ppacap.messages.ppacap import LoopStep
 from ppacap.sim.path import Scenario
+from ppacap.stages.perception import DetectBackend, DetectParams
 
 
-def latencies_ms(planner: FlyPlanner, duration_s: float, directory: Path) -> list[float]:
+def latencies_ms(planner: FlyPlanner, detector: DetectBackend, duration_s: float, directory: Path) -> list[float]:
     out = []
     for seed, scenario in enumerate((Scenario.LINE, Scenario.CIRCLE, Scenario.WAYPOINTS)):
-        path = directory / f"{planner.value}-{scenario.value}.mcap"
+        path = directory / f"{planner.value}-{detector.value}-{scenario.value}.mcap"
         camera = SimCameraConfig(duration_s=duration_s, scenario=scenario, mesh_rate_hz=0.0)
-        run_flight(FlightParams(camera=camera, seed=seed, plan=LivePlanParams(planner=planner)), path, realtime=True)
+        params = FlightParams(camera=camera, seed=seed, plan=LivePlanParams(planner=planner), detector=DetectParams(backend=detector))
+        run_flight(params, path, realtime=True)
         out += [raw.decode_as(LoopStep).latency_ms for raw in ArtifactReader(path).messages([topics.LOOP_STEP])]
     return out
 
@@ -39,10 +42,15 @@ def latencies_ms(planner: FlyPlanner, duration_s: float, directory: Path) -> lis
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=30.0)
+    parser.add_argument("--detector", type=DetectBackend, action="append", help="detectors to fly ppa-cuboid with (default: truth, pose)")
     args = parser.parse_args()
+    runs = [(FlyPlanner.NONE, DetectBackend.TRUTH, "live.baseline_no_planning")] + [
+        (FlyPlanner.PPA_CUBOID, detector, "live.ppa_cuboid" if detector is DetectBackend.TRUTH else f"live.ppa_cuboid_{detector.value}")
+        for detector in args.detector or [DetectBackend.TRUTH, DetectBackend("pose")]
+    ]
     with tempfile.TemporaryDirectory() as tmp:
-        for planner, name in ((FlyPlanner.PPA_CUBOID, "live.ppa_cuboid"), (FlyPlanner.NONE, "live.baseline_no_planning")):
-            values = np.asarray(latencies_ms(planner, args.duration, Path(tmp)))
+        for planner, detector, name in runs:
+            values = np.asarray(latencies_ms(planner, detector, args.duration, Path(tmp)))
             p50, p99 = np.percentile(values, [50, 99])
             for suffix, value, unit in (
                 ("p50", p50, "ms"),

@@ -63,6 +63,37 @@ def test_tracking_totals_skip_walks_without_frames_and_are_nan_without_any():
     assert track.frames == 0 and math.isnan(track.position_rmse_m) and math.isnan(track.yaw_mae_deg)
 
 
+def test_tracking_totals_keep_detectors_apart_and_count_detections():
+    scores = [
+        TrackingScore("line", "average", "track", 10, 0.1, 2.0, 10, "truth", 10, 10, 2.0),
+        TrackingScore("line", "average", "track", 8, 0.3, 9.0, 8, "pose", 10, 8, 3.0),
+        TrackingScore("circle", "average", "track", 10, 0.1, 3.0, 10, "pose", 12, 2, 6.0),
+    ]
+    totals = {(t.detector, t.source): t for t in tracking_totals(scores)}
+    assert set(totals) == {("truth", "observation"), ("truth", "track"), ("pose", "observation"), ("pose", "track")}
+    pose = totals["pose", "track"]
+    assert (pose.in_view_frames, pose.detected_frames, pose.detection_rate) == (22, 10, pytest.approx(10 / 22))
+    assert pose.keypoint_error_px == pytest.approx((8 * 3.0 + 2 * 6.0) / 10), "each walk weighs by its detections"
+    assert totals["truth", "track"].detection_rate == 1.0 and totals["truth", "observation"].frames == 0
+
+
+def test_keypoint_errors_count_only_joints_both_see():
+    from ppacap.evaluation.scoring import keypoint_errors_px
+    from ppacap.messages.ppacap import BoundingBox, Detection, Keypoint2D
+
+    box = BoundingBox(x_min_px=0.0, y_min_px=0.0, x_max_px=10.0, y_max_px=10.0)
+
+    def detection(stamp_ns: int, points: list[tuple[float, float, bool]]) -> Detection:
+        keypoints = [Keypoint2D(x_px=x, y_px=y, score=1.0, visible=v) for x, y, v in points] + [
+            Keypoint2D(x_px=0.0, y_px=0.0, score=0.0, visible=False)
+        ] * (17 - len(points))
+        return Detection(stamp_ns=stamp_ns, frame_id="camera", bbox=box, score=1.0, keypoints=keypoints, backend="t")
+
+    truth = [detection(1, [(0.0, 0.0, True), (5.0, 5.0, True), (9.0, 9.0, False)])]
+    found = [detection(1, [(3.0, 4.0, True), (5.0, 5.0, False), (1.0, 1.0, True)]), detection(2, [(0.0, 0.0, True)])]
+    assert keypoint_errors_px(truth, found) == [5.0], "hidden in either, or a frame without truth, counts nothing"
+
+
 def test_spearman_table_has_one_row_per_objective_and_model():
     rng = np.random.default_rng(7)
     coverage = rng.uniform(0.0, 1.0, 8)

@@ -22,7 +22,7 @@ from ppacap.cli.params import INPUTS, MKDIR, OUT, build_params, params_signature
 from ppacap.errors import PpacapError
 from ppacap.evaluation.experiments import CorrelationParams, PlannersParams
 from ppacap.evaluation.flights import FlightsParams
-from ppacap.evaluation.scoring import FLIGHT_INPUT, RECON_INPUT, FlightEvalParams, TrackingEvalParams
+from ppacap.evaluation.scoring import FLIGHT_INPUT, RECON_INPUT, FlightEvalParams, TrackingEvalParams, TrackingScore
 from ppacap.pipeline.cache import CacheStore
 from ppacap.pipeline.checks import MissingDirs, OutputKind, check_input, check_output
 from ppacap.pipeline.graph import OutputScope, load_pipeline, run_pipeline
@@ -590,15 +590,16 @@ eval_app.command("planners")(
     )
 )
 
-_TRACKING_NAMES = {"scenarios": "--scenario", "bodies": "--body", "duration_s": "--duration"}
+_TRACKING_NAMES = {"scenarios": "--scenario", "bodies": "--body", "duration_s": "--duration", "detectors": "--detector"}
 
 
 def eval_tracking(**values: Any) -> None:
     """Position RMSE and heading error of the per-frame observations and of the track.
 
-    Simulates each walk (scenario x body shape) with the d435 camera, runs detect (truth
-    backend: keypoints with pixel noise, dropout and occlusion) -> localize -> heading -> track,
-    and compares against the simulation's ActorTruth. Prints a table; writes tracking.csv.
+    Simulates each walk (scenario x body shape) with the d435 camera, runs detect -> localize ->
+    heading -> track with each --detector (truth: keypoints with pixel noise, dropout and
+    occlusion; pose: BlazePose on the rendered images), and compares against the simulation's
+    ActorTruth: the detection rate and keypoint error too. Prints a table; writes tracking.csv.
     """
     from ppacap.evaluation.scoring import evaluate_tracking, tracking_totals, write_csv
 
@@ -608,14 +609,18 @@ def eval_tracking(**values: Any) -> None:
         scores = evaluate_tracking(params, on_progress=on_progress)
     path = write_csv(out / "tracking.csv", [s.as_row() for s in scores])
     _print_table(
-        ("scenario", "body", "source", "frames", "position RMSE m", "yaw MAE deg"),
-        [
-            (s.scenario, s.body, s.source, str(s.frames), f"{s.position_rmse_m:.3f}", f"{s.yaw_mae_deg:.1f}")
-            for s in [*scores, *tracking_totals(scores)]
-        ],
-        left=("scenario", "body", "source"),
+        ("scenario", "body", "detector", "source", "frames", "position RMSE m", "yaw MAE deg", "detected", "keypoint px"),
+        [_tracking_row(s) for s in [*scores, *tracking_totals(scores)]],
+        left=("scenario", "body", "detector", "source"),
     )
     typer.echo(f"wrote {path} ({len(scores)} rows)")
+
+
+def _tracking_row(s: TrackingScore) -> tuple[str, ...]:
+    return (
+        s.scenario, s.body, s.detector, s.source, str(s.frames), f"{s.position_rmse_m:.3f}", f"{s.yaw_mae_deg:.1f}",
+        f"{s.detection_rate:.1%}", f"{s.keypoint_error_px:.1f}",
+    )  # fmt: skip
 
 
 eval_app.command("tracking")(

@@ -26,13 +26,14 @@ from ppacap.messages import Message
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCloud
 from ppacap.messages.images import decode_depth_and_mask
 from ppacap.messages.pointcloud import decode_cloud
-from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, DroneState
+from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, Detection, DroneState
 from ppacap.pipeline.checks import InputSpec
 from ppacap.pipeline.frames import FrameGrouper, world_from_camera
 from ppacap.pipeline.stage import Envelope, Params
 from ppacap.progress import ProgressCallback, report_progress
 from ppacap.sim.body import NAMED_SHAPES
 from ppacap.sim.path import Scenario
+from ppacap.stages.perception import DetectBackend
 
 FLIGHT_INPUT = InputSpec(
     "flight", required=(topics.ACTOR_TRUTH, topics.DEPTH, topics.MASK, topics.CALIBRATION, topics.TF), read=(topics.DRONE_STATE,)
@@ -282,9 +283,21 @@ class TrackingScore:
     position_rmse_m: float
     yaw_mae_deg: float
     yaw_frames: int
+    detector: str = DetectBackend.TRUTH.value
+    in_view_frames: int = 0
+    """Frames whose image shows some of the actor (the simulation's mask)."""
+    detected_frames: int = 0
+    """Of those, the frames with a detection."""
+    keypoint_error_px: float = math.nan
+    """Median distance of the detected keypoints it calls visible from the true joints that can be
+    seen (projected inside the image, not hidden by the body), over all frames."""
+
+    @property
+    def detection_rate(self) -> float:
+        return self.detected_frames / self.in_view_frames if self.in_view_frames else math.nan
 
     def as_row(self) -> dict:
-        return asdict(self)
+        return {**asdict(self), "detection_rate": self.detection_rate}
 
 
 def _errors(
@@ -297,21 +310,48 @@ def _errors(
 
 
 def tracking_totals(scores: Sequence[TrackingScore]) -> list[TrackingScore]:
-    """All walks together, per source (scenario and body ``all``): the position RMSE over every
-    frame and the yaw MAE over every frame with a yaw; nan where no frame counts."""
+    """All walks together, per detector and source (scenario and body ``all``): the position RMSE
+    over every frame, the yaw MAE over every frame with a yaw, the detections over all frames in
+    view and the walks' keypoint errors weighted by their detections; nan where no frame counts."""
     totals = []
-    for source in ("observation", "track"):
-        chosen = [s for s in scores if s.source == source]
-        frames = sum(s.frames for s in chosen)
-        yaw_frames = sum(s.yaw_frames for s in chosen)
-        rmse = (sum(s.position_rmse_m**2 * s.frames for s in chosen if s.frames) / frames) ** 0.5 if frames else math.nan
-        mae = sum(s.yaw_mae_deg * s.yaw_frames for s in chosen if s.yaw_frames) / yaw_frames if yaw_frames else math.nan
-        totals.append(TrackingScore("all", "all", source, frames, rmse, mae, yaw_frames))
+    for detector in dict.fromkeys(s.detector for s in scores):
+        for source in ("observation", "track"):
+            chosen = [s for s in scores if s.source == source and s.detector == detector]
+            frames = sum(s.frames for s in chosen)
+            yaw_frames = sum(s.yaw_frames for s in chosen)
+            detected = sum(s.detected_frames for s in chosen)
+            rmse = (sum(s.position_rmse_m**2 * s.frames for s in chosen if s.frames) / frames) ** 0.5 if frames else math.nan
+            mae = sum(s.yaw_mae_deg * s.yaw_frames for s in chosen if s.yaw_frames) / yaw_frames if yaw_frames else math.nan
+            keypoints = [
+                (s.keypoint_error_px, s.detected_frames) for s in chosen if s.detected_frames and math.isfinite(s.keypoint_error_px)
+            ]
+            error = sum(e * n for e, n in keypoints) / sum(n for _, n in keypoints) if keypoints else math.nan
+            in_view = sum(s.in_view_frames for s in chosen)
+            totals.append(TrackingScore("all", "all", source, frames, rmse, mae, yaw_frames, detector, in_view, detected, error))
     return totals
 
 
+def _detections(path: Path) -> list[Detection]:
+    return [raw.decode_as(Detection) for raw in ArtifactReader(path).messages([topics.DETECTION])]
+
+
+def keypoint_errors_px(truth: list[Detection], found: list[Detection]) -> list[float]:
+    """Pixel distances of ``found``'s visible keypoints from the joints a noise-free truth detector
+    sees (projected, inside the image, not hidden by the body), matched by stamp."""
+    exact = {d.stamp_ns: d for d in truth}
+    errors = []
+    for detection in found:
+        reference = exact.get(detection.stamp_ns)
+        if reference is None:
+            continue
+        for k, r in zip(detection.keypoints, reference.keypoints, strict=True):
+            if k.visible and r.visible:
+                errors.append(math.hypot(k.x_px - r.x_px, k.y_px - r.y_px))
+    return errors
+
+
 class TrackingEvalParams(Params):
-    """The walks ``ppacap eval tracking`` simulates and the noise of their truth detector."""
+    """The walks ``ppacap eval tracking`` simulates and the detectors it scores on them."""
 
     scenarios: list[Scenario] = Field(
         [Scenario.LINE, Scenario.CIRCLE, Scenario.WAYPOINTS], description="Walks to simulate (repeat the option)."
@@ -320,13 +360,18 @@ class TrackingEvalParams(Params):
     duration_s: float = Field(20.0, ge=1.0, description="Seconds simulated per walk.")
     noise_px: float = Field(2.0, ge=0.0, description="Keypoint pixel noise of the truth detector.")
     seed: int = Field(0, ge=0, description="Seed of the walks and the detector noise.")
+    detectors: list[DetectBackend] = Field(
+        [DetectBackend.TRUTH], description="Detectors to score on the same walks (repeat the option): truth, pose."
+    )
 
 
 def evaluate_tracking(
     params: TrackingEvalParams, *, camera_preset: str = "d435", on_progress: ProgressCallback | None = None
 ) -> list[TrackingScore]:
-    """Simulate each (scenario, body) walk, run detect -> localize -> heading -> track on it and
-    score the per-frame observations and the track against the truth."""
+    """Simulate each (scenario, body) walk, run detect -> localize -> heading -> track on it with
+    each detector and score the per-frame observations and the track against the truth, and the
+    detections against a noise-free truth detector's (which frames show the actor, where its
+    visible joints are)."""
     import tempfile
 
     from ppacap.geometry.transforms import transform_from_pose, yaw_from_matrix
@@ -353,25 +398,39 @@ def evaluate_tracking(
                 camera=camera, seed=params.seed + index, camera_preset=camera_preset, plan=LivePlanParams(planner=FlyPlanner.FOLLOW)
             )
             run_flight(flight_params, flight)
-            det, loc, head, track = (work / f"{index}-{name}.mcap" for name in ("det", "loc", "head", "track"))
-            run_stage(DETECT, DetectParams(noise_px=params.noise_px, seed=params.seed + index), [flight], det, cache=cache)
-            run_stage(LOCALIZE, LocalizeParams(), [flight, det], loc, cache=cache)
-            run_stage(HEADING, HeadingParams(), [flight, det, loc], head, cache=cache)
-            run_stage(TRACK, TrackParams(), [flight, head], track, cache=cache)
             truth = {}
             for raw in ArtifactReader(flight).messages([topics.ACTOR_TRUTH]):
                 m = transform_from_pose(raw.decode_as(ActorTruth).world_from_actor)
                 truth[raw.log_time_ns] = (float(m[0, 3]), float(m[1, 3]), float(yaw_from_matrix(m[:3, :3])))
-            observations = [
-                (o.stamp_ns, o.x_m, o.y_m, o.yaw_rad if o.yaw_source is not YawSource.NONE else None)
-                for o in (raw.decode_as(ActorObservation) for raw in ArtifactReader(head).messages([topics.ACTOR_OBSERVATION]))
-            ]
-            tracks = [
-                (t.stamp_ns, t.state[0], t.state[1], t.state[2])
-                for t in (raw.decode_as(ActorTrack) for raw in ArtifactReader(track).messages([topics.ACTOR_TRACK]))
-            ]
-            for source, estimates in (("observation", observations), ("track", tracks)):
-                rmse, mae, yaw_frames = _errors(truth, estimates)
-                scores.append(TrackingScore(scenario, body, source, len(estimates), rmse, mae, yaw_frames))
+            exact = work / f"{index}-exact.mcap"
+            run_stage(DETECT, DetectParams(noise_px=0.0, dropout=0.0), [flight], exact, cache=cache)
+            exact_detections = _detections(exact)
+            for detector in params.detectors:
+                det, loc, head, track = (work / f"{index}-{detector.value}-{name}.mcap" for name in ("det", "loc", "head", "track"))
+                detect = DetectParams(backend=detector, noise_px=params.noise_px, seed=params.seed + index)
+                run_stage(DETECT, detect, [flight], det, cache=cache)
+                run_stage(LOCALIZE, LocalizeParams(), [flight, det], loc, cache=cache)
+                run_stage(HEADING, HeadingParams(), [flight, det, loc], head, cache=cache)
+                run_stage(TRACK, TrackParams(), [flight, head], track, cache=cache)
+                detections = _detections(det)
+                errors = keypoint_errors_px(exact_detections, detections)
+                observations = [
+                    (o.stamp_ns, o.x_m, o.y_m, o.yaw_rad if o.yaw_source is not YawSource.NONE else None)
+                    for o in (raw.decode_as(ActorObservation) for raw in ArtifactReader(head).messages([topics.ACTOR_OBSERVATION]))
+                ]
+                tracks = [
+                    (t.stamp_ns, t.state[0], t.state[1], t.state[2])
+                    for t in (raw.decode_as(ActorTrack) for raw in ArtifactReader(track).messages([topics.ACTOR_TRACK]))
+                ]
+                in_view = {d.stamp_ns for d in exact_detections}
+                detected = len(in_view & {d.stamp_ns for d in detections})
+                error = float(np.median(errors)) if errors else math.nan
+                for source, estimates in (("observation", observations), ("track", tracks)):
+                    rmse, mae, yaw_frames = _errors(truth, estimates)
+                    scores.append(
+                        TrackingScore(
+                            scenario, body, source, len(estimates), rmse, mae, yaw_frames, detector.value, len(in_view), detected, error
+                        )
+                    )
             report_progress(on_progress, index + 1, len(runs), "walks")
     return scores
