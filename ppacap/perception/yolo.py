@@ -4,8 +4,7 @@ The standard export takes one RGB image (1, 3, H, W) in [0, 1], letterboxed (sca
 padded with gray 114 around the centre), and returns (1, 56, N): per anchor the box centre,
 width and height in input pixels, the person score, then 17 keypoints as (x, y, confidence).
 Decoding keeps anchors above the score threshold, suppresses overlapping boxes (NMS) and maps
-boxes and keypoints back to the original image. onnxruntime is an optional extra
-(``pip install ppacap[onnx]``); nothing is downloaded.
+boxes and keypoints back to the original image, with onnxruntime; nothing is downloaded.
 """
 
 from __future__ import annotations
@@ -125,10 +124,8 @@ class YoloPose:
     """An onnxruntime session for a YOLO-pose model file, checked when it is opened."""
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
-        try:
-            import onnxruntime
-        except ImportError:
-            raise PpacapError("the onnx backend needs onnxruntime: pip install 'ppacap[onnx]'") from None
+        import onnxruntime
+
         path = Path(path)
         if not path.is_file():
             raise PpacapError(f"{path}: no such model file")
