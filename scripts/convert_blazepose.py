@@ -434,7 +434,8 @@ def fetch_wheel(directory: Path) -> Path:
     """Download the pinned mediapipe wheel (no dependencies) with pip; return its path."""
     command = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:", "--dest", str(directory)]
     command += ["--python-version", "3.11", "--implementation", "cp", "--abi", "cp311", "--platform", "manylinux_2_28_x86_64"]
-    subprocess.run([*command, WHEEL_REQUIREMENT], check=True)
+    if subprocess.run([*command, WHEEL_REQUIREMENT], check=False).returncode != 0:
+        sys.exit(f"error: pip could not download {WHEEL_REQUIREMENT}; pass a copy of {WHEEL_FILE} with --wheel")
     return directory / WHEEL_FILE
 
 
@@ -450,6 +451,8 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as temporary:
         wheel = args.wheel or fetch_wheel(Path(temporary))
+        if not wheel.is_file():
+            sys.exit(f"error: {wheel}: no such file")
         digest = sha256(wheel.read_bytes())
         if digest != WHEEL_SHA256:
             sys.exit(f"error: {wheel} has sha256 {digest}, expected {WHEEL_SHA256}")
@@ -464,7 +467,10 @@ def main() -> None:
             "weights": args.weights.value,
         }
         started = time.perf_counter()
-        onnx_bytes, op_counts = convert(tflite_bytes, weights=args.weights, graph_name=Path(name).stem, producer=producer)
+        try:
+            onnx_bytes, op_counts = convert(tflite_bytes, weights=args.weights, graph_name=Path(name).stem, producer=producer)
+        except ConversionError as exc:
+            sys.exit(f"error: {MODELS[name]}: {exc}")
         seconds = time.perf_counter() - started
         path = args.out / name
         path.write_bytes(onnx_bytes)
