@@ -10,10 +10,12 @@ flattens this model into its options (``ppacap.cli.params``).
 
 from __future__ import annotations
 
+import math
 from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, ClassVar, Literal
 
+import numpy as np
 from pydantic import Field
 
 from ppacap.artifacts.container import Compression
@@ -139,17 +141,30 @@ class SimDroneConfig(Params):
 
     kind: Literal["sim"] = Field("sim", description="The drone backend")
     localization_noise_m: float = Field(0.0, ge=0.0, description="Std. dev. of the noise on the reported drone position (sim drone)")
+    start_yaw_offset_rad: float = Field(
+        0.0,
+        ge=-math.pi,
+        le=math.pi,
+        description="Start the sim drone turned by this much (counter-clockwise) from facing the actor: pi faces away",
+    )
 
     def open(self, flight: FlightParams, camera: CameraBackend | None) -> DroneBackend:
-        """Behind the actor at the follow distance and height, camera settled on it."""
+        """Behind the actor at the follow distance and height, camera settled on it (or turned away from it by the offset)."""
+        from ppacap.backends.drone import Setpoint
         from ppacap.planning.follow import follow_setpoint
         from ppacap.sim.drone import SimDrone
 
         start = camera.actor_truth() if camera is not None else None
         if start is None:
             raise PpacapError("the sim drone flies in the simulated world: it needs --camera sim")
-        setpoint = follow_setpoint(start.xy_m, start.yaw_rad, 0.0, flight.follow)
-        drone = SimDrone(position_m=setpoint.position_m, localization_sigma_m=self.localization_noise_m, seed=flight.seed + 1)
+        behind = follow_setpoint(start.xy_m, start.yaw_rad, 0.0, flight.follow)
+        c, s = math.cos(self.start_yaw_offset_rad), math.sin(self.start_yaw_offset_rad)
+        view = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ (behind.look_at_m - behind.position_m)
+        setpoint = Setpoint(position_m=behind.position_m, look_at_m=behind.position_m + view)
+        drone = SimDrone(
+            position_m=setpoint.position_m, yaw_rad=math.atan2(view[1], view[0]), localization_sigma_m=self.localization_noise_m,
+            seed=flight.seed + 1,
+        )  # fmt: skip
         drone.send_setpoint(setpoint)
         drone.advance(1e-3)  # settle yaw and gimbal on the actor before the first frame
         return drone
