@@ -341,8 +341,9 @@ _FLY_ALIASES = {
     "safety.max_speed_mps": "--max-speed-mps", "safety.frame_timeout_s": "--frame-timeout-s",
     "detector.backend": "--detector", "detector.model": "--detector-model",
     "follow.distance_m": "--follow-distance-m", "follow.height_m": "--follow-height-m", "follow.orbit_rate_radps": "--orbit-rate-radps",
+    "acquire.mode": "--acquire",
 }  # fmt: skip
-"""The flat options ``ppacap fly`` had before its settings were grouped: each still works."""
+"""Flat names for grouped settings: the options ``ppacap fly`` had before they were grouped (each still works), and ``--acquire``."""
 
 
 def fly(**values: Any) -> None:

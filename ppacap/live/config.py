@@ -22,6 +22,7 @@ from ppacap.artifacts.container import Compression
 from ppacap.backends.mavlink.link import Engage
 from ppacap.errors import PpacapError
 from ppacap.geometry.camera import CameraPreset
+from ppacap.live.acquire import Acquire, AcquireParams
 from ppacap.live.safety import SafetyParams
 from ppacap.messages.images import DepthCodec
 from ppacap.pipeline.stage import Params
@@ -142,10 +143,7 @@ class SimDroneConfig(Params):
     kind: Literal["sim"] = Field("sim", description="The drone backend")
     localization_noise_m: float = Field(0.0, ge=0.0, description="Std. dev. of the noise on the reported drone position (sim drone)")
     start_yaw_offset_rad: float = Field(
-        0.0,
-        ge=-math.pi,
-        le=math.pi,
-        description="Start the sim drone turned by this much (counter-clockwise) from facing the actor: pi faces away",
+        0.0, description="Start the sim drone turned by this much (counter-clockwise) from facing the actor: 3.14 faces away"
     )
 
     def open(self, flight: FlightParams, camera: CameraBackend | None) -> DroneBackend:
@@ -241,6 +239,7 @@ class FlightParams(Params):
     safety: SafetyParams = Field(SafetyParams(), description="The safety module's limits on every setpoint")
     detector: DetectParams = Field(DetectParams(), description="The live loop's person detector")
     follow: FollowParams = Field(FollowParams(), description="The start behind the actor (and the follow planner)")
+    acquire: AcquireParams = Field(AcquireParams(), description="While the actor is not in view (no track yet, or it was lost)")
 
     def check(self) -> None:
         """Combinations no backend can fly, as one clear error."""
@@ -256,6 +255,8 @@ class FlightParams(Params):
         for option, path in files.items():
             if path is not None and not path.is_file():  # read only once the vehicle answers: refused now
                 raise PpacapError(f"{path}: no such file ({option})")
+        if self.plan.planner is FlyPlanner.FOLLOW and self.acquire.mode is not Acquire.HOLD:
+            raise PpacapError(f"--acquire {self.acquire.mode.value} is the live loop's: --planner follow flies without it")
         if self.plan.planner is FlyPlanner.FOLLOW and self.follow.distance_m <= self.safety.safe_radius_m:
             raise PpacapError(
                 f"--follow-distance-m {self.follow.distance_m:g} must exceed --safe-radius-m {self.safety.safe_radius_m:g}: "

@@ -34,6 +34,7 @@ from ppacap.backends.camera import CameraBackend, CameraEnded
 from ppacap.backends.drone import DroneBackend, Setpoint, drone_from_camera
 from ppacap.errors import PpacapError
 from ppacap.geometry.transforms import Transform
+from ppacap.live.acquire import Acquisition
 from ppacap.live.config import FlightParams, FlyPlanner
 from ppacap.live.loop import LiveLoop, StepResult, percentiles_ms, step_message
 from ppacap.live.safety import Action
@@ -283,6 +284,7 @@ def _fly(
     last_stamp_ns = 0
     wall_start = last_arrival = time.perf_counter()
     look_at: np.ndarray | None = None
+    acquisition = Acquisition(params.acquire, safety=params.safety)
     while not stop.is_set():
         try:
             stamp_ns = camera.wait(params.safety.frame_timeout_s)
@@ -323,8 +325,20 @@ def _fly(
                 dt_s=dt_s,
                 drone_fault=drone.fault,
             )
-            look_at = _command(drone, result, world_from_camera, look_at)
+            turn = acquisition.step(
+                stamp_ns, result, world_from_drone=drone.world_from_drone(), world_from_camera=world_from_camera, dt_s=dt_s
+            )
+            result = turn.result
+            if turn.setpoint is not None:
+                drone.send_setpoint(turn.setpoint)
+                look_at = turn.setpoint.look_at_m
+            else:
+                look_at = _command(drone, result, world_from_camera, look_at)
             latency = time.perf_counter() - arrived
+            for notice in turn.notices:
+                messages.append((topics.LOG, _log(stamp_ns, notice, "ppacap.live.acquire")))
+                if on_notice is not None:
+                    on_notice(notice)
             latencies.append(latency)
             messages += [(envelope.topic, envelope.message_as(Message)) for envelope in result.outputs]
             messages.append((topics.LOOP_STEP, step_message(stamp_ns, result, latency)))

@@ -72,6 +72,8 @@ class VehicleEmulator:
         self.setpoints_accepted = 0
         self.targets_ned_m: list[np.ndarray] = []
         """Every position target received, in order (NED)."""
+        self.target_yaws_ned_rad: list[float] = []
+        """The yaw of each of those targets (NED heading)."""
         self._lie: tuple[np.ndarray, float] | None = None
         self.mode_requests: list[tuple[float, float]] = []
         """(param1, param2) of every DO_SET_MODE received."""
@@ -175,6 +177,7 @@ class VehicleEmulator:
             if kind == "SET_POSITION_TARGET_LOCAL_NED" and message.target_system == self.system_id:
                 self._target = (np.array([message.x, message.y, message.z]), float(message.yaw))
                 self.targets_ned_m.append(self._target[0])
+                self.target_yaws_ned_rad.append(self._target[1])
                 self._last_setpoint_s = now
                 self.setpoints_accepted += 1
             elif kind == "GIMBAL_MANAGER_SET_PITCHYAW":
