@@ -175,3 +175,26 @@ def test_over_mavlink_the_search_streams_one_position_and_a_turning_heading(tmp_
     assert wrap_angle(world_yaws[-1] - world_yaws[0]) > 1.5, "it turned towards the actor until it was found"
     frames, _ = read(tmp_path / "flight.mcap")
     assert any(step.action == "fly" for _, step, _, _ in frames), "and the loop took over"
+
+
+def test_the_search_never_leads_a_vehicle_that_does_not_follow_by_more_than_one_frame():
+    """Before OFFBOARD / GUIDED the vehicle streams but keeps its heading: the commanded heading waits for it."""
+    acquire = AcquireParams(mode=Acquire.YAW_SEARCH, yaw_rate_radps=1.0)
+    acquisition = Acquisition(acquire, safety=SafetyParams())
+    world_from_drone = make_transform(matrix_from_quat(quat_from_yaw(0.3)), [0.0, 0.0, 2.0])
+    world_from_camera = world_from_drone @ drone_from_camera(0.2)
+    hold = StepResult(Action.HOLD, world_from_camera[:3, 3].copy(), None, reasons=("no actor track",))
+    headings = []
+    for frame in range(30):
+        turn = acquisition.step(int(frame * 1e9 / RATE_HZ), hold, world_from_drone=world_from_drone,
+                                world_from_camera=world_from_camera, dt_s=1 / RATE_HZ)  # fmt: skip
+        headings.append(heading(turn.setpoint))
+    assert np.allclose(headings, 0.3 + acquire.yaw_rate_radps / RATE_HZ)
+
+
+def test_the_search_is_the_live_loops_option(tmp_path):
+    from test_cli import assert_clean_error, run
+
+    out = str(tmp_path / "x.mcap")
+    assert_clean_error(run("fly", "--planner", "follow", "--acquire", "yaw-search", "-o", out), "--planner follow flies without it")
+    assert_clean_error(run("fly", "--acquire", "spin", "-o", out), "spin")
