@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -198,3 +199,38 @@ def test_the_search_is_the_live_loops_option(tmp_path):
     out = str(tmp_path / "x.mcap")
     assert_clean_error(run("fly", "--planner", "follow", "--acquire", "yaw-search", "-o", out), "--planner follow flies without it")
     assert_clean_error(run("fly", "--acquire", "spin", "-o", out), "spin")
+
+
+def test_a_lost_track_starts_a_search_that_keeps_out_of_the_lost_actors_radius_and_a_new_track_ends_it():
+    """The actor lost at the origin, the drone 3 m from it facing +y: turning towards the actor
+    would bring the camera inside R_safe (3.5 m from the actor's ground point), so the search stops there."""
+    from ppacap.messages.ppacap import ActorTrack, TrackStatus
+    from ppacap.perception.track import STATE_NAMES
+    from ppacap.pipeline.stage import Envelope
+
+    def track(status: TrackStatus, stamp_ns: int) -> list[Envelope]:
+        message = ActorTrack(stamp_ns=stamp_ns, state_names=STATE_NAMES, state=[0.0] * 6, covariance=[0.0] * 36, status=status)
+        return [Envelope.of(topics.ACTOR_TRACK, message)]
+
+    safety = SafetyParams(safe_radius_m=3.5)
+    acquisition = Acquisition(AcquireParams(mode=Acquire.YAW_SEARCH, yaw_rate_radps=1.0), safety=safety)
+    drone_m, yaw = np.array([3.0, 0.0, 2.0]), math.pi / 2
+    notices, cameras = [], []
+    for frame in range(60):
+        stamp_ns = int(frame * 1e9 / RATE_HZ)
+        world_from_drone = make_transform(matrix_from_quat(quat_from_yaw(yaw)), drone_m)
+        world_from_camera = world_from_drone @ drone_from_camera(0.0)
+        hold = StepResult(Action.HOLD, world_from_camera[:3, 3].copy(), None, ("track lost",), outputs=track(TrackStatus.LOST, stamp_ns))
+        turn = acquisition.step(stamp_ns, hold, world_from_drone=world_from_drone, world_from_camera=world_from_camera, dt_s=1 / RATE_HZ)
+        notices += turn.notices
+        if turn.setpoint is None:
+            break
+        cameras.append(turn.result.setpoint_m)
+        yaw = heading(turn.setpoint)
+    assert notices[0] == "actor not in view: yaw search, 15 s left" and "safety radius" in notices[-1], notices
+    assert len(cameras) > 10 and all(np.linalg.norm(camera) >= safety.safe_radius_m for camera in cameras)
+    found = acquisition.step(
+        stamp_ns, dataclasses.replace(hold, action=Action.FLY, outputs=track(TrackStatus.TRACKING, stamp_ns)),
+        world_from_drone=world_from_drone, world_from_camera=world_from_camera, dt_s=1 / RATE_HZ,
+    )  # fmt: skip
+    assert found.setpoint is None and found.notices == [f"actor in view after {stamp_ns / 1e9:.1f} s: flying the loop"]
