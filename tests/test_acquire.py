@@ -233,4 +233,17 @@ def test_a_lost_track_starts_a_search_that_keeps_out_of_the_lost_actors_radius_a
         stamp_ns, dataclasses.replace(hold, action=Action.FLY, outputs=track(TrackStatus.TRACKING, stamp_ns)),
         world_from_drone=world_from_drone, world_from_camera=world_from_camera, dt_s=1 / RATE_HZ,
     )  # fmt: skip
-    assert found.setpoint is None and found.notices == [f"actor in view after {stamp_ns / 1e9:.1f} s: flying the loop"]
+    assert found.setpoint is None and found.notices == [f"actor in view after {stamp_ns / 1e9:.1f} s: the loop takes over"]
+
+
+def test_the_search_waits_while_the_hold_moves_the_vehicle_out_of_r_safe():
+    """A hold inside R_safe is a move out of it: the search (which never translates) lets the loop's hold through until it is done."""
+    acquisition = Acquisition(AcquireParams(mode=Acquire.YAW_SEARCH), safety=SafetyParams())
+    world_from_drone = make_transform(np.eye(3), [2.0, 0.0, 2.0])
+    world_from_camera = world_from_drone @ drone_from_camera(0.0)
+    moving_out = StepResult(Action.HOLD, world_from_camera[:3, 3] + [1.0, 0.0, 0.0], None, reasons=("track lost",))
+    turn = acquisition.step(0, moving_out, world_from_drone=world_from_drone, world_from_camera=world_from_camera, dt_s=1 / RATE_HZ)
+    assert turn.setpoint is None and turn.result is moving_out
+    held = dataclasses.replace(moving_out, setpoint_m=world_from_camera[:3, 3].copy())
+    turn = acquisition.step(1, held, world_from_drone=world_from_drone, world_from_camera=world_from_camera, dt_s=1 / RATE_HZ)
+    assert turn.setpoint is not None and np.allclose(turn.setpoint.position_m, world_from_drone[:3, 3], atol=1e-12)

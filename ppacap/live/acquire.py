@@ -105,7 +105,7 @@ class Acquisition:
             if episode is None:
                 return AcquireTurn(result)
             self._episode = None
-            return AcquireTurn(result, notices=[f"actor in view after {(stamp_ns - episode.start_ns) / 1e9:.1f} s: flying the loop"])
+            return AcquireTurn(result, notices=[f"actor in view after {(stamp_ns - episode.start_ns) / 1e9:.1f} s: the loop takes over"])
         if episode is None:
             episode = self._episode = _Episode(stamp_ns, None, searching=self.params.mode is Acquire.YAW_SEARCH)
         turn = AcquireTurn(result)
@@ -117,8 +117,9 @@ class Acquisition:
                 episode.searching = False
                 turn.notices.append(f"actor not in view: the yaw search found nothing in {self.params.search_s:g} s: holding")
             else:
-                turn = self._search(episode, stamp_ns, result, track, world_from_drone, world_from_camera, dt_s)
-        if not turn.notices and (episode.last_notice_ns is None or stamp_ns - episode.last_notice_ns >= NOTICE_PERIOD_S * 1e9):
+                turn = self._search(episode, stamp_ns, result, result.setpoint_m, track, world_from_drone, world_from_camera, dt_s)
+        due = episode.last_notice_ns is None or stamp_ns - episode.last_notice_ns >= NOTICE_PERIOD_S * 1e9
+        if not turn.notices and due and result.action is Action.HOLD:  # while silent, the link's events say why
             left_s = self.params.search_s - (stamp_ns - episode.start_ns) / 1e9
             turn.notices.append(
                 f"actor not in view: yaw search, {left_s:.0f} s left" if episode.searching else "actor not in view: holding"
@@ -132,19 +133,23 @@ class Acquisition:
         episode: _Episode,
         stamp_ns: int,
         result: StepResult,
+        hold_m: np.ndarray,
         track: ActorTrack | None,
         world_from_drone: np.ndarray,
         world_from_camera: np.ndarray,
         dt_s: float,
     ) -> AcquireTurn:
-        """One step of the turn: the next heading from the search's fixed position, if the safety module lets it through."""
+        """One step of the turn: the next heading from the search's fixed position, if the safety module lets it
+        through (``hold_m``: the camera position of the loop's hold)."""
         camera_m, axis = world_from_camera[:3, 3], world_from_camera[:3, 2]
         search = episode.search
-        if search is None:  # where the loop's hold would put the vehicle, and the heading and camera pitch it has
+        if search is None and not np.array_equal(hold_m, camera_m):  # a hold that moves out of R_safe: first that
+            return AcquireTurn(result)
+        if search is None:  # where the vehicle holds, and the heading and camera pitch it has
             search = episode.search = _Search(
-                drone_m=np.asarray(result.setpoint_m) - (camera_m - world_from_drone[:3, 3]),
+                drone_m=hold_m - (camera_m - world_from_drone[:3, 3]),
                 yaw_rad=float(yaw_from_matrix(world_from_drone[:3, :3])), pitch_rad=math.atan2(-axis[2], math.hypot(axis[0], axis[1])),
-                last_ns=stamp_ns, previous_m=np.asarray(result.setpoint_m, dtype=float),
+                last_ns=stamp_ns, previous_m=hold_m.copy(),
             )  # fmt: skip
             turned_s = dt_s
         else:
