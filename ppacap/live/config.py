@@ -10,16 +10,19 @@ flattens this model into its options (``ppacap.cli.params``).
 
 from __future__ import annotations
 
+import math
 from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, ClassVar, Literal
 
+import numpy as np
 from pydantic import Field
 
 from ppacap.artifacts.container import Compression
 from ppacap.backends.mavlink.link import Engage
 from ppacap.errors import PpacapError
 from ppacap.geometry.camera import CameraPreset
+from ppacap.live.acquire import Acquire, AcquireParams
 from ppacap.live.safety import SafetyParams
 from ppacap.messages.images import DepthCodec
 from ppacap.pipeline.stage import Params
@@ -139,17 +142,27 @@ class SimDroneConfig(Params):
 
     kind: Literal["sim"] = Field("sim", description="The drone backend")
     localization_noise_m: float = Field(0.0, ge=0.0, description="Std. dev. of the noise on the reported drone position (sim drone)")
+    start_yaw_offset_rad: float = Field(
+        0.0, description="Start the sim drone turned by this much (counter-clockwise) from facing the actor: 3.14 faces away"
+    )
 
     def open(self, flight: FlightParams, camera: CameraBackend | None) -> DroneBackend:
-        """Behind the actor at the follow distance and height, camera settled on it."""
+        """Behind the actor at the follow distance and height, camera settled on it (or turned away from it by the offset)."""
+        from ppacap.backends.drone import Setpoint
         from ppacap.planning.follow import follow_setpoint
         from ppacap.sim.drone import SimDrone
 
         start = camera.actor_truth() if camera is not None else None
         if start is None:
             raise PpacapError("the sim drone flies in the simulated world: it needs --camera sim")
-        setpoint = follow_setpoint(start.xy_m, start.yaw_rad, 0.0, flight.follow)
-        drone = SimDrone(position_m=setpoint.position_m, localization_sigma_m=self.localization_noise_m, seed=flight.seed + 1)
+        behind = follow_setpoint(start.xy_m, start.yaw_rad, 0.0, flight.follow)
+        c, s = math.cos(self.start_yaw_offset_rad), math.sin(self.start_yaw_offset_rad)
+        view = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ (behind.look_at_m - behind.position_m)
+        setpoint = Setpoint(position_m=behind.position_m, look_at_m=behind.position_m + view)
+        drone = SimDrone(
+            position_m=setpoint.position_m, yaw_rad=math.atan2(view[1], view[0]), localization_sigma_m=self.localization_noise_m,
+            seed=flight.seed + 1,
+        )  # fmt: skip
         drone.send_setpoint(setpoint)
         drone.advance(1e-3)  # settle yaw and gimbal on the actor before the first frame
         return drone
@@ -226,6 +239,7 @@ class FlightParams(Params):
     safety: SafetyParams = Field(SafetyParams(), description="The safety module's limits on every setpoint")
     detector: DetectParams = Field(DetectParams(), description="The live loop's person detector")
     follow: FollowParams = Field(FollowParams(), description="The start behind the actor (and the follow planner)")
+    acquire: AcquireParams = Field(AcquireParams(), description="While the actor is not in view (no track yet, or it was lost)")
 
     def check(self) -> None:
         """Combinations no backend can fly, as one clear error."""
@@ -241,6 +255,8 @@ class FlightParams(Params):
         for option, path in files.items():
             if path is not None and not path.is_file():  # read only once the vehicle answers: refused now
                 raise PpacapError(f"{path}: no such file ({option})")
+        if self.plan.planner is FlyPlanner.FOLLOW and self.acquire.mode is not Acquire.HOLD:
+            raise PpacapError(f"--acquire {self.acquire.mode.value} is the live loop's: --planner follow flies without it")
         if self.plan.planner is FlyPlanner.FOLLOW and self.follow.distance_m <= self.safety.safe_radius_m:
             raise PpacapError(
                 f"--follow-distance-m {self.follow.distance_m:g} must exceed --safe-radius-m {self.safety.safe_radius_m:g}: "
