@@ -13,16 +13,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ppacap import topics
+from ppacap.geometry.camera import intrinsics
 from ppacap.geometry.transforms import transform_from_pose
 from ppacap.live.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe, safe_hold
-from ppacap.messages.foxglove import Vector3
-from ppacap.messages.ppacap import ActorTrack, LoopStep, PlanStatus, TrackStatus, ViewPlan
+from ppacap.messages.foxglove import CameraCalibration, Vector3
+from ppacap.messages.ppacap import ActorTrack, BoundingBox, LoopStep, PlanStatus, TrackStatus, ViewPlan
+from ppacap.perception.localize import body_box
 from ppacap.perception.track import TrackParams
-from ppacap.pipeline.frames import Frame, frame_processor
+from ppacap.pipeline.frames import Frame, frame_processor, world_from_camera
 from ppacap.pipeline.stage import Envelope, Params
 from ppacap.planning.planners import PLANNERS, ActorNeed, warm_up
 from ppacap.stages import STAGES
-from ppacap.stages.perception import DetectParams, HeadingParams, LocalizeParams
+from ppacap.stages.perception import DetectParams, DetectProcessor, HeadingParams, LocalizeParams
 from ppacap.stages.plan import PlanStageParams
 
 LIVE_CHAIN = ("detect", "localize", "heading", "track", "plan")
@@ -62,6 +64,8 @@ class LiveLoop:
         self._actor_m: np.ndarray | None = None  # the tracked actor's ground point (world), for the holds
         given: dict[str, Params | None] = {"detect": detect, "localize": localize, "heading": heading, "track": track, "plan": plan}
         self.chain = [frame_processor(STAGES[name], given[name]) for name in LIVE_CHAIN]
+        self._detector = next((p for p in self.chain if isinstance(p, DetectProcessor)), None)
+        self._track: ActorTrack | None = None  # the previous turn's, whose prediction guides the detector
         self.plans_on_depth = ActorNeed.OBSERVED in PLANNERS[plan.planner].needs
         """The planner reads the frame's depth image, which a camera then makes on the loop's thread."""
         warm_up(plan)
@@ -70,12 +74,15 @@ class LiveLoop:
         """Run the chain on a complete frame and check the planned view (``current_m``: the camera's
         reported position; ``drone_fault``: why the vehicle may not be commanded, empty if it may)."""
         self._last_frame_ns = frame.stamp_ns
+        if self._detector is not None:
+            self._detector.set_prior(predicted_box(self._track, frame))
         outputs: list[Envelope] = []
         for processor in self.chain:
             for envelope in processor.on_frame(frame):
                 frame.messages[envelope.topic] = envelope.message
                 outputs.append(envelope)
         track = frame.get(topics.ACTOR_TRACK, ActorTrack)
+        self._track = track
         if track is not None:
             self._actor_m = np.array([track.state[0], track.state[1], 0.0])
         action, why = failsafe(
@@ -124,6 +131,19 @@ class LiveLoop:
             return StepResult(Action.SILENT, None, None, verdict, (*reasons, "no hold point inside the limits: not commanding"), outputs)
         self._previous = point
         return StepResult(Action.HOLD, point, look_at, verdict, reasons, outputs)
+
+
+def predicted_box(track: ActorTrack | None, frame: Frame) -> BoundingBox | None:
+    """Where the track (not lost) puts the actor in this frame's image: its ground point moved on
+    at its velocity to the frame's time, as a body-sized box through the camera; None without one."""
+    calibration = frame.get(topics.CALIBRATION, CameraCalibration)
+    pose = world_from_camera(frame)
+    if track is None or track.status is TrackStatus.LOST or calibration is None or pose is None:
+        return None
+    state = dict(zip(track.state_names, track.state, strict=True))
+    dt_s = (frame.stamp_ns - track.stamp_ns) / 1e9
+    ground = np.array([state["x_m"] + state["vx_mps"] * dt_s, state["y_m"] + state["vy_mps"] * dt_s])
+    return body_box(ground, intrinsics(calibration), pose, (calibration.width, calibration.height))
 
 
 def _look_at(plan: ViewPlan | None) -> np.ndarray | None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ppacap.geometry.transforms import invert_transform
 from ppacap.messages.ppacap import BoundingBox
 
 
@@ -60,3 +61,31 @@ def localize_box(
     if distance > 0:
         centre = centre + depth_offset_m * horizontal / distance
     return centre, covariance
+
+
+def body_box(
+    ground_xy_m: np.ndarray,
+    intrinsics: np.ndarray,
+    world_from_camera: np.ndarray,
+    image_size: tuple[int, int],
+    *,
+    height_m: float = 1.8,
+    radius_m: float = 0.3,
+) -> BoundingBox | None:
+    """The image box of a standing person at a ground point: an upright square prism (``radius_m``
+    around it, from the ground to ``height_m``) projected through the camera, clipped to the image
+    (``image_size``: width, height); None when any of it is behind the camera or none in the image."""
+    x, y = float(ground_xy_m[0]), float(ground_xy_m[1])
+    corners = np.array([[x + dx, y + dy, z] for dx in (-radius_m, radius_m) for dy in (-radius_m, radius_m) for z in (0.0, height_m)])
+    camera_from_world = invert_transform(world_from_camera)
+    camera = corners @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
+    if np.any(camera[:, 2] <= 1e-3):
+        return None
+    u = intrinsics[0, 0] * camera[:, 0] / camera[:, 2] + intrinsics[0, 2]
+    v = intrinsics[1, 1] * camera[:, 1] / camera[:, 2] + intrinsics[1, 2]
+    width, height = image_size
+    x_min, x_max = np.clip([u.min(), u.max()], 0.0, width)
+    y_min, y_max = np.clip([v.min(), v.max()], 0.0, height)
+    if x_max - x_min < 1.0 or y_max - y_min < 1.0:
+        return None
+    return BoundingBox(x_min_px=float(x_min), y_min_px=float(y_min), x_max_px=float(x_max), y_max_px=float(y_max))

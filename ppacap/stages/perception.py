@@ -19,7 +19,8 @@ from ppacap.errors import PpacapError
 from ppacap.geometry.camera import intrinsics
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, ImageAnnotations
 from ppacap.messages.images import decode_color, decode_mask
-from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, BoundingBox, Detection, DroneState, YawSource
+from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, BoundingBox, Detection, DroneState, Keypoint2D, YawSource
+from ppacap.perception.blazepose import BlazePose, shipped_model_paths
 from ppacap.perception.detect import KeypointNoise, box_from_mask, detection_annotations, truth_keypoints
 from ppacap.perception.heading import HeadingModel, bearing, features, shipped_model_path
 from ppacap.perception.localize import localize_box
@@ -42,21 +43,33 @@ class DetectBackend(str, Enum):
     """Simulation: box from the mask, keypoints from the true 3D keypoints (noise, dropout, occlusion)."""
     ONNX = "onnx"
     """A YOLO-pose ONNX model file that the user supplies (--model), run with onnxruntime."""
+    POSE = "pose"
+    """BlazePose, shipped with ppacap (ppacap.perception.blazepose): any colour image, real or rendered."""
 
 
 class DetectParams(Params):
-    backend: DetectBackend = Field(DetectBackend.TRUTH, description="truth (simulation) or onnx (a YOLO-pose model file)")
+    backend: DetectBackend = Field(
+        DetectBackend.TRUTH, description="truth (simulation), pose (BlazePose, shipped) or onnx (a YOLO-pose model file)"
+    )
     noise_px: float = Field(2.0, ge=0.0, description="truth: std. dev. of the keypoint pixel noise")
     dropout: float = Field(0.05, ge=0.0, le=1.0, description="truth: chance that a keypoint is not detected")
     seed: int = Field(0, ge=0, description="truth: seed of the noise and dropout")
     model: Path | None = Field(None, description="onnx: the YOLO-pose .onnx file (e.g. an Ultralytics yolov8n-pose export)")
     score_threshold: float = Field(0.25, ge=0.0, le=1.0, description="onnx: lowest person score kept")
     iou_threshold: float = Field(0.45, ge=0.0, le=1.0, description="onnx: boxes overlapping more than this are suppressed (NMS)")
-    keypoint_threshold: float = Field(0.5, ge=0.0, le=1.0, description="onnx: lowest keypoint confidence counted as visible")
+    keypoint_threshold: float = Field(
+        0.5, ge=0.0, le=1.0, description="onnx: lowest keypoint confidence counted as visible; pose: lowest landmark visibility"
+    )
+    pose_detection_score: float = Field(0.5, ge=0.0, le=1.0, description="pose: lowest person detector score kept (MediaPipe's 0.5)")
+    pose_presence: float = Field(
+        0.5, ge=0.0, le=1.0, description="pose: lowest landmark-model presence score for a person to be reported and tracked"
+    )
 
-    @computed_field(description="Content digest of the onnx model file (empty for truth), so a new model invalidates the cache")  # type: ignore[prop-decorator]  # mypy limitation, as pydantic documents
+    @computed_field(description="Digest of the model files (onnx: the user's, pose: the shipped ones): new ones invalidate the cache")  # type: ignore[prop-decorator]  # mypy limitation, as pydantic documents
     @property
     def model_sha256(self) -> str:
+        if self.backend is DetectBackend.POSE:
+            return ",".join(file_digest(path) if path.is_file() else "missing" for path in shipped_model_paths())
         return file_digest(self.model) if self.backend is DetectBackend.ONNX and self.model is not None else ""
 
 
@@ -75,11 +88,18 @@ class DetectProcessor(FrameProcessor):
         self._truths = 0
         self.warnings: list[StageWarning] = []
         self._model: YoloPose | None = None
+        self._pose: BlazePose | None = None
         self._previous: BoundingBox | None = None
+        self._prior: BoundingBox | None = None
         if params.backend is DetectBackend.ONNX:
             if params.model is None:
                 raise PpacapError("the onnx backend needs --model FILE.onnx (a YOLO-pose export)")
             self._model = YoloPose(params.model)
+        elif params.backend is DetectBackend.POSE:
+            self._pose = BlazePose(
+                min_detection_score=params.pose_detection_score, min_presence=params.pose_presence,
+                min_visibility=params.keypoint_threshold,
+            )  # fmt: skip
 
     @classmethod
     def batched(cls, params: DetectParams) -> DetectProcessor:
@@ -87,7 +107,9 @@ class DetectProcessor(FrameProcessor):
         return cls(params, batch=cls.BATCH)
 
     def on_frame(self, frame: Frame) -> list[Envelope]:
-        """Detect in one complete frame: now with the onnx backend, once the batch is full with truth."""
+        """Detect in one complete frame: now with the model backends, once the batch is full with truth."""
+        if self._pose is not None:
+            return self._detect_pose(frame, model=self._pose)
         if self._model is not None:
             return self._detect_onnx(frame, model=self._model)
         self._pending.append(frame)
@@ -95,25 +117,47 @@ class DetectProcessor(FrameProcessor):
 
     def finish_frames(self) -> list[Envelope]:
         """The last batch; refuse a truth run that found no simulated actor at all."""
-        if self._model is not None:
+        if self._model is not None or self._pose is not None:
             return []
         out = self._detect()
         if self._truths == 0:
             raise PpacapError(f"the truth backend needs {topics.ACTOR_TRUTH} and {topics.MASK} (a simulated flight)")
         return out
 
-    def _detect_onnx(self, frame: Frame, *, model: YoloPose) -> list[Envelope]:
+    def set_prior(self, box: BoundingBox | None) -> None:
+        """The box the caller (the live loop's tracker) predicts for the next frame: the pose backend's prior."""
+        self._prior = box
+
+    def _color(self, frame: Frame) -> tuple[CompressedImage, np.ndarray] | None:
+        """The frame's colour image, decoded; None (with a warning when unreadable) if it has none."""
         color = frame.get(topics.COLOR, CompressedImage)
         if color is None:
-            return []
-        params = self.params
+            return None
         try:
-            rgb = decode_color(color)
+            return color, decode_color(color)
         except PpacapError as exc:
             self.warnings.append(
                 StageWarning(f"frame at {frame.stamp_ns / 1e9:.3f} s skipped: {exc}", "frames", "skipped", "unreadable image")
             )
+            return None
+
+    def _detect_pose(self, frame: Frame, *, model: BlazePose) -> list[Envelope]:
+        found = self._color(frame)
+        if found is None:
             return []
+        color, rgb = found
+        prior, self._prior = self._prior, None
+        result = model.detect(rgb, prior=prior)
+        if result is None:
+            return []  # no person this frame: no detection (the tracker coasts)
+        return _detection(frame, color, result.box, result.score, result.keypoints, backend="pose")
+
+    def _detect_onnx(self, frame: Frame, *, model: YoloPose) -> list[Envelope]:
+        found = self._color(frame)
+        if found is None:
+            return []
+        color, rgb = found
+        params = self.params
         candidates = model.candidates(
             rgb, score_threshold=params.score_threshold, iou_threshold=params.iou_threshold,
             keypoint_threshold=params.keypoint_threshold,
@@ -122,14 +166,7 @@ class DetectProcessor(FrameProcessor):
         if actor is None:
             return []  # no person this frame: no detection (the tracker coasts)
         self._previous = actor.box
-        detection = Detection(
-            stamp_ns=frame.stamp_ns, frame_id=color.frame_id or "camera", bbox=actor.box,
-            score=float(np.clip(actor.score, 0.0, 1.0)), keypoints=actor.keypoints, backend="onnx",
-        )  # fmt: skip
-        return [
-            Envelope.of(topics.DETECTION, detection),
-            Envelope.of(topics.DETECTION_OVERLAY, detection_annotations(detection), frame.stamp_ns),
-        ]
+        return _detection(frame, color, actor.box, actor.score, actor.keypoints, backend="onnx")
 
     def _detect(self) -> list[Envelope]:
         from ppacap.sim.actor import regenerate_many
@@ -165,6 +202,20 @@ class DetectProcessor(FrameProcessor):
                 Envelope.of(topics.DETECTION_OVERLAY, detection_annotations(detection), frame.stamp_ns),
             ]
         return out
+
+
+def _detection(
+    frame: Frame, color: CompressedImage, box: BoundingBox, score: float, keypoints: list[Keypoint2D], *, backend: str
+) -> list[Envelope]:
+    """A model backend's detection in a colour image, with its overlay."""
+    detection = Detection(
+        stamp_ns=frame.stamp_ns, frame_id=color.frame_id or "camera", bbox=box,
+        score=float(np.clip(score, 0.0, 1.0)), keypoints=keypoints, backend=backend,
+    )  # fmt: skip
+    return [
+        Envelope.of(topics.DETECTION, detection),
+        Envelope.of(topics.DETECTION_OVERLAY, detection_annotations(detection), frame.stamp_ns),
+    ]
 
 
 def _detect_needs(params: DetectParams) -> tuple[str, ...]:
