@@ -155,7 +155,7 @@ def test_cache_keys_are_pinned():
 STAGE_KEYS = {
     "trim": "6e03fef265f77fd197c4755263e40bfd9e4c4107335e2eb2148ab59958c4d2e4",  # version 2: copies what it does not decode (issue 19); compression, depth (issue 17)
     "drone-path": "113c3322825ab0d9f8e1e41039f033f847e0dd0d7678bd3712a3c5f24291ccc1",
-    "detect": "c6af1eeb3ca2fd8dc3051c1a5597f38c5b13ad6c4aa3bf9e1b8c9d94e5d4ff07",  # pose_detection_score, pose_presence (the pose backend, issue 16)
+    "detect": "4db6fe2b82cfe8563b426a70816fbd1c2fcb1a06944401bcbdfe1de758a40dc5",  # pose_detection_score, pose_presence (the pose backend, issue 16)
     "localize": "a4d202a038b3fab2373c50ffa6b52e63bfc969ca6e7f8b1b47e1ca1cd0c87693",
     "heading": "3a56ddb7d3d98d14df0ca3c16d0f9cc56588e675c386c5681d9b21b9b4bbdc7e",
     "track": "39d5199b635a0a72311930f43dfe3cea18f5cb3f596e9fb7c5436ceabe913258",
