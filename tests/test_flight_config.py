@@ -87,6 +87,19 @@ def test_one_default_per_setting():
     assert flight_params.detector == DetectParams(), "the flight's detector is the detect stage's, unchanged"
 
 
+def test_a_real_camera_detects_with_pose_by_default_and_the_simulator_with_truth():
+    assert FlightParams().detector.backend is DetectBackend.TRUTH
+    real = FlightParams(camera=RealSenseConfig(), drone=MavlinkConfig())
+    assert real.detector.backend is DetectBackend.POSE
+    real.check()
+    given = FlightParams(camera=RealSenseConfig(), drone=MavlinkConfig(), detector=DetectParams(keypoint_threshold=0.7))
+    assert given.detector.backend is DetectBackend.POSE and given.detector.keypoint_threshold == 0.7
+    as_dict = FlightParams.model_validate({"camera": {"kind": "realsense"}, "detector": {"backend": "truth"}})
+    assert as_dict.detector.backend is DetectBackend.POSE
+    onnx = DetectParams(backend=DetectBackend.ONNX, model=Path("m.onnx"))
+    assert FlightParams(camera=RealSenseConfig(), detector=onnx).detector == onnx, "a chosen model detector is kept"
+
+
 def test_an_explicit_sub_model_seed_is_kept():
     assert FlightParams(seed=3).detector.seed == 3
     assert FlightParams(seed=3, detector=DetectParams(seed=5)).detector.seed == 5
@@ -96,7 +109,6 @@ def test_an_explicit_sub_model_seed_is_kept():
     ("params", "fragment"),
     [
         (FlightParams(camera=RealSenseConfig()), "films a real scene: it needs --drone mavlink"),
-        (FlightParams(camera=RealSenseConfig(), drone=MavlinkConfig()), "has no ground truth"),
         (
             FlightParams(
                 camera=RealSenseConfig(),

@@ -54,6 +54,9 @@ class Capture:
     depth: Callable[[], Message] | None = None
     """The depth image (/camera/depth) for a live loop that plans on it, made when first asked and
     then also what ``record`` writes; a loop that does not ask leaves the work to the recorder thread."""
+    color: Callable[[], Message] | None = None
+    """The colour image (/camera/color) for a live loop that detects in it, as ``depth``; None when
+    ``messages`` already carry it."""
 
     def write(
         self, writer: RecordingWriter, extra: Sequence[tuple[str, Message]] = (), *, depth_codec: DepthCodec = DepthCodec.PNG

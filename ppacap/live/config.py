@@ -12,9 +12,9 @@ from __future__ import annotations
 
 from enum import Enum
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, ClassVar, Literal
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, get_args
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from ppacap.artifacts.container import Compression
 from ppacap.backends.mavlink.link import Engage
@@ -224,15 +224,35 @@ class FlightParams(Params):
     camera: CameraConfig = Field(SimCameraConfig(), description="sim (the simulated actor) or realsense")
     plan: LivePlanParams = Field(LivePlanParams(), description="The live loop's planner")
     safety: SafetyParams = Field(SafetyParams(), description="The safety module's limits on every setpoint")
-    detector: DetectParams = Field(DetectParams(), description="The live loop's person detector")
+    detector: DetectParams = Field(
+        DetectParams(), description="The live loop's person detector (truth reads the simulation: a real camera detects with pose)"
+    )
     follow: FollowParams = Field(FollowParams(), description="The start behind the actor (and the follow planner)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _detector_for_the_camera(cls, data: Any) -> Any:
+        """The default detector, truth, needs the simulation's ground truth: a real camera gets pose (the shipped BlazePose)."""
+        if not isinstance(data, dict):
+            return data
+        camera = data.get("camera")
+        kind = camera.get("kind", "sim") if isinstance(camera, dict) else getattr(camera, "kind", "sim")
+        members = {member.model_fields["kind"].default: member for member in get_args(get_args(CameraConfig)[0])}
+        if kind not in members or members[kind].simulated:
+            return data
+        detector = data.get("detector")
+        if detector is None:
+            return {**data, "detector": {"backend": DetectBackend.POSE}}
+        if isinstance(detector, dict) and DetectBackend(detector.get("backend", DetectBackend.TRUTH)) is DetectBackend.TRUTH:
+            return {**data, "detector": {**detector, "backend": DetectBackend.POSE}}
+        if isinstance(detector, DetectParams) and detector.backend is DetectBackend.TRUTH:
+            return {**data, "detector": detector.model_copy(update={"backend": DetectBackend.POSE})}
+        return data
 
     def check(self) -> None:
         """Combinations no backend can fly, as one clear error."""
         if self.drone.in_simulation and not self.camera.simulated:
             raise PpacapError(f"--camera {self.camera.kind} films a real scene: it needs --drone mavlink")
-        if not self.camera.simulated and self.detector.backend is DetectBackend.TRUTH:
-            raise PpacapError(f"--camera {self.camera.kind} has no ground truth: use --detector onnx --detector-model FILE")
         if not self.camera.simulated and self.plan.planner is FlyPlanner.FOLLOW:
             raise PpacapError("--planner follow reads the simulated actor: it needs --camera sim")
         if self.detector.backend is DetectBackend.ONNX and self.detector.model is None:

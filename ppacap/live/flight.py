@@ -317,8 +317,9 @@ def _fly(
         messages += [(topics.TF, FrameTransforms(transforms=transforms)), (topics.DRONE_STATE, drone.state(stamp_ns))]
         if loop is not None:
             depth = [(topics.DEPTH, capture.depth())] if loop.plans_on_depth and capture.depth is not None else []
+            color = [(topics.COLOR, capture.color())] if loop.detects_on_color and capture.color is not None else []
             result = loop.step(
-                Frame(stamp_ns, dict(capture.messages + messages + depth)),
+                Frame(stamp_ns, dict(capture.messages + messages + depth + color)),
                 current_m=world_from_camera[:3, 3],
                 dt_s=dt_s,
                 drone_fault=drone.fault,

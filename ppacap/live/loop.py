@@ -68,6 +68,9 @@ class LiveLoop:
         self._track: ActorTrack | None = None  # the previous turn's, whose prediction guides the detector
         self.plans_on_depth = ActorNeed.OBSERVED in PLANNERS[plan.planner].needs
         """The planner reads the frame's depth image, which a camera then makes on the loop's thread."""
+        detect_needs = STAGES["detect"].needs
+        self.detects_on_color = detect_needs is not None and topics.COLOR in detect_needs(detect or DetectParams())
+        """The detector reads the frame's colour image, which a camera then makes on the loop's thread."""
         warm_up(plan)
 
     def step(self, frame: Frame, *, current_m: np.ndarray, dt_s: float, drone_fault: str = "") -> StepResult:

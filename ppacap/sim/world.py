@@ -134,11 +134,15 @@ class SimCamera:
             depth = view.depth_m if self._noise is None else self._noise.apply(view.depth_m, spec.focal_px)
             return view, depth_message(depth, stamp_ns=stamp_ns, frame_id="camera")
 
+        @functools.cache
+        def color() -> CompressedImage:
+            """The JPEG colour image, encoded once: for a loop that detects in it, and for the recording."""
+            return color_message(composed()[0].color, stamp_ns=stamp_ns, frame_id="camera")
+
         def record(writer: RecordingWriter, codec: DepthCodec) -> None:
             """Write colour and depth (recorder thread; the loop reads the raw depth, the recording stores it as ``codec`` says)."""
-            view, depth = composed()
-            writer.write(topics.COLOR, color_message(view.color, stamp_ns=stamp_ns, frame_id="camera"))
-            writer.write(topics.DEPTH, stored_depth(depth, codec))
+            writer.write(topics.COLOR, color())
+            writer.write(topics.DEPTH, stored_depth(composed()[1], codec))
 
         return Capture(
             stamp_ns,
@@ -148,6 +152,7 @@ class SimCamera:
             actor_xy_m=frame.state.xy_m,
             world_from_actor=frame.world_from_actor,
             depth=lambda: composed()[1],
+            color=color,
         )
 
     def close(self) -> None:
