@@ -1,0 +1,249 @@
+"""The pose backend: BlazePose's pre- and post-processing on a real photo, on the simulator's
+renders (near and far), on images without a person, and with broken model files."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from conftest import EXAMPLE
+from ppacap.errors import PpacapError
+from ppacap.geometry.camera import CameraPreset
+from ppacap.geometry.transforms import look_at_rotation, make_transform
+from ppacap.messages.ppacap import BoundingBox
+from ppacap.perception import blazepose
+from ppacap.perception.blazepose import NUM_ANCHORS, BlazePose, BoxSource, PosePath, ssd_anchors, weighted_suppression
+from ppacap.perception.detect import box_from_mask
+from ppacap.perception.localize import body_box
+from ppacap.perception.yolo import iou
+
+KEYPOINT_ERROR_PX = 4.0
+"""Bound on the median distance (px) between BlazePose's COCO keypoints and the simulator's projected
+true joints in a view (measured: 1.0-2.3 px at 4-8 m); the two define some joints a little differently."""
+
+
+@pytest.fixture(scope="module")
+def model() -> BlazePose:
+    return BlazePose(threads=2)
+
+
+def sample_image(name: str) -> np.ndarray:
+    import matplotlib.cbook
+
+    with Image.open(matplotlib.cbook.get_sample_data(name)) as image:
+        return np.asarray(image.convert("RGB"))
+
+
+def renders(body, distance_m: float, count: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """The walking actor seen from ``count`` sides at a distance from 2 m up, D435 (640 x 480):
+    colour, mask, the true COCO keypoints projected (17, 2), the actor's ground point, the camera pose."""
+    from ppacap.sim.actor import Actor
+    from ppacap.sim.path import ActorPath, Scenario
+    from ppacap.sim.render import render
+
+    spec = CameraPreset.D435.spec()
+    path = ActorPath.build(Scenario.CIRCLE, duration_s=20.0, speed_mps=1.0, seed=0, leg_length_m=body.leg_length_m)
+    out = []
+    for i, frame in enumerate(Actor(path, body).frames([int(i * 0.31e9) for i in range(count)])):
+        angle = 2 * math.pi * (i + 0.5) / count
+        x, y = frame.state.xy_m
+        eye = np.array([x + distance_m * math.cos(angle), y + distance_m * math.sin(angle), 2.0])
+        world_from_camera = make_transform(look_at_rotation(eye, np.array([x, y, 1.0])), eye)
+        view = render(spec, world_from_camera, frame.vertices_m, frame.triangles, body.vertex_colors)
+        camera = (frame.keypoints_m - eye) @ world_from_camera[:3, :3]
+        k = spec.intrinsics
+        uv = camera[:, :2] / camera[:, 2:] * [k[0, 0], k[1, 1]] + [k[0, 2], k[1, 2]]
+        out.append((view.color, view.mask, uv, np.array([x, y]), world_from_camera))
+    return out
+
+
+def keypoint_error_px(result, uv: np.ndarray) -> float:
+    found = np.array([[k.x_px, k.y_px] for k in result.keypoints])
+    return float(np.median(np.linalg.norm(found - uv, axis=1)))
+
+
+def test_anchors_follow_the_ssd_anchor_calculator():
+    """2254 anchors: strides 8 and 16 give 2 per cell (aspect 1 and the interpolated scale), the three
+    stride-32 layers merge into 6 per cell; centres at (cell + 0.5) / cells, row by row."""
+    anchors = ssd_anchors()
+    assert anchors.shape == (NUM_ANCHORS, 2) == (28 * 28 * 2 + 14 * 14 * 2 + 7 * 7 * 6, 2)
+    expected = {
+        0: (0.5 / 28, 0.5 / 28),
+        1: (0.5 / 28, 0.5 / 28),
+        2: (1.5 / 28, 0.5 / 28),
+        56: (0.5 / 28, 1.5 / 28),  # the second row of the 28 x 28 grid
+        1567: (27.5 / 28, 27.5 / 28),
+        1568: (0.5 / 14, 0.5 / 14),
+        1959: (13.5 / 14, 13.5 / 14),
+        1960: (0.5 / 7, 0.5 / 7),
+        1965: (0.5 / 7, 0.5 / 7),
+        1966: (1.5 / 7, 0.5 / 7),
+        2253: (6.5 / 7, 6.5 / 7),
+    }
+    for index, centre in expected.items():
+        np.testing.assert_allclose(anchors[index], centre, rtol=1e-6, err_msg=f"anchor {index}")
+
+
+def test_weighted_suppression_averages_the_overlapping_detections_by_score():
+    boxes = np.array([[0.0, 0.0, 1.0, 1.0], [0.1, 0.0, 1.1, 1.0], [5.0, 5.0, 6.0, 6.0]])
+    keypoints = np.array([[[0.0, 0.0]] * 4, [[1.0, 1.0]] * 4, [[5.0, 5.0]] * 4])
+    scores = np.array([0.9, 0.6, 0.7])
+    first, second = weighted_suppression(boxes, keypoints, scores, threshold=0.3)
+    np.testing.assert_allclose(first.box_px, [0.04, 0.0, 1.04, 1.0])
+    np.testing.assert_allclose(first.keypoints_px[0], [0.4, 0.4])
+    assert first.score == 0.9 and second.score == 0.7
+    np.testing.assert_allclose(second.box_px, boxes[2])
+
+
+def test_a_real_photo_of_a_person(model):
+    """Grace Hopper's portrait (600 x 512): the face keypoints on the face, the shoulders below it, left on the image's right."""
+    model.reset()
+    found = model.detect(sample_image("grace_hopper.jpg"))
+    assert found is not None and found.path is PosePath.DETECTOR and found.score > 0.9
+    k = found.keypoints
+    nose, left_eye, right_eye, left_shoulder, right_shoulder = k[0], k[1], k[2], k[5], k[6]
+    assert 230 < nose.x_px < 300 and 190 < nose.y_px < 250
+    for eye in (left_eye, right_eye):
+        assert eye.y_px < nose.y_px and abs(eye.x_px - nose.x_px) < 60 and eye.visible
+    assert left_eye.x_px > nose.x_px > right_eye.x_px, "a person facing the camera has their left on the image's right"
+    assert left_shoulder.x_px > 380 and right_shoulder.x_px < 150 and min(left_shoulder.y_px, right_shoulder.y_px) > 350
+    assert found.landmarks_px.shape == (33, 3)
+    assert found.box.x_min_px < right_shoulder.x_px and found.box.x_max_px > left_shoulder.x_px and found.box.y_min_px < 100
+    again = model.detect(sample_image("grace_hopper.jpg"))
+    assert again is not None and again.path is PosePath.TRACKING, "the next frame reuses the landmarks' ROI"
+    assert np.hypot(again.keypoints[0].x_px - nose.x_px, again.keypoints[0].y_px - nose.y_px) < 5.0
+
+
+@pytest.mark.parametrize("image", ["photo", "noise", "blank"])
+def test_no_person_is_no_detection(model, image):
+    if image == "photo":
+        rgb = sample_image("Minduka_Present_Blue_Pack.png")
+    elif image == "noise":
+        rgb = np.random.default_rng(3).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    else:
+        rgb = np.full((480, 640, 3), 128, dtype=np.uint8)
+    model.reset()
+    assert model.detect(rgb) is None
+
+
+@pytest.mark.parametrize(
+    "rgb",
+    [np.zeros((0, 0, 3), np.uint8), np.zeros((1, 1, 3), np.uint8), np.zeros((480, 640), np.float32), np.zeros((4, 4, 2), np.uint8)],
+    ids=["empty", "one-pixel", "float", "two-channel"],
+)
+def test_odd_images_are_no_detection_not_an_error(model, rgb):
+    assert model.detect(rgb) is None
+
+
+def test_the_actor_at_5_m_on_renders(model, body):
+    """About 145 px tall: at the edge of what the full-frame detector finds (about 160 px), the tiles find the rest."""
+    for color, mask, uv, _, _ in renders(body, 5.0, 3):
+        model.reset()
+        found = model.detect(color)
+        assert found is not None and found.path in (PosePath.DETECTOR, PosePath.DETECTOR_CROP)
+        assert keypoint_error_px(found, uv) < KEYPOINT_ERROR_PX
+        assert found.box_source is BoxSource.MASK and iou(found.box, box_from_mask(mask)) > 0.9
+
+
+def test_the_actor_at_8_m_is_found_on_tiles_and_from_a_prior(model, body):
+    """82-95 px tall in 480 rows: too small for the full-frame detector; the tiles find it, and a
+    box predicted around it (the tracker's) gives the landmark model its crop directly."""
+    spec = CameraPreset.D435.spec()
+    for color, mask, uv, ground, world_from_camera in renders(body, 8.0, 3):
+        truth = box_from_mask(mask)
+        assert truth.y_max_px - truth.y_min_px < 100
+        model.reset()
+        found = model.detect(color)
+        assert found is not None and found.path is PosePath.DETECTOR_CROP
+        assert keypoint_error_px(found, uv) < KEYPOINT_ERROR_PX and iou(found.box, truth) > 0.85
+        prior = body_box(ground, spec.intrinsics, world_from_camera, (spec.width_px, spec.height_px))
+        assert prior is not None and iou(prior, truth) > 0.4
+        model.reset()
+        guided = model.detect(color, prior=prior)
+        assert guided is not None and guided.path is PosePath.PRIOR
+        assert keypoint_error_px(guided, uv) < KEYPOINT_ERROR_PX
+
+
+def test_a_small_prior_without_the_person_falls_back_to_the_detector_on_a_crop(model, body):
+    color, _, uv, ground, world_from_camera = renders(body, 8.0, 1)[0]
+    spec = CameraPreset.D435.spec()
+    prior = body_box(ground, spec.intrinsics, world_from_camera, (spec.width_px, spec.height_px))
+    shifted = BoundingBox(x_min_px=prior.x_min_px + 60, y_min_px=prior.y_min_px, x_max_px=prior.x_max_px + 60, y_max_px=prior.y_max_px)
+    model.reset()
+    found = model.detect(color, prior=shifted)
+    assert found is not None and found.path in (PosePath.PRIOR, PosePath.DETECTOR_CROP)
+    assert keypoint_error_px(found, uv) < KEYPOINT_ERROR_PX
+
+
+def test_a_missing_corrupt_or_foreign_model_file_is_one_clear_error(tmp_path):
+    detector, landmark = blazepose.shipped_model_paths()
+    with pytest.raises(PpacapError, match=r"missing\.onnx: no such BlazePose model file"):
+        BlazePose(detector_path=tmp_path / "missing.onnx")
+    corrupt = tmp_path / "corrupt.onnx"
+    corrupt.write_bytes(detector.read_bytes()[:5000])
+    with pytest.raises(PpacapError, match=r"corrupt\.onnx: not a loadable ONNX model"):
+        BlazePose(landmark_path=corrupt)
+    with pytest.raises(PpacapError, match=r"pose_landmark_full\.onnx: not a BlazePose model: expected one input \[1, 224, 224, 3\]"):
+        BlazePose(detector_path=landmark)
+
+
+def test_detect_with_a_corrupt_shipped_model_is_an_error_line(tmp_path, monkeypatch):
+    from test_cli import assert_clean_error, run
+
+    corrupt = tmp_path / "pose_detection.onnx"
+    corrupt.write_bytes(b"not a model")
+    monkeypatch.setattr(blazepose, "shipped_model_paths", lambda: (corrupt, tmp_path / "pose_landmark_full.onnx"))
+    result = run("detect", str(EXAMPLE), "--backend", "pose", "-o", str(tmp_path / "out.mcap"))
+    assert_clean_error(result, "pose_detection.onnx: not a loadable ONNX model")
+    assert not (tmp_path / "out.mcap").exists()
+
+
+def test_detect_stage_with_pose_on_the_example_flight(tmp_path):
+    """Every frame of the example flight (the actor about 110 px tall): found, boxes on the truth detector's."""
+    from test_cli import run
+
+    from ppacap.artifacts.container import read_messages
+
+    assert run("detect", str(EXAMPLE), "--backend", "pose", "-o", str(tmp_path / "pose.mcap")).returncode == 0
+    assert run("detect", str(EXAMPLE), "-o", str(tmp_path / "truth.mcap")).returncode == 0
+
+    def boxes(path):
+        return {m.decode().stamp_ns: m.decode() for m in read_messages(path, ["/actor/detection"])}
+
+    pose, truth = boxes(tmp_path / "pose.mcap"), boxes(tmp_path / "truth.mcap")
+    assert set(pose) == set(truth) and len(pose) > 20
+    assert all(d.backend == "pose" and len(d.keypoints) == 17 for d in pose.values())
+    assert np.median([iou(pose[s].bbox, truth[s].bbox) for s in truth]) > 0.9
+
+
+def test_fly_with_pose_the_track_guides_the_detector(tmp_path, monkeypatch, body):
+    """A short simulated flight with the pose detector: the actor found in (nearly) every frame, and
+    from the second turn on the detector is given the track's predicted box, overlapping what it finds."""
+    from ppacap.artifacts.container import read_messages
+    from ppacap.live.config import FlightParams, FlyPlanner, LivePlanParams, SimCameraConfig
+    from ppacap.live.flight import run_flight
+    from ppacap.stages.perception import DetectBackend, DetectParams
+
+    calls: list[tuple[BoundingBox | None, blazepose.PoseResult | None]] = []
+    real_detect = BlazePose.detect
+
+    def recording_detect(self, rgb, *, prior=None):
+        found = real_detect(self, rgb, prior=prior)
+        calls.append((prior, found))
+        return found
+
+    monkeypatch.setattr(BlazePose, "detect", recording_detect)
+    params = FlightParams(
+        camera=SimCameraConfig(duration_s=2.0, scenario="line", mesh_rate_hz=0.0), camera_preset=CameraPreset.D435_424,
+        plan=LivePlanParams(planner=FlyPlanner.PPA_CUBOID), detector=DetectParams(backend=DetectBackend.POSE), seed=1,
+    )  # fmt: skip
+    summary = run_flight(params, tmp_path / "flight.mcap")
+    detections = [m.decode() for m in read_messages(tmp_path / "flight.mcap", ["/actor/detection"])]
+    assert len(calls) == summary.frames and len(detections) >= 0.9 * summary.frames
+    assert all(d.backend == "pose" for d in detections)
+    assert calls[0][0] is None, "no track yet on the first frame"
+    guided = [(prior, found) for prior, found in calls[2:] if found is not None]
+    assert guided and all(prior is not None and iou(prior, found.box) > 0.3 for prior, found in guided)
