@@ -117,6 +117,17 @@ def test_a_real_photo_of_a_person(model):
     assert np.hypot(again.keypoints[0].x_px - nose.x_px, again.keypoints[0].y_px - nose.y_px) < 5.0
 
 
+def test_tracking_that_misses_the_callers_prior_is_dropped(model):
+    """The track says where the actor is: a tracked person outside the predicted box is someone else."""
+    photo = np.full((600, 1200, 3), 128, dtype=np.uint8)
+    photo[:, :512] = sample_image("grace_hopper.jpg")
+    model.reset()
+    assert model.detect(photo) is not None
+    elsewhere = BoundingBox(x_min_px=1000.0, y_min_px=300.0, x_max_px=1060.0, y_max_px=420.0)
+    assert model.detect(photo, prior=elsewhere) is None, "nobody in or around the predicted box"
+    assert model.detect(photo).path is PosePath.DETECTOR, "the tracking state went with it"
+
+
 @pytest.mark.parametrize("image", ["photo", "noise", "blank"])
 def test_no_person_is_no_detection(model, image):
     if image == "photo":

@@ -55,8 +55,9 @@ SMALL_BOX_PX = 160.0
 CROP_SCALE = 2.0
 """The detector's crop around a small prior box: this many times its longer side."""
 MIN_CROP_PX = 96.0
-TILE_FRACTION = 0.5
-"""Tiles for a small actor without a prior: squares of this fraction of the image's shorter side."""
+TILE_FRACTION = 0.6
+"""Tiles for a small actor without a prior: squares of this fraction of the image's shorter side
+(6 at 640 x 480, overlapping by a third: the actor at 8 m, about 90 px tall, lies whole in one)."""
 MIN_MASK_PIXELS = 64
 """A segmentation mask with fewer pixels (in the 256 x 256 crop) is not used for the box."""
 
@@ -326,30 +327,32 @@ class BlazePose:
     def detect(self, rgb: np.ndarray, *, prior: BoundingBox | None = None) -> PoseResult | None:
         """The person in an H x W x 3 uint8 RGB image, None when there is none (or the image is empty or odd).
 
-        Tries, in order: the ROI tracked from the previous call, a crop around ``prior`` (a box
-        predicted for this frame), the full-frame detector (or, for a small prior, the detector on
-        an upscaled crop around it), then the detector on a crop around the prior or on tiles.
+        Tries, in order: the ROI tracked from the previous call (dropped if what it finds misses
+        ``prior``: the caller's track says who the actor is), a crop around ``prior`` (a box
+        predicted for this frame), the full-frame detector (skipped for a small prior), then the
+        detector on an upscaled crop around the prior or, without one, on tiles.
         """
         image = _as_rgb(rgb)
         if image is None:
             self._roi = None
             return None
+        if prior is not None and not _usable_box(prior):
+            prior = None
         attempts: list[tuple[PosePath, Roi]] = []
         if self._roi is not None:
             attempts.append((PosePath.TRACKING, self._roi))
-        if prior is not None and _usable_box(prior):
+        if prior is not None:
             attempts.append((PosePath.PRIOR, roi_from_box(prior, scale=PRIOR_SCALE)))
         for path, roi in attempts:
             found = self._landmarks(image, roi, path=path)
-            if found is not None:
+            if found is not None and (path is not PosePath.TRACKING or prior is None or _overlaps(found.box, prior)):
                 return found
         self._roi = None
         height, width = image.shape[:2]
-        small_prior = prior is not None and _usable_box(prior) and prior.y_max_px - prior.y_min_px < SMALL_BOX_PX
         stages: list[tuple[PosePath, list[Roi]]] = []
-        if not small_prior:
+        if prior is None or prior.y_max_px - prior.y_min_px >= SMALL_BOX_PX:
             stages.append((PosePath.DETECTOR, [Roi(width / 2, height / 2, float(max(width, height)))]))
-        if prior is not None and _usable_box(prior):
+        if prior is not None:
             crop = roi_from_box(prior, scale=CROP_SCALE)
             stages.append((PosePath.DETECTOR_CROP, [Roi(crop.centre_x_px, crop.centre_y_px, max(crop.side_px, MIN_CROP_PX))]))
         else:
@@ -469,6 +472,10 @@ def _starts(length: int, side: float, step: float) -> list[float]:
         return [(length - side) / 2]
     count = math.ceil((length - side) / step) + 1
     return [i * (length - side) / (count - 1) for i in range(count)]
+
+
+def _overlaps(a: BoundingBox, b: BoundingBox) -> bool:
+    return min(a.x_max_px, b.x_max_px) > max(a.x_min_px, b.x_min_px) and min(a.y_max_px, b.y_max_px) > max(a.y_min_px, b.y_min_px)
 
 
 def _usable_box(box: BoundingBox) -> bool:
