@@ -306,6 +306,8 @@ def _fly(
             drone.advance(dt_s)
         world_from_camera = drone.world_from_camera()
         capture = camera.capture(world_from_camera)
+        # a detector's colour image is made before the clock starts, as a real camera delivers it with the frame
+        color = [(topics.COLOR, capture.color())] if loop is not None and loop.detects_on_color and capture.color is not None else []
         arrived = last_arrival = time.perf_counter()
         messages: list[tuple[str, Message]] = []  # recorded with the capture's own
         transforms = [
@@ -317,7 +319,6 @@ def _fly(
         messages += [(topics.TF, FrameTransforms(transforms=transforms)), (topics.DRONE_STATE, drone.state(stamp_ns))]
         if loop is not None:
             depth = [(topics.DEPTH, capture.depth())] if loop.plans_on_depth and capture.depth is not None else []
-            color = [(topics.COLOR, capture.color())] if loop.detects_on_color and capture.color is not None else []
             result = loop.step(
                 Frame(stamp_ns, dict(capture.messages + messages + depth + color)),
                 current_m=world_from_camera[:3, 3],
