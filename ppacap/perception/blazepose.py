@@ -25,6 +25,8 @@ import numpy as np
 
 from ppacap.errors import PpacapError
 from ppacap.messages.ppacap import BoundingBox, Keypoint2D
+from ppacap.perception.detect import box_from_mask
+from ppacap.perception.yolo import iou
 
 DETECTOR_SIZE = 224
 """The detector's square input, pixels."""
@@ -161,7 +163,7 @@ class PoseDetection:
 def decode_detections(raw_boxes: np.ndarray, raw_scores: np.ndarray, anchors: np.ndarray, *, min_score: float) -> list[PoseDetection]:
     """TensorsToDetectionsCalculator (XYWH boxes, 4 keypoints, scale 224, sigmoid scores clipped at 100)
     then weighted NonMaxSuppression (IoU 0.3), in normalized tensor coordinates; best first."""
-    scores = 1.0 / (1.0 + np.exp(-np.clip(raw_scores.reshape(-1).astype(np.float64), -SCORE_CLIP, SCORE_CLIP)))
+    scores = _sigmoid(np.clip(raw_scores.reshape(-1).astype(np.float64), -SCORE_CLIP, SCORE_CLIP))
     keep = np.flatnonzero(scores >= min_score)
     if len(keep) == 0:
         return []
@@ -230,7 +232,7 @@ def refine_from_heatmap(landmarks: np.ndarray, heatmap: np.ndarray) -> np.ndarra
             continue
         r0, r1 = max(0, row - offset), min(rows, row + offset + 1)
         c0, c1 = max(0, col - offset), min(cols, col + offset + 1)
-        confidence = 1.0 / (1.0 + np.exp(-heatmap[r0:r1, c0:c1, i].astype(np.float64)))
+        confidence = _sigmoid(heatmap[r0:r1, c0:c1, i].astype(np.float64))
         total = confidence.sum()
         if confidence.max() >= HEATMAP_MIN_CONFIDENCE and total > 0:
             grid_r, grid_c = np.mgrid[r0:r1, c0:c1]
@@ -240,7 +242,7 @@ def refine_from_heatmap(landmarks: np.ndarray, heatmap: np.ndarray) -> np.ndarra
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-np.clip(x, -80.0, 80.0)))
+    return 1.0 / (1.0 + np.exp(-np.clip(x, -80.0, 80.0)))  # clipped: exp overflows beyond about 700
 
 
 def shipped_model_paths() -> tuple[Path, Path]:
@@ -345,7 +347,7 @@ class BlazePose:
             attempts.append((PosePath.PRIOR, roi_from_box(prior, scale=PRIOR_SCALE)))
         for path, roi in attempts:
             found = self._landmarks(image, roi, path=path)
-            if found is not None and (path is not PosePath.TRACKING or prior is None or _overlaps(found.box, prior)):
+            if found is not None and (path is not PosePath.TRACKING or prior is None or iou(found.box, prior) > 0.0):
                 return found
         self._roi = None
         height, width = image.shape[:2]
@@ -419,8 +421,6 @@ class BlazePose:
         """The mask's box (the sigmoid mask warped back into the image, > 0.5), or the landmarks' when the mask is too small."""
         import cv2
 
-        from ppacap.perception.detect import box_from_mask
-
         width, height = size
         if np.count_nonzero(logits > 0.0) >= MIN_MASK_PIXELS:
             corners = np.array([[0, 0], [LANDMARK_SIZE, 0], [0, LANDMARK_SIZE], [LANDMARK_SIZE, LANDMARK_SIZE]], float)
@@ -472,10 +472,6 @@ def _starts(length: int, side: float, step: float) -> list[float]:
         return [(length - side) / 2]
     count = math.ceil((length - side) / step) + 1
     return [i * (length - side) / (count - 1) for i in range(count)]
-
-
-def _overlaps(a: BoundingBox, b: BoundingBox) -> bool:
-    return min(a.x_max_px, b.x_max_px) > max(a.x_min_px, b.x_min_px) and min(a.y_max_px, b.y_max_px) > max(a.y_min_px, b.y_min_px)
 
 
 def _usable_box(box: BoundingBox) -> bool:
