@@ -175,6 +175,7 @@ def test_localize_without_the_detections_says_to_add_them(tmp_path, spy):
         (["plan"], "no messages on /actor/track"),
         (["plan", "--actor", "truth", "--planner", "ppa-observed"], "no messages on /actor/detection"),
         (["detect", "--backend", "onnx", "--model", "m.onnx"], "no messages on /camera/color"),
+        (["detect", "--backend", "pose"], "no messages on /camera/color"),
     ],
 )
 def test_what_a_stage_needs_follows_its_params(tmp_path, spy, args, fragment):
