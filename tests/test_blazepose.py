@@ -3,8 +3,6 @@ renders (near and far), on images without a person, and with broken model files.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 from PIL import Image
@@ -12,13 +10,13 @@ from PIL import Image
 from conftest import EXAMPLE
 from ppacap.errors import PpacapError
 from ppacap.geometry.camera import CameraPreset
-from ppacap.geometry.transforms import look_at_rotation, make_transform
 from ppacap.messages.ppacap import BoundingBox
 from ppacap.perception import blazepose
 from ppacap.perception.blazepose import NUM_ANCHORS, BlazePose, BoxSource, PosePath, ssd_anchors, weighted_suppression
 from ppacap.perception.detect import box_from_mask
 from ppacap.perception.localize import body_box
 from ppacap.perception.yolo import iou
+from ppacap.sim.views import ActorView, actor_views
 
 KEYPOINT_ERROR_PX = 4.0
 """Bound on the median distance (px) between BlazePose's COCO keypoints and the simulator's projected
@@ -37,32 +35,13 @@ def sample_image(name: str) -> np.ndarray:
         return np.asarray(image.convert("RGB"))
 
 
-def renders(body, distance_m: float, count: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-    """The walking actor seen from ``count`` sides at a distance from 2 m up, D435 (640 x 480):
-    colour, mask, the true COCO keypoints projected (17, 2), the actor's ground point, the camera pose."""
-    from ppacap.sim.actor import Actor
-    from ppacap.sim.path import ActorPath, Scenario
-    from ppacap.sim.render import render
-
-    spec = CameraPreset.D435.spec()
-    path = ActorPath.build(Scenario.CIRCLE, duration_s=20.0, speed_mps=1.0, seed=0, leg_length_m=body.leg_length_m)
-    out = []
-    for i, frame in enumerate(Actor(path, body).frames([int(i * 0.31e9) for i in range(count)])):
-        angle = 2 * math.pi * (i + 0.5) / count
-        x, y = frame.state.xy_m
-        eye = np.array([x + distance_m * math.cos(angle), y + distance_m * math.sin(angle), 2.0])
-        world_from_camera = make_transform(look_at_rotation(eye, np.array([x, y, 1.0])), eye)
-        view = render(spec, world_from_camera, frame.vertices_m, frame.triangles, body.vertex_colors)
-        camera = (frame.keypoints_m - eye) @ world_from_camera[:3, :3]
-        k = spec.intrinsics
-        uv = camera[:, :2] / camera[:, 2:] * [k[0, 0], k[1, 1]] + [k[0, 2], k[1, 2]]
-        out.append((view.color, view.mask, uv, np.array([x, y]), world_from_camera))
-    return out
+def renders(body, distance_m: float, count: int) -> list[ActorView]:
+    return actor_views(CameraPreset.D435.spec(), body, distance_m=distance_m, count=count)
 
 
-def keypoint_error_px(result, uv: np.ndarray) -> float:
+def keypoint_error_px(result, view: ActorView) -> float:
     found = np.array([[k.x_px, k.y_px] for k in result.keypoints])
-    return float(np.median(np.linalg.norm(found - uv, axis=1)))
+    return float(np.median(np.linalg.norm(found - view.keypoints_px, axis=1)))
 
 
 def test_anchors_follow_the_ssd_anchor_calculator():
@@ -151,42 +130,42 @@ def test_odd_images_are_no_detection_not_an_error(model, rgb):
 
 def test_the_actor_at_5_m_on_renders(model, body):
     """About 145 px tall: at the edge of what the full-frame detector finds (about 160 px), the tiles find the rest."""
-    for color, mask, uv, _, _ in renders(body, 5.0, 3):
+    for view in renders(body, 5.0, 3):
         model.reset()
-        found = model.detect(color)
+        found = model.detect(view.color)
         assert found is not None and found.path in (PosePath.DETECTOR, PosePath.DETECTOR_CROP)
-        assert keypoint_error_px(found, uv) < KEYPOINT_ERROR_PX
-        assert found.box_source is BoxSource.MASK and iou(found.box, box_from_mask(mask)) > 0.9
+        assert keypoint_error_px(found, view) < KEYPOINT_ERROR_PX
+        assert found.box_source is BoxSource.MASK and iou(found.box, box_from_mask(view.mask)) > 0.9
 
 
 def test_the_actor_at_8_m_is_found_on_tiles_and_from_a_prior(model, body):
     """82-95 px tall in 480 rows: too small for the full-frame detector; the tiles find it, and a
     box predicted around it (the tracker's) gives the landmark model its crop directly."""
     spec = CameraPreset.D435.spec()
-    for color, mask, uv, ground, world_from_camera in renders(body, 8.0, 3):
-        truth = box_from_mask(mask)
+    for view in renders(body, 8.0, 3):
+        truth = box_from_mask(view.mask)
         assert truth.y_max_px - truth.y_min_px < 100
         model.reset()
-        found = model.detect(color)
+        found = model.detect(view.color)
         assert found is not None and found.path is PosePath.DETECTOR_CROP
-        assert keypoint_error_px(found, uv) < KEYPOINT_ERROR_PX and iou(found.box, truth) > 0.85
-        prior = body_box(ground, spec.intrinsics, world_from_camera, (spec.width_px, spec.height_px))
+        assert keypoint_error_px(found, view) < KEYPOINT_ERROR_PX and iou(found.box, truth) > 0.85
+        prior = body_box(view.ground_xy_m, spec.intrinsics, view.world_from_camera, (spec.width_px, spec.height_px))
         assert prior is not None and iou(prior, truth) > 0.4
         model.reset()
-        guided = model.detect(color, prior=prior)
+        guided = model.detect(view.color, prior=prior)
         assert guided is not None and guided.path is PosePath.PRIOR
-        assert keypoint_error_px(guided, uv) < KEYPOINT_ERROR_PX
+        assert keypoint_error_px(guided, view) < KEYPOINT_ERROR_PX
 
 
 def test_a_small_prior_without_the_person_falls_back_to_the_detector_on_a_crop(model, body):
-    color, _, uv, ground, world_from_camera = renders(body, 8.0, 1)[0]
+    view = renders(body, 8.0, 1)[0]
     spec = CameraPreset.D435.spec()
-    prior = body_box(ground, spec.intrinsics, world_from_camera, (spec.width_px, spec.height_px))
+    prior = body_box(view.ground_xy_m, spec.intrinsics, view.world_from_camera, (spec.width_px, spec.height_px))
     shifted = BoundingBox(x_min_px=prior.x_min_px + 60, y_min_px=prior.y_min_px, x_max_px=prior.x_max_px + 60, y_max_px=prior.y_max_px)
     model.reset()
-    found = model.detect(color, prior=shifted)
+    found = model.detect(view.color, prior=shifted)
     assert found is not None and found.path in (PosePath.PRIOR, PosePath.DETECTOR_CROP)
-    assert keypoint_error_px(found, uv) < KEYPOINT_ERROR_PX
+    assert keypoint_error_px(found, view) < KEYPOINT_ERROR_PX
 
 
 def test_a_missing_corrupt_or_foreign_model_file_is_one_clear_error(tmp_path):
