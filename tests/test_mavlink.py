@@ -246,7 +246,8 @@ def test_fly_command_errors_are_one_clean_line(tmp_path):
         "no heartbeat from a vehicle",
     )
     assert_clean_error(run("fly", "--camera", "realsense", "-o", out), "needs --drone mavlink")
-    assert_clean_error(run("fly", "--drone", "mavlink", "--camera", "realsense", "-o", out), "--detector onnx")
+    real_camera = ("fly", "--drone", "mavlink", "--camera", "realsense", "--connect", f"udpin:127.0.0.1:{free_port()}")
+    assert_clean_error(run(*real_camera, "--heartbeat-timeout-s", "0.5", "-o", out), "no heartbeat")  # detects with pose: on to the vehicle
     assert_clean_error(
         run("fly", "--drone", "mavlink", "--signing-key", str(tmp_path / "none.key"), "-o", out), "cannot read the signing key"
     )
