@@ -49,9 +49,10 @@ HEATMAP_KERNEL = 7
 HEATMAP_MIN_CONFIDENCE = 0.5
 SUPPRESSION_IOU = 0.3
 SCORE_CLIP = 100.0
-PRIOR_SCALE = 1.5
-"""The ROI around a caller's body-sized box: this many times its longer side (a detection's ROI is
-about 1.25 x 1.1 body heights; the margin absorbs the prediction's error)."""
+PRIOR_SCALE = 1.3
+"""The ROI around a caller's body-sized box: this many times its longer side, about the 1.35 body
+heights of a detection's ROI. Measured at 5 and 8 m on 24 renders each: 1.2-1.35 give median
+keypoint errors of 1.2-2.1 px, 1.5 gives 1.8-2.6 px and more left/right swaps, 1.7 gives 2.3-3.8 px."""
 SMALL_BOX_PX = 160.0
 """A prior box shorter than this gets the detector on an upscaled crop around it, not the full frame."""
 CROP_SCALE = 2.0
@@ -60,6 +61,10 @@ MIN_CROP_PX = 96.0
 TILE_FRACTION = 0.6
 """Tiles for a small actor without a prior: squares of this fraction of the image's shorter side
 (6 at 640 x 480, overlapping by a third: the actor at 8 m, about 90 px tall, lies whole in one)."""
+PIXEL_CENTRE = 0.5
+"""ppacap's pixel centres are at integer + 0.5 (docs/conventions.md), OpenCV's and so MediaPipe's at
+integers: the pipeline runs in MediaPipe's coordinates (its outputs match MediaPipe's to 0.1-0.3 px
+on renders) and shifts only what comes in (a prior box) and goes out (landmarks)."""
 MIN_MASK_PIXELS = 64
 """A segmentation mask with fewer pixels (in the 256 x 256 crop) is not used for the box."""
 
@@ -108,7 +113,8 @@ class PoseResult:
 
 @dataclass(frozen=True)
 class Roi:
-    """A rotated square in image pixels, the crop a model reads (MediaPipe's NormalizedRect in pixels)."""
+    """A rotated square, the crop a model reads: MediaPipe's NormalizedRect in pixels, in OpenCV's
+    pixel coordinates as MediaPipe uses them (the full image's centre at (W/2, H/2))."""
 
     centre_x_px: float
     centre_y_px: float
@@ -149,7 +155,7 @@ def ssd_anchors() -> np.ndarray:
 
 @dataclass(frozen=True)
 class PoseDetection:
-    """One detector output after suppression, in image pixels: the face box, its score and the 4
+    """One detector output after suppression, in image pixels (MediaPipe's coordinates, ``Roi``): the face box, its score and the 4
     alignment points (hips' centre, a point on the circle around the body, shoulders' centre, a
     point on the circle around the upper body)."""
 
@@ -215,9 +221,9 @@ def roi_from_alignment(centre_px: np.ndarray, scale_px: np.ndarray) -> Roi:
 
 
 def roi_from_box(box: BoundingBox, *, scale: float) -> Roi:
-    """An upright square crop around a box: ``scale`` times its longer side."""
+    """An upright square crop around a box (ppacap's pixel coordinates): ``scale`` times its longer side."""
     side = scale * max(box.x_max_px - box.x_min_px, box.y_max_px - box.y_min_px)
-    return Roi((box.x_min_px + box.x_max_px) / 2, (box.y_min_px + box.y_max_px) / 2, side)
+    return Roi((box.x_min_px + box.x_max_px) / 2 - PIXEL_CENTRE, (box.y_min_px + box.y_max_px) / 2 - PIXEL_CENTRE, side)
 
 
 def refine_from_heatmap(landmarks: np.ndarray, heatmap: np.ndarray) -> np.ndarray:
@@ -406,7 +412,7 @@ class BlazePose:
         visibility = _sigmoid(raw[:, 3])
         self._roi = roi_from_alignment(points[33], points[34])
         height, width = image.shape[:2]
-        landmarks = np.hstack([points[:NUM_LANDMARKS], visibility[:NUM_LANDMARKS, None]])
+        landmarks = np.hstack([points[:NUM_LANDMARKS] + PIXEL_CENTRE, visibility[:NUM_LANDMARKS, None]])
         box, source = self._box(out["segmentation"][0, :, :, 0], image_from_tensor, landmarks, (width, height))
         keypoints = []
         for x, y, v in landmarks[list(COCO_FROM_BLAZEPOSE)]:
@@ -445,17 +451,15 @@ class BlazePose:
 
 
 def _warp(source: np.ndarray, source_from_target: np.ndarray, size: tuple[int, int], *, outside: float | None) -> np.ndarray:
-    """``source`` resampled (bilinear) onto a ``size`` (width, height) grid through a continuous affine
-    (pixel centres at integer + 0.5, docs/conventions.md; OpenCV's are at integers). ``outside``:
-    the value of pixels outside the source, None to repeat its edge (BORDER_REPLICATE)."""
+    """``source`` resampled (bilinear) onto a ``size`` (width, height) grid through an affine in
+    OpenCV's pixel coordinates, as ImageToTensorCalculator does. ``outside``: the value of pixels
+    outside the source, None to repeat its edge (BORDER_REPLICATE)."""
     import cv2
 
-    linear, offset = source_from_target[:, :2], source_from_target[:, 2]
-    opencv = np.hstack([linear, (linear @ [0.5, 0.5] + offset - 0.5)[:, None]])
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     if outside is None:
-        return cv2.warpAffine(source, opencv, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
-    return cv2.warpAffine(source, opencv, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=outside)
+        return cv2.warpAffine(source, source_from_target, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    return cv2.warpAffine(source, source_from_target, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=outside)
 
 
 def tiles(width: int, height: int) -> list[Roi]:
