@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import EXAMPLE
+from conftest import EXAMPLE, REPO
 from ppacap.errors import PpacapError
 from ppacap.geometry.camera import CameraPreset
 from ppacap.messages.ppacap import BoundingBox
@@ -64,6 +64,29 @@ def test_anchors_follow_the_ssd_anchor_calculator():
     }
     for index, centre in expected.items():
         np.testing.assert_allclose(anchors[index], centre, rtol=1e-6, err_msg=f"anchor {index}")
+
+
+def test_landmarks_match_mediapipe_itself(model, body):
+    """Against mediapipe 0.10.21's own landmarks (scripts/blazepose_mediapipe_landmarks.py, made once
+    in a throw-away environment): on the renders within 0.5 px (median; measured 0.06-0.26) and 4 px
+    (every landmark: in one render an ankle's heatmap peaks at 0.488 here, under the refinement's 0.5
+    gate, and MediaPipe's refines it, 2.6 px away; the knee above it differs by 1.7 px);
+    on the photo, whose crop is extrapolated from a body cut at the chest (1750 px for a 600 px
+    image, 6.8 px per crop pixel), the face and shoulders within 4 px. MediaPipe's pixels are
+    OpenCV's (centres at integers), ppacap's at integer + 0.5."""
+    reference = np.load(REPO / "tests" / "data" / "blazepose" / "mediapipe_landmarks.npz")["landmarks"]
+    images = [sample_image("grace_hopper.jpg")] + [v.color for v in renders(body, 3.0, 4)]
+    assert len(images) == len(reference)
+    for index, (rgb, theirs) in enumerate(zip(images, reference, strict=True)):
+        model.reset()
+        found = model.detect(rgb)
+        assert found is not None and found.path is PosePath.DETECTOR
+        offset = np.linalg.norm(found.landmarks_px[:, :2] - blazepose.PIXEL_CENTRE - theirs[:, :2], axis=1)
+        if index == 0:
+            assert offset[:13].max() < 4.0
+        else:
+            assert np.median(offset) < 0.5 and offset.max() < 4.0, f"render {index}: {offset.round(2)}"
+        np.testing.assert_allclose(found.landmarks_px[:, 2], theirs[:, 2], atol=0.1)
 
 
 def test_weighted_suppression_averages_the_overlapping_detections_by_score():
