@@ -41,8 +41,8 @@ COCO_FROM_BLAZEPOSE = (0, 2, 5, 7, 8, 11, 12, 13, 14, 15, 16, 23, 24, 25, 26, 27
 """BlazePose's index of each COCO-17 keypoint (nose, eyes, ears, shoulders, elbows, wrists, hips, knees, ankles)."""
 
 ANCHOR_STRIDES = (8, 16, 32, 32, 32)
-ANCHOR_MIN_SCALE = 0.1484375
-ANCHOR_MAX_SCALE = 0.75
+"""SsdAnchorsCalculator's strides for pose_detection (its scales, 0.1484375-0.75, do not matter: the
+anchors have a fixed size)."""
 ROI_SCALE = 1.25
 """RectTransformationCalculator's scale of the ROI around the alignment points (square_long)."""
 HEATMAP_KERNEL = 7
@@ -107,7 +107,7 @@ class PoseResult:
     """The landmark model's presence score."""
     keypoints: list[Keypoint2D]
     landmarks_px: np.ndarray
-    """(33, 3): x and y in image pixels, visibility."""
+    """(33, 3): x and y in image pixels (ppacap's, centres at integer + 0.5), visibility."""
     path: PosePath
 
 
