@@ -95,7 +95,7 @@ def main() -> None:
             if found is None:
                 continue
             xy, covariance = found
-            x = features(detection.keypoints, detection.bbox)
+            x = features(detection.keypoints, detection.bbox, image_size=(calibration.width, calibration.height))
             if x is None:
                 continue
             yaw = bearing(pose[:3, 3], xy) + float(model.relative_heading(x[None])[0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -17,7 +18,15 @@ from ppacap.errors import PpacapError
 from ppacap.geometry.transforms import camera_pose, transform_from_pose, yaw_from_matrix
 from ppacap.geometry.transforms import wrap_angle as wrap
 from ppacap.messages.ppacap import ActorObservation, BoundingBox, Keypoint2D, TrackStatus, YawSource
-from ppacap.perception.heading import HeadingModel, TrainHeadingParams, features, generate_examples, shipped_model_path, train_heading
+from ppacap.perception.heading import (
+    HeadingModel,
+    TrainHeadingParams,
+    features,
+    shipped_model_path,
+    simulate_keypoints,
+    swap_left_right,
+    train_heading,
+)
 from ppacap.perception.localize import ground_point, localize_box
 from ppacap.perception.track import Tracker, TrackParams
 from ppacap.pipeline.cache import CacheStore
@@ -113,21 +122,94 @@ def test_shipped_heading_model_loads_and_a_wrong_file_is_refused(tmp_path):
         HeadingModel.load(other)
 
 
+def _weights_of_format(path, format_name: str) -> None:
+    """The shipped weights saved under another format name (same shapes, so only the name can tell)."""
+    with np.load(shipped_model_path(), allow_pickle=False) as data:
+        np.savez(path, **{name: data[name] for name in data.files if name != "format"}, format=np.array(format_name))
+
+
+def test_heading_weights_of_the_old_input_format_are_refused(tmp_path):
+    """Format /1 flagged keypoints 'not occluded': its weights would read today's inputs wrongly."""
+    old = tmp_path / "old.npz"
+    _weights_of_format(old, "ppacap.heading-mlp/1")
+    with pytest.raises(PpacapError, match=r"format ppacap.heading-mlp/1, this ppacap reads ppacap.heading-mlp/2 .*retrain"):
+        HeadingModel.load(old)
+
+
+def test_heading_stage_refuses_old_weights_through_the_cli(tmp_path):
+    from test_cli import assert_clean_error, run
+
+    from ppacap.artifacts.container import RecordingWriter
+    from ppacap.messages.ppacap import Detection
+
+    old = tmp_path / "old.npz"
+    _weights_of_format(old, "ppacap.heading-mlp/1")
+    box = BoundingBox(x_min_px=100, y_min_px=50, x_max_px=160, y_max_px=250)
+    with RecordingWriter(tmp_path / "det.mcap") as writer:
+        writer.write(topics.DETECTION, Detection(stamp_ns=1, frame_id="camera", bbox=box, score=1.0, keypoints=[Keypoint2D()] * 17))
+    with RecordingWriter(tmp_path / "loc.mcap") as writer:
+        writer.write(topics.ACTOR_OBSERVATION, _observation(1, 1.0, 2.0))
+    out = tmp_path / "head.mcap"
+    result = run("heading", str(EXAMPLE), str(tmp_path / "det.mcap"), str(tmp_path / "loc.mcap"), "--model", str(old), "-o", str(out))
+    assert_clean_error(result, "heading-mlp/1")
+    assert not out.exists()
+
+
+IMAGE = (640, 480)
+
+
 def test_heading_features_refuse_too_few_or_nan_keypoints():
     box = BoundingBox(x_min_px=100, y_min_px=50, x_max_px=160, y_max_px=250)
-    few = [Keypoint2D(x_px=120, y_px=100, score=1, visible=i < 3) for i in range(17)]
-    assert features(few, box) is None
+    few = [Keypoint2D(x_px=120 if i < 3 else -5.0, y_px=100, score=1, visible=True) for i in range(17)]
+    assert features(few, box, image_size=IMAGE) is None, "3 keypoints in the image"
     nan = [Keypoint2D.model_construct(x_px=math.nan, y_px=100.0, score=1.0, visible=True) for _ in range(17)]
-    assert features(nan, box) is None
+    assert features(nan, box, image_size=IMAGE) is None
     fine = [Keypoint2D(x_px=120 + i, y_px=60 + 10 * i, score=1, visible=True) for i in range(17)]
-    x = features(fine, box)
+    x = features(fine, box, image_size=IMAGE)
     assert x.shape == (51,) and np.all(np.isfinite(x))
 
 
+def test_heading_features_read_positions_not_visibility():
+    """A keypoint flagged invisible (occluded, low confidence) enters with its position; one outside the image does not."""
+    box = BoundingBox(x_min_px=100, y_min_px=50, x_max_px=160, y_max_px=250)
+    seen = [Keypoint2D(x_px=110 + 2 * i, y_px=60 + 10 * i, score=1, visible=True) for i in range(17)]
+    hidden = [k.model_copy(update={"visible": False, "score": 0.0}) for k in seen]
+    assert np.array_equal(features(hidden, box, image_size=IMAGE), features(seen, box, image_size=IMAGE))
+    x = features(seen, box, image_size=IMAGE)
+    assert np.all(x[34:] == 1.0) and x[0] == pytest.approx((110 - 130) / 200) and x[1] == pytest.approx((60 - 150) / 200)
+    cut = features(seen, box, image_size=(640, 200))
+    outside = [i for i, k in enumerate(seen) if k.y_px >= 200]
+    assert outside and np.all(cut[34 + np.array(outside)] == 0.0) and np.all(cut[2 * outside[0] : 2 * outside[0] + 2] == 0.0)
+    assert np.all(cut[34 : 34 + outside[0]] == 1.0)
+
+
+def _heading_errors_deg(examples) -> np.ndarray:
+    return np.degrees(
+        np.abs([wrap(a - b) for a, b in zip(HeadingModel.load().relative_heading(examples.features()), examples.heading_rad, strict=True)])
+    )
+
+
 def test_shipped_heading_model_on_fresh_simulated_keypoints(body):
-    x, y = generate_examples(TrainHeadingParams(samples=1500, shapes=1, poses_per_shape=8, seed=123))
-    error = np.degrees(np.abs([wrap(a - b) for a, b in zip(HeadingModel.load().relative_heading(x), y, strict=True)]))
-    assert error.mean() < 10.0 and np.median(error) < 8.0
+    """Held-out views (another seed) with keypoints in the image: accurate from the front, side and back alike."""
+    examples = simulate_keypoints(TrainHeadingParams(samples=1500, shapes=1, poses_per_shape=8, swap_rate=0.0, seed=123))
+    error = _heading_errors_deg(examples)
+    assert error.mean() < 8.0 and np.median(error) < 6.0
+    theta = np.degrees(np.abs(examples.heading_rad))
+    for view, chosen in {"back": theta < 45, "side": (theta >= 45) & (theta <= 135), "front": theta > 135}.items():
+        assert chosen.sum() > 100 and np.median(error[chosen]) < 8.0, view
+
+
+def test_shipped_heading_model_ignores_occlusion_and_survives_limb_swaps(body):
+    """What a real detector reports: occluded joints placed all the same (the truth's occlusion is no
+    input), and at times a forearm, lower-leg or face pair swapped left for right."""
+    examples = simulate_keypoints(TrainHeadingParams(samples=1500, shapes=1, poses_per_shape=8, swap_rate=0.0, seed=321))
+    assert examples.unoccluded.mean() < 0.85, "the views hide keypoints behind the body"
+    uv, flags = examples.uv_px.copy(), examples.placed.copy()
+    swap_left_right([uv, flags], 0.3, np.random.default_rng(0))
+    swapped = dataclasses.replace(examples, uv_px=uv, placed=flags)
+    assert not np.array_equal(swapped.uv_px, examples.uv_px)
+    clean, perturbed = _heading_errors_deg(examples), _heading_errors_deg(swapped)
+    assert np.median(perturbed) < 8.0 and perturbed.mean() < clean.mean() + 3.0
 
 
 def test_train_heading_is_seeded_and_reproducible(tmp_path, body):

@@ -249,8 +249,11 @@ class HeadingProcessor(FrameProcessor):
         if observation is None:
             return []
         detection = frame.get(topics.DETECTION, Detection)
+        calibration = frame.get(topics.CALIBRATION, CameraCalibration)
         camera_m = camera_position(frame)
-        x = features(detection.keypoints, detection.bbox) if detection is not None else None
+        x = None
+        if detection is not None and calibration is not None:
+            x = features(detection.keypoints, detection.bbox, image_size=(calibration.width, calibration.height))
         if x is None or camera_m is None:
             out = observation.model_copy(update={"yaw_source": YawSource.NONE, "yaw_rad": 0.0, "yaw_variance_rad2": 0.0})
         else:
@@ -264,11 +267,11 @@ class HeadingProcessor(FrameProcessor):
 
 HEADING = Stage(
     name="heading",
-    version=1,
+    version=2,  # 2: the MLP's flags mean "inside the image" (the calibration gives its size), not "unoccluded"
     summary="Estimate the actor's heading from its 2D keypoints with the MLP.",
     params_model=HeadingParams,
     factory=Framewise(HeadingProcessor),
-    input_topics=(topics.DETECTION, topics.ACTOR_OBSERVATION, topics.TF, topics.DRONE_STATE),
+    input_topics=(topics.DETECTION, topics.CALIBRATION, topics.ACTOR_OBSERVATION, topics.TF, topics.DRONE_STATE),
     required_topics=(topics.ACTOR_OBSERVATION,),
     output_topics={topics.ACTOR_OBSERVATION: ActorObservation.schema_name},
 )
