@@ -193,10 +193,10 @@ def test_shipped_heading_model_on_fresh_simulated_keypoints(body):
     """Held-out views (another seed) with keypoints in the image: accurate from the front, side and back alike."""
     examples = simulate_keypoints(TrainHeadingParams(samples=1500, shapes=1, poses_per_shape=8, swap_rate=0.0, seed=123))
     error = _heading_errors_deg(examples)
-    assert error.mean() < 8.0 and np.median(error) < 6.0
+    assert error.mean() < 5.5 and np.median(error) < 4.5, "the /1 weights (occlusion flags) give 7.1 and 5.5 here"
     theta = np.degrees(np.abs(examples.heading_rad))
     for view, chosen in {"back": theta < 45, "side": (theta >= 45) & (theta <= 135), "front": theta > 135}.items():
-        assert chosen.sum() > 100 and np.median(error[chosen]) < 8.0, view
+        assert chosen.sum() > 100 and np.median(error[chosen]) < 5.5, view
 
 
 def test_shipped_heading_model_ignores_occlusion_and_survives_limb_swaps(body):
@@ -209,7 +209,7 @@ def test_shipped_heading_model_ignores_occlusion_and_survives_limb_swaps(body):
     swapped = dataclasses.replace(examples, uv_px=uv, placed=flags)
     assert not np.array_equal(swapped.uv_px, examples.uv_px)
     clean, perturbed = _heading_errors_deg(examples), _heading_errors_deg(swapped)
-    assert np.median(perturbed) < 8.0 and perturbed.mean() < clean.mean() + 3.0
+    assert np.median(perturbed) < 6.0 and perturbed.mean() < clean.mean() + 3.0, "trained without swaps: 8.0 and 16.5 more"
 
 
 def test_train_heading_is_seeded_and_reproducible(tmp_path, body):
