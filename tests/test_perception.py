@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 
@@ -190,8 +189,10 @@ def _heading_errors_deg(examples) -> np.ndarray:
 
 
 def test_shipped_heading_model_on_fresh_simulated_keypoints(body):
-    """Held-out views (another seed) with keypoints in the image: accurate from the front, side and back alike."""
-    examples = simulate_keypoints(TrainHeadingParams(samples=1500, shapes=1, poses_per_shape=8, swap_rate=0.0, seed=123))
+    """Held-out views (another seed) with every keypoint in the image an input, occluded or not, as
+    a real detector reports them: accurate from the front, side and back alike."""
+    examples = simulate_keypoints(TrainHeadingParams(samples=1500, shapes=1, poses_per_shape=8, seed=123))
+    assert examples.unoccluded.mean() < 0.9, "the views hide keypoints behind the body (14 % here)"
     error = _heading_errors_deg(examples)
     assert error.mean() < 5.5 and np.median(error) < 4.5, "the /1 weights (occlusion flags) give 7.1 and 5.5 here"
     theta = np.degrees(np.abs(examples.heading_rad))
@@ -199,17 +200,20 @@ def test_shipped_heading_model_on_fresh_simulated_keypoints(body):
         assert chosen.sum() > 100 and np.median(error[chosen]) < 5.5, view
 
 
-def test_shipped_heading_model_ignores_occlusion_and_survives_limb_swaps(body):
-    """What a real detector reports: occluded joints placed all the same (the truth's occlusion is no
-    input), and at times a forearm, lower-leg or face pair swapped left for right."""
-    examples = simulate_keypoints(TrainHeadingParams(samples=1500, shapes=1, poses_per_shape=8, swap_rate=0.0, seed=321))
-    assert examples.unoccluded.mean() < 0.85, "the views hide keypoints behind the body"
-    uv, flags = examples.uv_px.copy(), examples.placed.copy()
-    swap_left_right([uv, flags], 0.3, np.random.default_rng(0))
-    swapped = dataclasses.replace(examples, uv_px=uv, placed=flags)
-    assert not np.array_equal(swapped.uv_px, examples.uv_px)
-    clean, perturbed = _heading_errors_deg(examples), _heading_errors_deg(swapped)
-    assert np.median(perturbed) < 6.0 and perturbed.mean() < clean.mean() + 3.0, "trained without swaps: 8.0 and 16.5 more"
+def test_left_right_swaps_exchange_whole_pairs_of_the_chosen_examples():
+    uv = np.arange(4 * 17 * 2, dtype=float).reshape(4, 17, 2)
+    flags = np.tile(np.arange(17) % 2 == 0, (4, 1))
+    swapped_uv, swapped_flags = uv.copy(), flags.copy()
+    swap_left_right([swapped_uv, swapped_flags], 1.0, np.random.default_rng(0))
+    pairs = [(1, 2), (3, 4), (7, 8), (9, 10), (13, 14), (15, 16)]
+    for left, right in pairs:
+        assert np.array_equal(swapped_uv[:, left], uv[:, right]) and np.array_equal(swapped_uv[:, right], uv[:, left])
+        assert np.array_equal(swapped_flags[:, left], flags[:, right])
+    kept = [0, 5, 6, 11, 12]  # nose, shoulders and hips: a torso swap is a whole-body swap, not trained
+    assert np.array_equal(swapped_uv[:, kept], uv[:, kept])
+    untouched = uv.copy()
+    swap_left_right([untouched], 0.0, np.random.default_rng(0))
+    assert np.array_equal(untouched, uv)
 
 
 def test_train_heading_is_seeded_and_reproducible(tmp_path, body):

@@ -157,7 +157,7 @@ STAGE_KEYS = {
     "drone-path": "113c3322825ab0d9f8e1e41039f033f847e0dd0d7678bd3712a3c5f24291ccc1",
     "detect": "e5487803d8ce6fa0f9359a09dd93c9aa2f4c16a1d3293aa5bbbc48b404b76af9",
     "localize": "a4d202a038b3fab2373c50ffa6b52e63bfc969ca6e7f8b1b47e1ca1cd0c87693",
-    "heading": "0bdc2e1269959fa84d8e6aa1b3bbbe931d82652adde7f48869f225ea71bf3e77",  # version 2: flags mean "inside the image" (issue 16)
+    "heading": "f0077ea487d03f8ee3043f8a7fe128e28dcb27fa42088c690a28dfa4734d5267",  # version 2: flags mean "inside the image" (issue 16)
     "track": "39d5199b635a0a72311930f43dfe3cea18f5cb3f596e9fb7c5436ceabe913258",
     "plan": "3d8fed892a4fb0a455735ef15094a57caa39304942ac1f80bc3d02c51ee6220b",  # version 2: the enumeration bounds; box_depth_tolerance_m (ppa-observed, issue 15)
     "reconstruct": "084e479dd37e2c0d75abbc3c0c8f2c4fbfaf11958e46a5cfef9593ffe5034504",  # version 2: alignment limits from the voxel and the depth noise (issue 17)
