@@ -204,7 +204,7 @@ def test_left_right_swaps_exchange_whole_pairs_of_the_chosen_examples():
     uv = np.arange(4 * 17 * 2, dtype=float).reshape(4, 17, 2)
     flags = np.tile(np.arange(17) % 2 == 0, (4, 1))
     swapped_uv, swapped_flags = uv.copy(), flags.copy()
-    swap_left_right([swapped_uv, swapped_flags], 1.0, np.random.default_rng(0))
+    swap_left_right([swapped_uv, swapped_flags], rate=1.0, rng=np.random.default_rng(0))
     pairs = [(1, 2), (3, 4), (7, 8), (9, 10), (13, 14), (15, 16)]
     for left, right in pairs:
         assert np.array_equal(swapped_uv[:, left], uv[:, right]) and np.array_equal(swapped_uv[:, right], uv[:, left])
@@ -212,7 +212,7 @@ def test_left_right_swaps_exchange_whole_pairs_of_the_chosen_examples():
     kept = [0, 5, 6, 11, 12]  # nose, shoulders and hips: a torso swap is a whole-body swap, not trained
     assert np.array_equal(swapped_uv[:, kept], uv[:, kept])
     untouched = uv.copy()
-    swap_left_right([untouched], 0.0, np.random.default_rng(0))
+    swap_left_right([untouched], rate=0.0, rng=np.random.default_rng(0))
     assert np.array_equal(untouched, uv)
 
 

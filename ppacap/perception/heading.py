@@ -186,7 +186,7 @@ class SimulatedKeypoints:
         return feature_array(self.uv_px, self.placed, self.boxes_px)
 
 
-def swap_left_right(arrays: list[np.ndarray], rate: float, rng: np.random.Generator) -> None:
+def swap_left_right(arrays: list[np.ndarray], *, rate: float, rng: np.random.Generator) -> None:
     """Swap, in place, left and right of each ``SWAP_GROUPS`` group in a ``rate`` of the examples (axis 0; keypoints on axis 1)."""
     for pairs in SWAP_GROUPS.values():
         chosen = rng.random(len(arrays[0])) < rate
@@ -266,7 +266,7 @@ def simulate_keypoints(params: TrainHeadingParams, *, on_progress: ProgressCallb
             kept = rng.random((n, 17)) >= rng.uniform(0.0, params.max_dropout, n)[:, None]
             flags = in_front & placed(uv, (spec.width_px, spec.height_px)) & kept
             unoccluded = in_front & (hits >= reach - OCCLUSION_MARGIN_M)
-            swap_left_right([uv, flags, unoccluded], params.swap_rate, rng)
+            swap_left_right([uv, flags, unoccluded], rate=params.swap_rate, rng=rng)
             usable = gives_heading(flags) & (boxes[:, 3] > boxes[:, 1])
             parts.append((uv[usable], flags[usable], unoccluded[usable], boxes[usable], targets[usable]))
         report_progress(on_progress, shape_index + 1, params.shapes, "body shapes", phase="generating examples")
