@@ -43,7 +43,9 @@ class Keypoint2D(Struct):
     x_px: float = Field(0.0, description="Column in pixels")
     y_px: float = Field(0.0, description="Row in pixels")
     score: float = Field(0.0, ge=0.0, le=1.0, description="Confidence; 0 when not detected")
-    visible: bool = Field(False, description="Detected and not occluded")
+    visible: bool = Field(
+        False, description="Detected (truth: and not hidden by the body; pose: its visibility, which occlusion hardly lowers, is high)"
+    )
 
 
 class Detection(Message):
