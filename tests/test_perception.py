@@ -14,9 +14,10 @@ from conftest import EXAMPLE
 from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader
 from ppacap.errors import PpacapError
-from ppacap.geometry.transforms import camera_pose, transform_from_pose, yaw_from_matrix
+from ppacap.geometry.transforms import Transform, camera_pose, transform_from_pose, yaw_from_matrix
 from ppacap.geometry.transforms import wrap_angle as wrap
-from ppacap.messages.ppacap import ActorObservation, BoundingBox, Keypoint2D, TrackStatus, YawSource
+from ppacap.messages.foxglove import CameraCalibration, FrameTransforms
+from ppacap.messages.ppacap import ActorObservation, BoundingBox, Detection, Keypoint2D, TrackStatus, YawSource
 from ppacap.perception.heading import (
     HeadingModel,
     TrainHeadingParams,
@@ -26,9 +27,10 @@ from ppacap.perception.heading import (
     swap_left_right,
     train_heading,
 )
-from ppacap.perception.localize import ground_point, localize_box
+from ppacap.perception.localize import BoxEdge, ground_point, localize_box
 from ppacap.perception.track import Tracker, TrackParams
 from ppacap.pipeline.cache import CacheStore
+from ppacap.pipeline.frames import Frame, frame_processor
 from ppacap.pipeline.runner import run_stage
 from ppacap.stages.perception import DETECT, HEADING, LOCALIZE, TRACK, DetectParams, HeadingParams, LocalizeParams
 
@@ -71,6 +73,35 @@ def test_localize_box_places_the_foot_point_and_grows_uncertain_with_range():
         )
         is None
     )
+
+
+def test_a_box_with_its_feet_out_of_view_is_localized_from_the_head():
+    """The drone close above the actor: the feet fall below the image, so the box ends at its
+    bottom edge; localizing that edge as the feet would put the actor too far away."""
+    pose = camera_pose(np.array([3.0, 0.0, 3.9]), np.array([0.0, 0.0, 1.7]))
+    camera = np.linalg.inv(pose) @ np.array([0.0, 0.0, 1.7, 1.0])
+    u, v = K[:2, :2] @ (camera[:2] / camera[2]) + K[:2, 2]
+    assert 0 < v < 480
+    box = BoundingBox(x_min_px=u - 30, y_min_px=v, x_max_px=u + 30, y_max_px=480.0)
+    common = {"pixel_sigma_px": 2.0, "depth_offset_m": 0.0, "floor_sigma_m": 0.05}
+    feet = localize_box(box, K, pose, **common)
+    head = localize_box(box, K, pose, **common, edge=BoxEdge.HEAD, head_height_m=1.7, head_sigma_m=0.15)
+    assert feet is not None and head is not None
+    np.testing.assert_allclose(head[0], [0.0, 0.0], atol=1e-9)
+    assert np.linalg.norm(feet[0]) > 1.0, "the image's edge read as the feet puts the actor more than a metre off"
+    assert head[1][0, 0] > feet[1][0, 0], "the head's height is uncertain, so is where it puts the actor"
+
+    calibration = CameraCalibration(width=640, height=480, K=K.ravel().tolist(), P=[0.0] * 12, R=[0.0] * 9, D=[])
+    detection = Detection(stamp_ns=1, frame_id="camera", bbox=box, score=1.0, keypoints=[Keypoint2D()] * 17, backend="truth")
+    tf = FrameTransforms(
+        transforms=[Transform(pose, dst="world", src="drone").to_message(1), Transform(np.eye(4), dst="drone", src="camera").to_message(1)]
+    )
+    frame = Frame(1, {topics.DETECTION: detection, topics.CALIBRATION: calibration, topics.TF: tf})
+    localize = frame_processor(LOCALIZE, LocalizeParams())
+    (observation,) = [e.message for e in localize.on_frame(frame)]
+    np.testing.assert_allclose([observation.x_m, observation.y_m], [-0.1, 0.0], atol=1e-6)  # 10 cm beyond, away from the camera
+    frame.messages[topics.DETECTION] = detection.model_copy(update={"bbox": box.model_copy(update={"y_min_px": 0.0})})
+    assert localize.on_frame(frame) == [], "cut at both ends: no observation"
 
 
 def test_tracker_crosses_plus_minus_pi_without_a_jump():

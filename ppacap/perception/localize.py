@@ -3,10 +3,13 @@
 The midpoint of the box's bottom edge is where the actor stands in the image; its ray through
 the pinhole model and the camera pose meets the ground z = 0 at the actor's feet. The box's
 bottom is the near side of the body, so the point is pushed ``depth_offset_m`` further along the
-ray's horizontal direction to land at the body's centre.
+ray's horizontal direction to land at the body's centre. A box whose feet are out of view (it
+ends at the image's bottom edge) is localized from its top edge at the actor's head height instead.
 """
 
 from __future__ import annotations
+
+from enum import Enum
 
 import numpy as np
 
@@ -27,6 +30,15 @@ def ground_point(
     return (eye + t * ray)[:2]
 
 
+class BoxEdge(str, Enum):
+    """Which edge of the detection box localizes the actor."""
+
+    FEET = "feet"
+    """The bottom edge's midpoint, on the ground (the paper's)."""
+    HEAD = "head"
+    """The top edge's midpoint, at the actor's head height: for a box whose feet are out of view."""
+
+
 def localize_box(
     box: BoundingBox,
     intrinsics: np.ndarray,
@@ -35,27 +47,44 @@ def localize_box(
     pixel_sigma_px: float,
     depth_offset_m: float,
     floor_sigma_m: float,
+    edge: BoxEdge = BoxEdge.FEET,
+    head_height_m: float = 1.7,
+    head_sigma_m: float = 0.15,
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """The actor's ground position (2,) and its covariance (2, 2), or None if the box's foot
-    point does not meet the ground.
+    """The actor's ground position (2,) and its covariance (2, 2), or None if the edge's point
+    does not meet its plane (the ground for the feet, z = ``head_height_m`` for the head).
 
-    The covariance carries the pixel uncertainty of the foot point through the ray-ground
-    intersection (its Jacobian, by central differences; it grows with range), plus an
-    isotropic ``floor_sigma_m`` for where the feet are relative to the body's centre.
+    The covariance carries the pixel uncertainty of that point through the ray-plane
+    intersection (its Jacobian, by central differences; it grows with range), for the head also
+    the uncertainty of the actor's height (``head_sigma_m``), plus an isotropic
+    ``floor_sigma_m`` for where the feet are relative to the body's centre.
     """
-    foot = np.array([0.5 * (box.x_min_px + box.x_max_px), box.y_max_px])
-    centre = ground_point(foot, intrinsics, world_from_camera)
+    centre_x = 0.5 * (box.x_min_px + box.x_max_px)
+    pixel, plane_z = (
+        (np.array([centre_x, box.y_max_px]), 0.0) if edge is BoxEdge.FEET else (np.array([centre_x, box.y_min_px]), head_height_m)
+    )
+
+    def meet(uv: np.ndarray, z: float = plane_z) -> np.ndarray | None:
+        return ground_point(uv, intrinsics, world_from_camera, ground_z_m=z)
+
+    centre = meet(pixel)
     if centre is None:
         return None
     jacobian = np.zeros((2, 2))
     for axis in range(2):
         step = np.zeros(2)
         step[axis] = 0.5
-        high, low = ground_point(foot + step, intrinsics, world_from_camera), ground_point(foot - step, intrinsics, world_from_camera)
+        high, low = meet(pixel + step), meet(pixel - step)
         if high is None or low is None:
             return None
         jacobian[:, axis] = high - low
     covariance = pixel_sigma_px**2 * jacobian @ jacobian.T + floor_sigma_m**2 * np.eye(2)
+    if edge is BoxEdge.HEAD:
+        high, low = meet(pixel, plane_z + 0.05), meet(pixel, plane_z - 0.05)
+        if high is None or low is None:
+            return None
+        per_m = (high - low) / 0.1
+        covariance += head_sigma_m**2 * np.outer(per_m, per_m)
     horizontal = centre - world_from_camera[:2, 3]
     distance = np.linalg.norm(horizontal)
     if distance > 0:

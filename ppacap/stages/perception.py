@@ -23,7 +23,7 @@ from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, Bou
 from ppacap.perception.blazepose import BlazePose, shipped_model_paths
 from ppacap.perception.detect import KeypointNoise, box_from_mask, detection_annotations, truth_keypoints
 from ppacap.perception.heading import HeadingModel, bearing, features, shipped_model_path
-from ppacap.perception.localize import localize_box
+from ppacap.perception.localize import BoxEdge, localize_box
 from ppacap.perception.track import Tracker, TrackParams
 from ppacap.perception.yolo import YoloPose, choose
 from ppacap.pipeline.cache import file_digest
@@ -237,10 +237,18 @@ DETECT = Stage(
 )
 
 
+CUT_PX = 1.0
+"""A detection box reaching this close to the image's bottom edge has its feet cut off: its bottom
+edge is the image's, not the ground contact, and would put the actor farther away than it is; it
+is localized from its top edge (the head) instead."""
+
+
 class LocalizeParams(Params):
     pixel_sigma_px: float = Field(2.0, gt=0.0, description="Std. dev. of the box's bottom-edge midpoint, pixels")
     depth_offset_m: float = Field(0.1, ge=0.0, description="The body's centre lies this far beyond the box's foot point")
     floor_sigma_m: float = Field(0.1, ge=0.0, description="Std. dev. of where the feet are relative to the body's centre")
+    head_height_m: float = Field(1.7, gt=0.3, le=2.5, description="A box with its feet out of view: the height of its top edge")
+    head_sigma_m: float = Field(0.15, ge=0.0, description="A box with its feet out of view: std. dev. of that height")
 
 
 class LocalizeProcessor(FrameProcessor):
@@ -253,9 +261,14 @@ class LocalizeProcessor(FrameProcessor):
         pose = world_from_camera(frame)
         if detection is None or camera is None or pose is None:
             return []
+        box = detection.bbox
+        edge = BoxEdge.HEAD if box.y_max_px >= camera[1].height - CUT_PX else BoxEdge.FEET
+        if edge is BoxEdge.HEAD and box.y_min_px <= CUT_PX:
+            return []  # cut at the top and the bottom: neither edge says where the actor is
         found = localize_box(
-            detection.bbox, camera[0], pose,
+            box, camera[0], pose,
             pixel_sigma_px=self.params.pixel_sigma_px, depth_offset_m=self.params.depth_offset_m, floor_sigma_m=self.params.floor_sigma_m,
+            edge=edge, head_height_m=self.params.head_height_m, head_sigma_m=self.params.head_sigma_m,
         )  # fmt: skip
         if found is None:
             return []
@@ -268,8 +281,8 @@ class LocalizeProcessor(FrameProcessor):
 
 LOCALIZE = Stage(
     name="localize",
-    version=1,
-    summary="Place the actor on the ground plane from its detection box and the camera pose.",
+    version=2,
+    summary="Place the actor on the ground plane from its detection box and the camera pose (its head when its feet are out of view).",
     params_model=LocalizeParams,
     factory=Framewise(LocalizeProcessor),
     input_topics=(topics.DETECTION, topics.CALIBRATION, topics.TF, topics.DRONE_STATE),
