@@ -156,7 +156,7 @@ STAGE_KEYS = {
     "trim": "6e03fef265f77fd197c4755263e40bfd9e4c4107335e2eb2148ab59958c4d2e4",  # version 2: copies what it does not decode (issue 19); compression, depth (issue 17)
     "drone-path": "113c3322825ab0d9f8e1e41039f033f847e0dd0d7678bd3712a3c5f24291ccc1",
     "detect": "4db6fe2b82cfe8563b426a70816fbd1c2fcb1a06944401bcbdfe1de758a40dc5",  # pose_detection_score, pose_presence (the pose backend, issue 16)
-    "localize": "eb379c1f47817a104152da3505038c6a2d762ec49a77d9748a8d52a73cd9d159",
+    "localize": "c8fa476d5ec3a5d9587a58ca8961a9d711b425aa5d55fc6d047e6fe8466e42e5",
     "heading": "f0077ea487d03f8ee3043f8a7fe128e28dcb27fa42088c690a28dfa4734d5267",  # version 2: flags mean "inside the image" (issue 16)
     "track": "39d5199b635a0a72311930f43dfe3cea18f5cb3f596e9fb7c5436ceabe913258",
     "plan": "3d8fed892a4fb0a455735ef15094a57caa39304942ac1f80bc3d02c51ee6220b",  # version 2: the enumeration bounds; box_depth_tolerance_m (ppa-observed, issue 15)
