@@ -48,6 +48,8 @@ def test_the_loop_keeps_the_actor_in_view_and_outside_the_safety_radius(live_fli
         distances.append(np.linalg.norm(camera - np.array([actor[0], actor[1], 0.0])))
         flying += messages[topics.LOOP_STEP].action == "fly"
     assert min(distances) >= params.safety.safe_radius_m, "R_safe is never violated (against the true actor)"
+    assert summary.min_range_m == pytest.approx(min(distances), abs=0.05), "the summary's closest approach is the one R_safe bounds"
+    assert summary.min_distance_m < summary.min_range_m, "the horizontal one is shorter: the camera flies above the actor"
     assert flying >= 0.95 * len(by_time)
     assert len(by_time) == summary.frames
 

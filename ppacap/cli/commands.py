@@ -365,7 +365,10 @@ def fly(**values: Any) -> None:
         f"({summary.realtime_factor:.1f}x real time) after {summary.startup_s:.1f} s of start-up"
     )
     if not math.isnan(summary.actor_in_view):
-        line += f"; actor in view in {summary.actor_in_view:.0%} of frames, closest approach {summary.min_distance_m:.2f} m"
+        line += (
+            f"; actor in view in {summary.actor_in_view:.0%} of frames, closest approach {summary.min_range_m:.2f} m "
+            f"(R_safe {params.safety.safe_radius_m:g} m; {summary.min_distance_m:.2f} m on the ground)"
+        )
     typer.echo(line)
     if params.plan.planner.value != "follow":
         typer.echo(

@@ -67,6 +67,8 @@ class FlightSummary:
     """The signal that ended the flight early (SIGINT, SIGTERM), or empty."""
     startup_s: float = 0.0
     """From the start (``run_flight``'s ``started_s``, else its call) to the first frame's wait: not in ``wall_s``."""
+    min_range_m: float = math.nan
+    """Closest approach of the camera to the true actor's ground point, the distance R_safe bounds (NaN without ground truth)."""
 
     @property
     def realtime_factor(self) -> float:
@@ -280,7 +282,7 @@ def _fly(
     recorder.submit(writer.write, topics.LOG, _log(0, f"flight: {params.model_dump_json()}"))
     latencies: list[float] = []
     frames = in_view = 0
-    min_distance = math.inf
+    min_distance = min_range = math.inf
     last_stamp_ns = 0
     wall_start = last_arrival = time.perf_counter()
     look_at: np.ndarray | None = None
@@ -353,6 +355,8 @@ def _fly(
             in_view += capture.actor_fraction >= 0.01
         if capture.actor_xy_m is not None:
             min_distance = min(min_distance, float(np.hypot(*(drone.position_m[:2] - capture.actor_xy_m))))
+            actor_ground_m = np.array([*capture.actor_xy_m, 0.0])
+            min_range = min(min_range, float(np.linalg.norm(drone.world_from_camera()[:3, 3] - actor_ground_m)))
         report_progress(on_progress, frames, total, "frames")
     stopped_by = stop.signal_name
     if stopped_by:
@@ -372,7 +376,7 @@ def _fly(
     return FlightSummary(
         path=out, frames=frames, flight_s=last_stamp_ns / 1e9, wall_s=time.perf_counter() - wall_start,
         actor_in_view=in_view / frames if ground_truth else math.nan, min_distance_m=min_distance if ground_truth else math.nan,
-        latency_p50_ms=p50, latency_p99_ms=p99, stopped_by=stopped_by,
+        latency_p50_ms=p50, latency_p99_ms=p99, stopped_by=stopped_by, min_range_m=min_range if ground_truth else math.nan,
     )  # fmt: skip
 
 
