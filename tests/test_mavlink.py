@@ -16,6 +16,7 @@ from ppacap.backends.mavlink import ned
 from ppacap.backends.mavlink.emulator import Autopilot, VehicleEmulator
 from ppacap.backends.mavlink.link import Engage, LinkState, MavlinkDrone, load_signing_key, mavutil_module
 from ppacap.errors import PpacapError
+from ppacap.messages.images import decode_mask
 
 KEY = bytes(range(32))
 
@@ -218,23 +219,34 @@ def test_fly_over_mavlink_follows_the_actor_and_rides_out_a_dropped_link(tmp_pat
         dropper.start()
         summary = run_flight(params, tmp_path / "flight.mcap", camera=camera)
         dropper.join()
-    assert summary.frames == camera.frame_count and summary.actor_in_view >= 0.9
+    assert summary.frames == camera.frame_count
     assert summary.min_distance_m >= params.safety.safe_radius_m - 0.3
     reader = ArtifactReader(tmp_path / "flight.mcap")
-    steps, logs, sources = [], [], set()
-    for raw in reader.messages([topics.LOOP_STEP, topics.LOG, topics.DRONE_STATE]):
+    steps, logs, sources, in_view = [], [], set(), {}
+    for raw in reader.messages([topics.LOOP_STEP, topics.LOG, topics.DRONE_STATE, topics.MASK]):
         message = raw.decode()
         if raw.topic == topics.LOOP_STEP:
-            steps.append(message.action)
+            steps.append((raw.log_time_ns, message.action))
         elif raw.topic == topics.LOG:
             logs.append(message.message)
+        elif raw.topic == topics.MASK:
+            in_view[raw.log_time_ns] = decode_mask(message).mean() >= 0.01
         else:
             sources.add(message.source.name)
     assert not reader.report.truncated and sources == {"MAVLINK"}
+    # While the link is down (2 s of the 8) the vehicle holds and the actor walks on, out of view
+    # for a while after the link is back (the longer the more the machine is loaded): the loop
+    # keeps the actor in view before the drop and has it back in view by the flight's last second.
+    actions = [action for _, action in steps]
+    first_silent, last_silent = actions.index("silent"), len(actions) - 1 - actions[::-1].index("silent")
+    before = [in_view[stamp_ns] for stamp_ns, action in steps[:first_silent] if action == "fly"]
+    assert len(before) >= 15 and all(before), "the actor in view while the loop flies, before the drop"
+    assert all(in_view[stamp_ns] for stamp_ns, _ in steps[-15:]), "the actor back in view after the link came back"
     text = " | ".join(logs)
     assert "vehicle in GUIDED: commanding" in text and "heartbeat lost" in text and "link back, vehicle in GUIDED" in text
-    first_silent, last_silent = steps.index("silent"), len(steps) - 1 - steps[::-1].index("silent")
-    assert "fly" in steps[:first_silent] and steps[last_silent + 1 :].count("fly") >= 15, "flying did not resume after the link came back"
+    assert "fly" in actions[:first_silent] and actions[last_silent + 1 :].count("fly") >= 15, (
+        "flying did not resume after the link came back"
+    )
 
 
 def test_fly_command_errors_are_one_clean_line(tmp_path):
