@@ -74,9 +74,9 @@ def _cpu_s(pid: int) -> float:
 
 
 def first_frame_s(out: Path) -> dict[str, float]:
-    """Seconds from starting a 1 s simulated flight to its first frame's progress line, and the
+    """Seconds from starting a 3 s simulated flight to its first frame's progress line, and the
     start-up parts the command reports (``fly_startup_<part>_s``)."""
-    command = [sys.executable, "-m", "ppacap", "fly", "--duration", "1", "-o", str(out)]
+    command = [sys.executable, "-m", "ppacap", "fly", "--duration", "3", "-o", str(out)]
     start = time.perf_counter()
     with subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=_environment()) as process:
         assert process.stderr is not None
