@@ -8,11 +8,10 @@ its recorder thread. The baseline is raw depth (foxglove.RawImage 16UC1) without
 compression, what ``ppacap fly`` wrote before depth was PNG-encoded; JPEG encoding alone is the
 part no depth codec or container can avoid.
 
-The depth is the simulator's D435 stereo noise (``StereoDepthNoise``, i.i.d. per pixel, sigma
-growing with z^2) over a ground plane from 2.5 to 11 m and a person at 4 m, with the sky (no
-reading) above the horizon: 56% of the pixels hold a reading, as in ``ppacap fly``'s frames.
-``depth_noise_entropy_bound`` is the size no lossless codec can beat on such frames: the entropy
-of that noise at 1 mm resolution.
+The depth is the simulator's D435 stereo noise (``StereoDepthNoise``: correlated between
+neighbouring pixels, sigma growing with z^2, 1/32 px disparity steps) over a ground plane from
+2.5 to 11 m and a person at 4 m, with the sky (no reading) above the horizon: 56% of the pixels
+hold a reading, as in ``ppacap fly``'s frames.
 
     python benchmarks/artifact_io.py [--frames 60] [--repeats 5]
 """
@@ -126,7 +125,7 @@ def depth_codec_figures(frames, repeats: int) -> list[tuple[str, float, str]]:
             for name, filter_flag in PNG_FILTERS.items():
                 flags = [cv2.IMWRITE_PNG_COMPRESSION, level, cv2.IMWRITE_PNG_STRATEGY, strategy_flag, cv2.IMWRITE_PNG_FILTER, filter_flag]
                 encoders[f"png_l{level}_{strategy}_{name}"] = functools.partial(opencv_png, flags=flags)
-    encoders["png_ppacap_zlibng_l1_rle_none"] = png_16bit
+    encoders["png_ppacap_zlibng_l2_sub"] = png_16bit
     for level in (1, 3):
         encoders[f"zstd{level}_raw_bytes"] = functools.partial(zstd_raw, compressor=zstandard.ZstdCompressor(level=level))
     figures = []
@@ -137,20 +136,7 @@ def depth_codec_figures(frames, repeats: int) -> list[tuple[str, float, str]]:
             (f"artifact_io.depth.{name}.kb_per_frame", runs[0][1] / 1e3, "kB"),
         ]
     figures.append(("artifact_io.depth.raw.kb_per_frame", millimetres[0].nbytes / 1e3, "kB"))
-    figures.append(("artifact_io.depth.noise_entropy_bound.kb_per_frame", noise_entropy_bits(frames) / 8 / 1e3, "kB"))
     return figures
-
-
-def noise_entropy_bits(frames) -> float:
-    """Bits per frame of the depth noise alone at 1 mm resolution (Gaussian: log2(sigma_mm sqrt(2 pi e)))."""
-    if SPEC.noise is None:
-        return 0.0
-    totals = []
-    for _, depth_m in frames:
-        z = depth_m[depth_m > 0]
-        sigma_mm = np.maximum(SPEC.noise.sigma_m(z, SPEC.focal_px) * 1000, 1 / np.sqrt(2 * np.pi * np.e))  # at least 0 bits
-        totals.append(float(np.log2(sigma_mm * np.sqrt(2 * np.pi * np.e)).sum()))
-    return float(np.median(totals))
 
 
 def main() -> None:

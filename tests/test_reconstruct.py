@@ -95,9 +95,10 @@ def test_colored_icp_undoes_a_pose_error(example_frames):
         assert math.degrees(math.acos(min(1.0, (np.trace(residual[:3, :3]) - 1) / 2))) < 0.5
 
 
-def test_the_alignment_limits_pass_a_correct_alignment_and_reject_one_10_cm_off(example_frames):
-    """At the example's 424x240 stereo noise (about 3 cm between two frames' points at 4 m) the
-    registration of consecutive frames passes; held 10 cm off sideways it matches too few points."""
+def test_the_alignment_limits_pass_a_correct_alignment_and_reject_one_30_cm_off(example_frames):
+    """At the example's 424x240 stereo noise (about 12 cm between two frames' filtered points at
+    4 m: the noise is correlated, so the 5 x 5 depth mean leaves 81 % of it) the registration of
+    consecutive frames passes; held 30 cm off sideways it matches too few points."""
     from ppacap.geometry.o3d import open3d
     from ppacap.reconstruction.fusion import Rejection, rejection
 
@@ -107,12 +108,12 @@ def test_the_alignment_limits_pass_a_correct_alignment_and_reject_one_10_cm_off(
     source, target = o3d_cloud(a.points_m, a.colors), o3d_cloud(b.points_m, b.colors)
     correction, fitness, rmse_m, voxel_m = _align(source, target, params)
     noise_m = math.hypot(a.noise_m, b.noise_m)
-    assert 0.02 < noise_m < 0.04
+    assert 0.08 < noise_m < 0.15
     assert rejection(fitness, rmse_m, voxel_m=voxel_m, noise_m=noise_m, params=params) is None
     registration = open3d().pipelines.registration
     for axis in (0, 1):
         off = correction.copy()
-        off[axis, 3] += 0.10
+        off[axis, 3] += 0.30
         held = registration.evaluate_registration(source.voxel_down_sample(voxel_m), target.voxel_down_sample(voxel_m), 2 * voxel_m, off)
         found = rejection(held.fitness, held.inlier_rmse, voxel_m=voxel_m, noise_m=noise_m, params=params)
         assert found is Rejection.LOW_FITNESS, (axis, held.fitness)

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ppacap.live.safety import Action, SafetyParams, Verdict, check_setpoint, failsafe
+from ppacap.live.safety import Action, ActorKeepOut, SafetyParams, Verdict, check_setpoint, failsafe, safe_hold
 from ppacap.messages.ppacap import TrackStatus
 
 PARAMS = SafetyParams(
@@ -24,11 +24,19 @@ coordinate = st.floats(-15, 15)
 point = st.tuples(coordinate, coordinate, st.floats(-2, 9)).map(np.array)
 
 
+velocity = st.tuples(st.floats(-2, 2), st.floats(-2, 2)).map(lambda v: np.array([v[0], v[1], 0.0]))
+
+
 @settings(max_examples=300, deadline=None)
-@given(current=point, target=point, previous=point, actor=st.tuples(st.floats(-9, 9), st.floats(-7, 7)), dt=st.floats(0.0, 1.0))
-def test_a_passed_setpoint_keeps_every_limit(current, target, previous, actor, dt):
+@given(
+    current=point, target=point, previous=point, actor=st.tuples(st.floats(-9, 9), st.floats(-7, 7)), dt=st.floats(0.0, 1.0),
+    actor_velocity=velocity | st.none(),
+)  # fmt: skip
+def test_a_passed_setpoint_keeps_every_limit(current, target, previous, actor, dt, actor_velocity):
     actor_m = np.array([actor[0], actor[1], 0.0])
-    result = check_setpoint(target, current_m=current, previous_m=previous, actor_ground_m=actor_m, dt_s=dt, params=PARAMS)
+    result = check_setpoint(
+        target, current_m=current, previous_m=previous, actor_ground_m=actor_m, dt_s=dt, params=PARAMS, actor_velocity_mps=actor_velocity
+    )
     q = result.setpoint_m
     assert np.all(np.isfinite(q))
     if result.verdict is Verdict.HOLD:
@@ -37,9 +45,27 @@ def test_a_passed_setpoint_keeps_every_limit(current, target, previous, actor, d
     assert np.linalg.norm(q - current) <= PARAMS.max_step_m + 1e-9
     assert np.linalg.norm(q - previous) <= PARAMS.max_speed_mps * dt + 1e-9
     assert -8 - 1e-9 <= q[0] <= 8 + 1e-9 and -8 - 1e-9 <= q[1] <= 8 + 1e-9 and 1 - 1e-9 <= q[2] <= 6 + 1e-9
-    start, end = np.linalg.norm(current - actor_m), np.linalg.norm(q - actor_m)
-    assert end >= min(PARAMS.safe_radius_m, start) - 1e-9, "never into the safety radius, never deeper"
+    keep_out = ActorKeepOut.of(actor_m, velocity_mps=actor_velocity, params=PARAMS)
+    start, end = keep_out.distance_m(current), keep_out.distance_m(q)
+    assert end >= min(PARAMS.safe_radius_m, start) - 1e-9, "never into the actor's keep-out, never deeper"
+    walked = [actor_m + t * (keep_out.end_m - actor_m) for t in np.linspace(0.0, 1.0, 11)]
+    assert min(np.linalg.norm(q - a) for a in walked) >= min(PARAMS.safe_radius_m, start) - 1e-9, "clear of the walk ahead too"
     assert (result.verdict is Verdict.PASS) == (not result.reasons)
+
+
+def test_the_drone_gives_way_before_a_walking_actor_reaches_it():
+    """A hovering camera 1 m outside the radius of an actor walking at it at 1.5 m/s is sent away
+    now (the walk over the 1 s lookahead comes within 3 m), not once the actor is inside."""
+    actor, hover = np.zeros(3), np.array([4.0, 0.0, 0.0]) + np.array([0.0, 0.0, 1.0])
+    towards = np.array([1.5, 0.0, 0.0])
+    standing = check_setpoint(hover, current_m=hover, actor_ground_m=actor, dt_s=0.1, params=PARAMS)
+    assert standing.verdict is Verdict.PASS
+    walking = check_setpoint(hover, current_m=hover, actor_ground_m=actor, dt_s=0.1, params=PARAMS, actor_velocity_mps=towards)
+    assert walking.verdict is not Verdict.HOLD and walking.setpoint_m[0] > hover[0], walking.reasons
+    away = check_setpoint(hover, current_m=hover, actor_ground_m=actor, dt_s=0.1, params=PARAMS, actor_velocity_mps=-towards)
+    assert away.verdict is Verdict.PASS, "an actor walking away leaves the camera where it is"
+    assert safe_hold(hover, actor_ground_m=actor, params=PARAMS)[0] == pytest.approx(hover[0])
+    assert safe_hold(hover, actor_ground_m=actor, params=PARAMS, actor_velocity_mps=towards)[0] > hover[0]
 
 
 def test_safe_setpoints_pass_and_unsafe_ones_are_clamped_with_reasons():

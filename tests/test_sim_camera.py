@@ -63,29 +63,63 @@ def test_stereo_noise_grows_with_the_square_of_range():
     rng = np.random.default_rng(0)
     sigmas = []
     for depth in (1.0, 2.0, 4.0):
-        samples = noise.sample(np.full(20000, depth), SPEC.focal_px, rng)
+        samples = noise.sample(np.full((200, 300), depth), SPEC.focal_px, rng)
         sigmas.append(samples.std())
     assert sigmas[1] / sigmas[0] == pytest.approx(4.0, rel=0.05)
     assert sigmas[2] / sigmas[1] == pytest.approx(4.0, rel=0.05)
     assert sigmas[0] == pytest.approx(0.08 / (SPEC.focal_px * 0.05), rel=0.05)
 
 
-def test_stereo_noise_drops_out_of_range_and_random_pixels():
+def test_stereo_noise_is_correlated_like_a_matching_window_and_steps_in_disparity():
+    """Neighbours' errors correlate as the Gaussian kernel says (exp(-1/(4 s^2)) one pixel apart),
+    far pixels' do not, and every reading is f b over a whole number of 1/32 px disparity steps."""
+    noise = StereoDepthNoise(dropout=0.0)
+    depth = noise.sample(np.full((300, 400), 3.0), SPEC.focal_px, np.random.default_rng(2))
+    error = depth - depth.mean()
+
+    def correlation(a, b):
+        return float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
+
+    assert correlation(error[:, :-1], error[:, 1:]) == pytest.approx(math.exp(-1 / (4 * noise.correlation_px**2)), abs=0.02)
+    assert correlation(error[:-1], error[1:]) == pytest.approx(math.exp(-1 / (4 * noise.correlation_px**2)), abs=0.02)
+    assert abs(correlation(error[:, :-20], error[:, 20:])) < 0.05
+    steps = SPEC.focal_px * noise.baseline_m / depth / noise.disparity_step_px
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-3)
+
+
+@pytest.mark.parametrize("size_px", [1, 3, 5])
+def test_averaging_correlated_noise_leaves_what_the_model_says(size_px):
+    """The reconstruction's per-frame noise after its size x size depth mean: the model's factor
+    matches the RMS that the mean of sampled noise leaves (1 / size only for independent pixels)."""
+    import cv2
+
+    noise = StereoDepthNoise(dropout=0.0, disparity_step_px=0.0)
+    depth = noise.sample(np.full((400, 400), 3.0), SPEC.focal_px, np.random.default_rng(size_px))
+    averaged = cv2.blur(depth - 3.0, (size_px, size_px))[10:-10, 10:-10]
+    sigma = float(noise.sigma_m(np.float32(3.0), SPEC.focal_px))
+    assert averaged.std() / sigma == pytest.approx(noise.box_average_factor(size_px), rel=0.05)
+    assert StereoDepthNoise(correlation_px=0.0).box_average_factor(size_px) == pytest.approx(1 / size_px)
+
+
+def test_stereo_noise_drops_out_of_range_and_blobs_of_pixels():
     noise = StereoDepthNoise(dropout=0.1)
-    depth = np.concatenate([np.full(10000, 3.0), np.full(100, 0.1), np.full(100, 12.0)])
+    depth = np.full((200, 300), 3.0)
+    depth[:, :10], depth[:, -10:] = 0.1, 12.0
     noisy = noise.sample(depth, SPEC.focal_px, np.random.default_rng(1))
-    assert np.all(noisy[10000:] == 0)
-    assert (noisy[:10000] == 0).mean() == pytest.approx(0.1, abs=0.02)
+    assert np.all(noisy[:, :10] == 0) and np.all(noisy[:, -10:] == 0)
+    holes = noisy[:, 10:-10] == 0
+    assert holes.mean() == pytest.approx(0.1, abs=0.02)
+    assert (holes[:, :-1] & holes[:, 1:]).sum() / holes[:, :-1].sum() > 0.5, "a hole's neighbour is mostly a hole too: blobs"
 
 
 def test_pooled_noise_has_the_per_pixel_distribution_of_fresh_noise():
     noise = StereoDepthNoise(dropout=0.05)
     sampler = NoiseSampler(noise, (120, 160), seed=3)
     depth = np.full((120, 160), 3.0, dtype=np.float32)
-    frames = np.stack([sampler.apply(depth, SPEC.focal_px) for _ in range(20)])
+    frames = np.stack([sampler.apply(depth, SPEC.focal_px) for _ in range(40)])
     kept = frames[frames > 0] - 3.0
-    assert (frames == 0).mean() == pytest.approx(0.05, abs=0.01)
-    assert kept.std() == pytest.approx(float(noise.sigma_m(np.float32(3.0), SPEC.focal_px)), rel=0.03)
+    assert (frames == 0).mean() == pytest.approx(0.05, abs=0.015)
+    assert kept.std() == pytest.approx(float(noise.sigma_m(np.float32(3.0), SPEC.focal_px)), rel=0.05)
     assert abs(kept.mean()) < 0.002
     assert not np.array_equal(frames[0], frames[1])
 

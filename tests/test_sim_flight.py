@@ -58,20 +58,22 @@ def test_recorded_frames_rerender_from_the_recorded_truth(short_flight, body):
     by_stamp: dict[int, dict] = {}
     for message in ArtifactReader(path).messages([topics.TF, topics.ACTOR_TRUTH, topics.MASK, topics.DEPTH, topics.COLOR]):
         by_stamp.setdefault(message.log_time_ns, {})[message.topic] = message.decode()
-    stamp = sorted(by_stamp)[10]
-    record = by_stamp[stamp]
-    frames = {(t.parent_frame_id, t.child_frame_id): Transform.from_message(t) for t in record[topics.TF].transforms}
-    world_from_camera = (frames[("world", "drone")] @ frames[("drone", "camera")]).matrix
-    vertices, triangles = regenerate(record[topics.ACTOR_TRUTH])
-    view = render(spec, world_from_camera, vertices, triangles, body.vertex_colors)
-    mask = decode_color(record[topics.MASK])[..., 0] > 127
-    overlap = (mask & view.mask).sum() / (mask | view.mask).sum()
-    assert overlap > 0.995
-    depth = decode_depth(record[topics.DEPTH])
-    both = view.mask & mask & np.isfinite(depth)
-    normalized = (depth[both] - view.depth_m[both]) / spec.noise.sigma_m(view.depth_m[both], spec.focal_px)
-    assert normalized.std() == pytest.approx(1.0, rel=0.1), "recorded depth = rendered depth + the stereo noise model"
-    assert abs(np.median(normalized)) < 0.1
+    normalized = []
+    for stamp in sorted(by_stamp)[10:20]:  # correlated noise: one frame's actor holds only a few dozen independent samples
+        record = by_stamp[stamp]
+        frames = {(t.parent_frame_id, t.child_frame_id): Transform.from_message(t) for t in record[topics.TF].transforms}
+        world_from_camera = (frames[("world", "drone")] @ frames[("drone", "camera")]).matrix
+        vertices, triangles = regenerate(record[topics.ACTOR_TRUTH])
+        view = render(spec, world_from_camera, vertices, triangles, body.vertex_colors)
+        mask = decode_color(record[topics.MASK])[..., 0] > 127
+        overlap = (mask & view.mask).sum() / (mask | view.mask).sum()
+        assert overlap > 0.995
+        depth = decode_depth(record[topics.DEPTH])
+        both = view.mask & mask & np.isfinite(depth)
+        normalized.append((depth[both] - view.depth_m[both]) / spec.noise.sigma_m(view.depth_m[both], spec.focal_px))
+    errors = np.concatenate(normalized)
+    assert errors.std() == pytest.approx(1.0, rel=0.1), "recorded depth = rendered depth + the stereo noise model"
+    assert abs(np.median(errors)) < 0.1
 
 
 def test_the_same_seed_gives_the_same_file(tmp_path, short_flight):

@@ -79,7 +79,7 @@ class Compression(str, Enum):
 
     ZSTD = "zstd"
     """zstd level 1, the default: 640x480 RGB-D files with PNG depth 25% smaller than uncompressed
-    (2.3x with raw depth), for about 1% more of a core at 15 Hz."""
+    (4.7x with raw depth), for about 1% more of a core at 15 Hz."""
     LZ4 = "lz4"
     """Compresses image payloads by only a few percent, and costs about as much as zstd."""
     NONE = "none"

@@ -41,7 +41,7 @@ from ppacap.progress import ProgressCallback, report_progress
 from ppacap.sim.body import NAMED_SHAPES
 from ppacap.sim.path import Scenario
 
-STUDY_VERSION = 2
+STUDY_VERSION = 3
 """Part of every cell's cache key: bump it when what a cell computes changes, so old results are not reused."""
 
 
@@ -179,7 +179,7 @@ def flight_cell(cell: FlightCell) -> dict:
         "window_coverage_pct": 100.0 * _mean([w.coverage for w in windows]),
         "window_cd_mm": _mean([w.chamfer_mm for w in windows]),
         "actor_in_view_pct": 100.0 * summary.actor_in_view,
-        "closest_approach_m": summary.min_distance_m,
+        "closest_approach_m": summary.min_range_m,
         "holds": int(holds),
     }
 
@@ -268,7 +268,7 @@ METRICS = {
     "window_coverage_pct": "window coverage [%]",
     "window_cd_mm": "window Chamfer distance [mm]",
     "actor_in_view_pct": "actor in view [%]",
-    "closest_approach_m": "closest approach [m]",
+    "closest_approach_m": "closest approach, camera to actor ground point [m]",
 }
 """The per-flight metrics the figures show, with their axis labels."""
 TABLE_METRICS = ("cumulative_coverage_pct", "window_cd_mm")

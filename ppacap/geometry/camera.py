@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
+from statistics import NormalDist
 
 import numpy as np
 
@@ -16,12 +17,16 @@ from ppacap.messages.foxglove import CameraCalibration, Time
 
 @dataclass(frozen=True)
 class StereoDepthNoise:
-    """Active-stereo depth error: RMS sigma_z = z^2 * subpixel / (f_px * baseline_m).
+    """Active-stereo depth error: RMS sigma_z = z^2 * subpixel / (f_px * baseline_m), in disparity.
 
     Defaults are the Intel RealSense D435's: 50 mm baseline and a subpixel RMS of 0.08, the
     figure Intel gives for a well-textured scene ("Best-Known-Methods for Tuning Intel RealSense
-    D400 Depth Cameras", depth RMS error formula). Readings beyond ``max_range_m`` or closer than
-    ``min_range_m`` are dropped, and ``dropout`` of the remaining pixels at random.
+    D400 Depth Cameras", depth RMS error formula). A stereo matcher finds each pixel's disparity
+    from a window of its neighbours, so neighbouring errors are correlated: the disparity error
+    is a Gaussian random field with that RMS and a Gaussian correlation of ``correlation_px``.
+    Disparity is then rounded to ``disparity_step_px`` (librealsense's 1/32 px fixed point).
+    Readings beyond ``max_range_m`` or closer than ``min_range_m`` are dropped, and ``dropout``
+    of the remaining pixels in blobs of about the same size (where matching failed on a patch).
     """
 
     baseline_m: float = 0.050
@@ -29,20 +34,65 @@ class StereoDepthNoise:
     min_range_m: float = 0.2
     max_range_m: float = 10.0
     dropout: float = 0.01
+    correlation_px: float = 2.0
+    disparity_step_px: float = 1.0 / 32.0
 
     def sigma_m(self, depth_m: np.ndarray, focal_px: float) -> np.ndarray:
+        """RMS depth error (m) at each depth: the disparity RMS carried through z = f b / d."""
         return depth_m * depth_m * np.float32(self.subpixel / (focal_px * self.baseline_m))
 
-    def apply(self, depth_m: np.ndarray, focal_px: float, normal: np.ndarray, uniform: np.ndarray) -> np.ndarray:
-        """Noisy depth (float32, 0 = dropped) from standard-normal and uniform samples shaped like it."""
+    def box_average_factor(self, size_px: int) -> float:
+        """What a size x size mean of neighbouring readings leaves of the RMS error: 1 / size for
+        independent pixels, more for correlated ones. Exact for the separable Gaussian
+        correlation: the mean of the row-wise correlations over all pixel pairs of one row."""
+        offsets = np.arange(size_px)
+        lags = offsets[:, None] - offsets[None, :]
+        correlation = np.exp(-(lags**2) / (4 * self.correlation_px**2)) if self.correlation_px > 0 else (lags == 0).astype(float)
+        return float(correlation.sum() / size_px**2)
+
+    def apply(self, depth_m: np.ndarray, focal_px: float, normal: np.ndarray, holes: np.ndarray) -> np.ndarray:
+        """Noisy depth (H, W) float32, 0 = dropped, from two unit-variance fields shaped like it
+        (``correlated_normal``): ``normal`` moves each disparity, ``holes`` below its ``dropout``
+        quantile drops the pixel."""
         depth = np.asarray(depth_m, dtype=np.float32)
-        keep = (depth >= self.min_range_m) & (depth <= self.max_range_m) & (uniform >= self.dropout)
-        return np.where(keep, depth + normal * self.sigma_m(depth, focal_px), np.float32(0.0))
+        keep = (depth >= self.min_range_m) & (depth <= self.max_range_m) & (holes >= np.float32(_normal_quantile(self.dropout)))
+        fb = np.float32(focal_px * self.baseline_m)
+        step = np.float32(self.disparity_step_px)
+        disparity_px = fb / np.where(keep, depth, np.float32(1.0)) + normal * np.float32(self.subpixel)
+        if step > 0:
+            disparity_px = np.round(disparity_px / step) * step
+        keep &= disparity_px > 0
+        return np.where(keep, fb / np.where(keep, disparity_px, np.float32(1.0)), np.float32(0.0))
 
     def sample(self, depth_m: np.ndarray, focal_px: float, rng: np.random.Generator) -> np.ndarray:
-        """Noisy depth with fresh samples from ``rng``."""
+        """Noisy depth (H, W) with fresh fields drawn from ``rng``."""
         shape = np.shape(depth_m)
-        return self.apply(depth_m, focal_px, rng.standard_normal(shape, dtype=np.float32), rng.random(shape, dtype=np.float32))
+        fields = [correlated_normal(shape, self.correlation_px, rng) for _ in range(2)]
+        return self.apply(depth_m, focal_px, *fields)
+
+
+def correlated_normal(shape: tuple[int, ...], correlation_px: float, rng: np.random.Generator) -> np.ndarray:
+    """A (H, W) float32 Gaussian random field with unit variance at every pixel and Gaussian
+    correlation of ``correlation_px`` (standard deviation of the smoothing kernel; 0: independent).
+
+    White noise on a margin-padded grid, smoothed with a separable Gaussian kernel, cropped and
+    scaled by the kernel's exact norm, so borders have the same variance as the middle.
+    """
+    height, width = shape
+    if correlation_px <= 0:
+        return rng.standard_normal(shape, dtype=np.float32)
+    import cv2
+
+    margin = math.ceil(3 * correlation_px)
+    kernel = cv2.getGaussianKernel(2 * margin + 1, correlation_px, cv2.CV_32F)
+    white = rng.standard_normal((height + 2 * margin, width + 2 * margin), dtype=np.float32)
+    smooth = cv2.sepFilter2D(white, cv2.CV_32F, kernel, kernel, borderType=cv2.BORDER_CONSTANT)
+    return smooth[margin : margin + height, margin : margin + width] / np.float32(np.sum(kernel**2))
+
+
+def _normal_quantile(p: float) -> float:
+    """The standard normal's quantile at p (-inf at 0: nothing is dropped)."""
+    return -math.inf if p <= 0.0 else NormalDist().inv_cdf(min(p, 1.0 - 1e-12))
 
 
 @dataclass(frozen=True)

@@ -231,7 +231,7 @@ class FlightParams(Params):
         description="Chunk compression: zstd (25% smaller than none over PNG depth, for about 1% more of a core), lz4 or none",
     )
     depth_codec: DepthCodec = Field(
-        DepthCodec.PNG, description="How /camera/depth is stored: png (16-bit PNG, lossless, 2.3x smaller) or raw (RawImage 16UC1)"
+        DepthCodec.PNG, description="How /camera/depth is stored: png (16-bit PNG, lossless, about 6x smaller) or raw (RawImage 16UC1)"
     )
     drone: DroneConfig = Field(SimDroneConfig(), description="sim (built in) or mavlink (PX4 / ArduPilot at --connect)")
     camera: CameraConfig = Field(SimCameraConfig(), description="sim (the simulated actor) or realsense")

@@ -37,7 +37,7 @@ from ppacap.geometry.transforms import Transform
 from ppacap.live.acquire import Acquisition
 from ppacap.live.config import FlightParams, FlyPlanner
 from ppacap.live.loop import LiveLoop, StepResult, percentiles_ms, step_message
-from ppacap.live.safety import Action
+from ppacap.live.safety import Action, SafetyParams, check_setpoint
 from ppacap.messages import Message
 from ppacap.messages.foxglove import FrameTransforms, Log, Time
 from ppacap.pipeline.cache import partial_file, remove_stale_partials
@@ -287,6 +287,7 @@ def _fly(
     wall_start = last_arrival = time.perf_counter()
     look_at: np.ndarray | None = None
     acquisition = Acquisition(params.acquire, safety=params.safety)
+    follower = _Follower(params.safety)
     while not stop.is_set():
         try:
             stamp_ns = camera.wait(params.safety.frame_timeout_s)
@@ -302,7 +303,7 @@ def _fly(
             actor = camera.actor_truth()
             if actor is None:
                 raise PpacapError("--planner follow reads the simulated actor: it needs --camera sim")
-            setpoint = follow_setpoint(actor.xy_m, actor.yaw_rad, stamp_ns / 1e9, params.follow)
+            setpoint = follower.checked(actor.xy_m, follow_setpoint(actor.xy_m, actor.yaw_rad, stamp_ns / 1e9, params.follow), drone, dt_s)
             look_at = setpoint.look_at_m
             if frames > 0:
                 drone.send_setpoint(setpoint)
@@ -378,6 +379,29 @@ def _fly(
         actor_in_view=in_view / frames if ground_truth else math.nan, min_distance_m=min_distance if ground_truth else math.nan,
         latency_p50_ms=p50, latency_p99_ms=p99, stopped_by=stopped_by, min_range_m=min_range if ground_truth else math.nan,
     )  # fmt: skip
+
+
+@dataclass
+class _Follower:
+    """The follow planner's setpoints through the safety module, as the loop's go: against the
+    true actor's ground point and its velocity (differenced from frame to frame)."""
+
+    safety: SafetyParams
+    previous_m: np.ndarray | None = None
+    """The last checked camera setpoint."""
+    actor_xy_m: np.ndarray | None = None
+
+    def checked(self, actor_xy_m: np.ndarray, planned: Setpoint, drone: DroneBackend, dt_s: float) -> Setpoint:
+        """The planned drone setpoint, moved (or held) where the camera keeps every limit."""
+        offset = drone.world_from_camera()[:3, 3] - drone.position_m  # the camera sits a few centimetres off the drone's centre
+        velocity = None if self.actor_xy_m is None else np.array([*(actor_xy_m - self.actor_xy_m) / dt_s, 0.0])
+        self.actor_xy_m = np.asarray(actor_xy_m, dtype=float)
+        result = check_setpoint(
+            planned.position_m + offset, current_m=drone.position_m + offset, previous_m=self.previous_m,
+            actor_ground_m=np.array([*actor_xy_m, 0.0]), dt_s=dt_s, params=self.safety, actor_velocity_mps=velocity,
+        )  # fmt: skip
+        self.previous_m = result.setpoint_m
+        return Setpoint(position_m=result.setpoint_m - offset, look_at_m=planned.look_at_m)
 
 
 def _command(drone: DroneBackend, result: StepResult, world_from_camera: np.ndarray, look_at: np.ndarray | None) -> np.ndarray | None:

@@ -62,6 +62,7 @@ class LiveLoop:
         self._previous: np.ndarray | None = None
         self._last_frame_ns: int | None = None
         self._actor_m: np.ndarray | None = None  # the tracked actor's ground point (world), for the holds
+        self._actor_velocity_mps: np.ndarray | None = None  # and its ground velocity
         given: dict[str, Params | None] = {"detect": detect, "localize": localize, "heading": heading, "track": track, "plan": plan}
         self.chain = [frame_processor(STAGES[name], given[name]) for name in LIVE_CHAIN]
         self._detector = next((p for p in self.chain if isinstance(p, DetectProcessor)), None)
@@ -87,7 +88,9 @@ class LiveLoop:
         track = frame.get(topics.ACTOR_TRACK, ActorTrack)
         self._track = track
         if track is not None:
-            self._actor_m = np.array([track.state[0], track.state[1], 0.0])
+            state = dict(zip(track.state_names, track.state, strict=True))
+            self._actor_m = np.array([state["x_m"], state["y_m"], 0.0])
+            self._actor_velocity_mps = np.array([state["vx_mps"], state["vy_mps"], 0.0])
         action, why = failsafe(
             frame.stamp_ns, track_status=track.status if track is not None else None, last_frame_ns=frame.stamp_ns,
             drone_fault=drone_fault, params=self.safety,
@@ -101,8 +104,9 @@ class LiveLoop:
             return self._hold(current, _look_at(plan), (reason,), outputs)
         target = transform_from_pose(plan.target_pose)[:3, 3]
         checked = check_setpoint(
-            target, current_m=current, previous_m=self._previous, actor_ground_m=self._actor_m, dt_s=dt_s, params=self.safety
-        )
+            target, current_m=current, previous_m=self._previous, actor_ground_m=self._actor_m, dt_s=dt_s, params=self.safety,
+            actor_velocity_mps=self._actor_velocity_mps,
+        )  # fmt: skip
         if checked.verdict is Verdict.HOLD:
             return self._hold(current, _look_at(plan), checked.reasons, outputs, verdict=checked.verdict)
         self._previous = checked.setpoint_m
@@ -119,7 +123,7 @@ class LiveLoop:
 
     def hold_point(self, current_m: np.ndarray) -> np.ndarray | None:
         """Where a hold may put the camera now (outside the tracked actor's safety radius, inside the limits); None: nowhere."""
-        return safe_hold(current_m, actor_ground_m=self._actor_m, params=self.safety)
+        return safe_hold(current_m, actor_ground_m=self._actor_m, params=self.safety, actor_velocity_mps=self._actor_velocity_mps)
 
     def _hold(
         self,

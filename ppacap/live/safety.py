@@ -1,8 +1,8 @@
 """The safety module between the planner and the drone: setpoint limits and failsafes.
 
 ``check_setpoint`` turns a planned camera position into one the drone may fly to: inside the
-geofence box, between the altitude limits, outside the actor's safety radius and within the
-step and speed limits, clamped where it can be and replaced by a hold where it cannot, with the
+geofence box, between the altitude limits, outside the actor's safety radius (around the actor's
+ground point and where it walks next, ``ActorKeepOut``) and within the step and speed limits, clamped where it can be and replaced by a hold where it cannot, with the
 reasons. ``failsafe`` decides from the loop's health (track status, camera frames, the link)
 whether setpoints may be sent at all. Both are pure functions of their inputs.
 """
@@ -30,6 +30,13 @@ class SafetyParams(Params):
     min_altitude_m: float = Field(1.0, ge=0.0, description="Lowest allowed setpoint altitude")
     max_altitude_m: float = Field(20.0, gt=0.0, description="Highest allowed setpoint altitude")
     safe_radius_m: float = Field(3.5, gt=0.0, description="Safety radius: smallest allowed distance to the tracked actor's ground point")
+    lookahead_s: float = Field(
+        1.0,
+        ge=0.0,
+        le=5.0,
+        description="The safety radius also holds around where the tracked actor walks in this time at its tracked velocity, "
+        "so the drone gives way before the actor reaches it",
+    )
     max_speed_mps: float = Field(
         3.0,
         gt=0.0,
@@ -74,12 +81,47 @@ class SafetyResult:
     reasons: tuple[str, ...] = field(default_factory=tuple)
 
 
+@dataclass(frozen=True)
+class ActorKeepOut:
+    """Where the camera may not be: within ``radius_m`` of the actor's ground path over the
+    lookahead, the segment from its ground point to where its velocity takes it (world, m; a
+    capsule, which is a sphere for a standing actor)."""
+
+    start_m: np.ndarray
+    """(3,) the tracked ground point now."""
+    end_m: np.ndarray
+    """(3,) the ground point after the lookahead at the tracked velocity."""
+    radius_m: float
+
+    @classmethod
+    def of(cls, actor_ground_m: np.ndarray, *, velocity_mps: np.ndarray | None, params: SafetyParams) -> ActorKeepOut:
+        start = np.asarray(actor_ground_m, dtype=float)
+        velocity = np.zeros(3) if velocity_mps is None else np.asarray(velocity_mps, dtype=float)
+        return cls(start, start + velocity * params.lookahead_s, params.safe_radius_m)
+
+    def nearest_m(self, q: np.ndarray) -> np.ndarray:
+        """(3,) the point of the actor's path nearest to ``q``."""
+        path = self.end_m - self.start_m
+        length2 = float(path @ path)
+        t = 0.0 if length2 < 1e-12 else float(np.clip((q - self.start_m) @ path / length2, 0.0, 1.0))
+        return self.start_m + t * path
+
+    def distance_m(self, q: np.ndarray) -> float:
+        return float(np.linalg.norm(q - self.nearest_m(q)))
+
+    def push_out(self, q: np.ndarray) -> np.ndarray:
+        """``q`` moved straight away from the nearest path point onto the boundary (straight up from it when on it)."""
+        e = q - self.nearest_m(q)
+        distance = np.linalg.norm(e)
+        return self.nearest_m(q) + (e / distance if distance > 0 else np.array([0.0, 0.0, 1.0])) * self.radius_m
+
+
 def violations(
     q: np.ndarray,
     *,
     current_m: np.ndarray,
     previous_m: np.ndarray | None,
-    actor_ground_m: np.ndarray | None,
+    keep_out: ActorKeepOut | None,
     dt_s: float,
     params: SafetyParams,
 ) -> list[str]:
@@ -87,7 +129,7 @@ def violations(
     out = []
     if not params.vehicle_limits().contains(q):
         out.append("geofence or altitude")
-    if actor_ground_m is not None and np.linalg.norm(q - actor_ground_m) < params.safe_radius_m - _SLACK:
+    if keep_out is not None and keep_out.distance_m(q) < keep_out.radius_m - _SLACK:
         out.append("safety radius")
     if np.linalg.norm(q - current_m) > params.max_step_m + _SLACK:
         out.append("step")
@@ -104,28 +146,32 @@ def check_setpoint(
     dt_s: float,
     params: SafetyParams,
     previous_m: np.ndarray | None = None,
+    actor_velocity_mps: np.ndarray | None = None,
 ) -> SafetyResult:
     """The setpoint to send for a planned target, given the drone's position, the previous
-    setpoint (sent ``dt_s`` ago; None for the first) and the actor's ground point.
+    setpoint (sent ``dt_s`` ago; None for the first), the actor's ground point and its velocity.
 
     Clamping order: the step (towards the target, at most max_step from the drone), the speed
     (at most max_speed * dt from the previous setpoint), the geofence and altitude box, then the
-    safety radius (radially out). A drone already inside the safety radius is sent horizontally
-    out of it instead, within the step. If the result still breaks a limit, the drone holds.
+    safety radius around the actor's path over the lookahead (``ActorKeepOut``, straight out).
+    A drone already inside it is sent horizontally out of it instead, within the step. If the
+    result still breaks a limit, the drone holds.
     """
     current = np.asarray(current_m, dtype=float)
     target = np.asarray(target_m, dtype=float)
     actor = None if actor_ground_m is None else np.asarray(actor_ground_m, dtype=float)
     if not (np.all(np.isfinite(target)) and np.all(np.isfinite(current)) and math.isfinite(dt_s)):
         return SafetyResult(current if np.all(np.isfinite(current)) else np.zeros(3), Verdict.HOLD, ("non-finite setpoint or state",))
-    if actor is not None and not np.all(np.isfinite(actor)):
+    velocity = None if actor_velocity_mps is None else np.asarray(actor_velocity_mps, dtype=float)
+    if actor is not None and not (np.all(np.isfinite(actor)) and (velocity is None or np.all(np.isfinite(velocity)))):
         return SafetyResult(current, Verdict.HOLD, ("non-finite actor position",))
+    keep_out = None if actor is None else ActorKeepOut.of(actor, velocity_mps=velocity, params=params)
     reach = params.max_step_m
     previous = None if previous_m is None else np.asarray(previous_m, dtype=float)
     reasons: list[str] = []
-    inside = actor is not None and np.linalg.norm(current - actor) < params.safe_radius_m
-    if actor is not None and inside:
-        target = _out_of_radius(current, actor, params.safe_radius_m, reach)
+    inside = keep_out is not None and keep_out.distance_m(current) < keep_out.radius_m
+    if keep_out is not None and inside:
+        target = _out_of_radius(current, keep_out, reach)
         reasons.append("inside the safety radius: moving out")
     q = target.copy()
     step = q - current
@@ -148,39 +194,43 @@ def check_setpoint(
     if not np.array_equal(clamped, q):
         q = clamped
         reasons.append("geofence or altitude limit")
-    if actor is not None and not inside:
-        e = q - actor
-        distance = np.linalg.norm(e)
-        if distance < params.safe_radius_m:
-            q = actor + (e / distance if distance > 0 else np.array([0.0, 0.0, 1.0])) * params.safe_radius_m
-            reasons.append("safety radius")
-    broken = violations(q, current_m=current, previous_m=previous, actor_ground_m=actor, dt_s=dt_s, params=params)
-    if inside and "safety radius" in broken and np.linalg.norm(q - actor) >= np.linalg.norm(current - actor):
+    if keep_out is not None and not inside and keep_out.distance_m(q) < keep_out.radius_m:
+        q = keep_out.push_out(q)
+        reasons.append("safety radius")
+    broken = violations(q, current_m=current, previous_m=previous, keep_out=keep_out, dt_s=dt_s, params=params)
+    if keep_out is not None and inside and "safety radius" in broken and keep_out.distance_m(q) >= keep_out.distance_m(current):
         broken.remove("safety radius")  # recovering: moving out is what is allowed
     if broken:
         return SafetyResult(current.copy(), Verdict.HOLD, (*reasons, f"no safe setpoint ({', '.join(broken)})"))
     return SafetyResult(q, Verdict.CLAMPED if reasons else Verdict.PASS, tuple(reasons))
 
 
-def safe_hold(current_m: np.ndarray, *, actor_ground_m: np.ndarray | None, params: SafetyParams) -> np.ndarray | None:
-    """Where a hold may put the drone: where it is, or when that is inside the safety radius the
-    move out of it (within the step); None when neither is inside the limits (send nothing then)."""
+def safe_hold(
+    current_m: np.ndarray, *, actor_ground_m: np.ndarray | None, params: SafetyParams, actor_velocity_mps: np.ndarray | None = None
+) -> np.ndarray | None:
+    """Where a hold may put the drone: where it is, or when that is inside the actor's keep-out
+    (``ActorKeepOut``) the move out of it (within the step); None when neither is inside the limits."""
     current = np.asarray(current_m, dtype=float)
     limits = params.vehicle_limits()
     if not limits.contains(current):
         return None
     actor = None if actor_ground_m is None else np.asarray(actor_ground_m, dtype=float)
-    if actor is None or not np.all(np.isfinite(actor)) or np.linalg.norm(current - actor) >= params.safe_radius_m:
+    velocity = None if actor_velocity_mps is None or not np.all(np.isfinite(actor_velocity_mps)) else actor_velocity_mps
+    if actor is None or not np.all(np.isfinite(actor)):
         return current.copy()
-    out = _out_of_radius(current, actor, params.safe_radius_m, params.max_step_m)
+    keep_out = ActorKeepOut.of(actor, velocity_mps=velocity, params=params)
+    if keep_out.distance_m(current) >= keep_out.radius_m:
+        return current.copy()
+    out = _out_of_radius(current, keep_out, params.max_step_m)
     return out if limits.contains(out) else None
 
 
-def _out_of_radius(current: np.ndarray, actor: np.ndarray, radius: float, reach: float) -> np.ndarray:
-    e = current - actor
+def _out_of_radius(current: np.ndarray, keep_out: ActorKeepOut, reach: float) -> np.ndarray:
+    """A horizontal move of at most ``reach`` straight away from the keep-out's nearest path point."""
+    e = current - keep_out.nearest_m(current)
     horizontal = np.array([e[0], e[1], 0.0])
     direction = horizontal / np.linalg.norm(horizontal) if np.linalg.norm(horizontal) > 1e-9 else np.array([1.0, 0.0, 0.0])
-    return current + direction * min(reach, radius)
+    return current + direction * min(reach, keep_out.radius_m)
 
 
 class Action(str, Enum):

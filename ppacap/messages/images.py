@@ -30,7 +30,7 @@ class DepthCodec(str, Enum):
     """How a recording stores its depth (16UC1 millimetres) on /camera/depth; measured by benchmarks/artifact_io.py."""
 
     PNG = "png"
-    """foxglove.CompressedImage holding a 16-bit single-channel PNG: lossless, about 2.3x smaller than raw."""
+    """foxglove.CompressedImage holding a 16-bit single-channel PNG: lossless, about 6x smaller than raw on D435 depth."""
     RAW = "raw"
     """foxglove.RawImage 16UC1, as ppacap wrote before: no encoding cost, but 614 kB for a 640x480 frame."""
 
@@ -118,13 +118,17 @@ def stored_depth(message: DepthImage, codec: DepthCodec) -> DepthImage:
 
 
 def png_16bit(pixels: np.ndarray) -> bytes:
-    """A 16-bit greyscale PNG of ``pixels`` (H, W) uint16: rows unfiltered, deflated by zlib-ng at
-    level 1 with run-length matches only, the cheapest PNG that benchmarks/artifact_io.py measures
-    (twice as fast as OpenCV's at 4% more bytes on stereo depth noise)."""
+    """A 16-bit greyscale PNG of ``pixels`` (H, W) uint16: each row Sub-filtered (every byte less
+    the same byte of the pixel to its left, PNG filter type 1), deflated by zlib-ng at level 2.
+    Stereo depth changes little from a pixel to the next, so the filtered bytes are mostly small;
+    benchmarks/artifact_io.py measures this against OpenCV's encoder and the other settings."""
     height, width = pixels.shape
-    rows = np.zeros((height, 1 + 2 * width), np.uint8)  # each row: filter type 0, then big-endian pixels
-    rows[:, 1:] = pixels.astype(">u2").view(np.uint8).reshape(height, 2 * width)
-    deflate = zlib_ng.compressobj(1, zlib_ng.DEFLATED, 15, 9, zlib_ng.Z_RLE)
+    data = pixels.astype(">u2").view(np.uint8).reshape(height, 2 * width)
+    rows = np.empty((height, 1 + 2 * width), np.uint8)  # each row: its filter type, then the filtered big-endian pixels
+    rows[:, 0] = _PNG_FILTER_SUB
+    rows[:, 1:3] = data[:, :2]
+    np.subtract(data[:, 2:], data[:, :-2], out=rows[:, 3:])
+    deflate = zlib_ng.compressobj(2, zlib_ng.DEFLATED, 15, 9, zlib_ng.Z_DEFAULT_STRATEGY)
     header = struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0)
     return b"".join(
         (
@@ -134,6 +138,9 @@ def png_16bit(pixels: np.ndarray) -> bytes:
             _png_chunk(b"IEND", b""),
         )
     )
+
+
+_PNG_FILTER_SUB = 1
 
 
 def _png_chunk(kind: bytes, data: bytes) -> bytes:

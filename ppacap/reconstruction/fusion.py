@@ -206,15 +206,15 @@ def frame_cloud(
     noise: StereoDepthNoise | None = None,
 ) -> FrameCloud:
     """The actor's colored points of one frame, back-projected with the given camera pose, and
-    their depth noise (``noise`` at the median actor depth, divided by ``depth_filter_px``: the
-    filter averages that many pixels squared)."""
+    their depth noise (``noise`` at the median actor depth, times what the filter's average of
+    that many pixels squared leaves of it, ``StereoDepthNoise.box_average_factor``)."""
     in_range = np.isfinite(depth_m) & (depth_m <= max_depth_m)
     depth = smooth_masked_depth(np.where(in_range, depth_m, 0.0), mask, depth_filter_px)
     points, valid = backproject_grid(depth, intrinsics, world_from_camera)
     keep = valid & mask
     noise_m = 0.0
     if noise is not None and keep.any():
-        noise_m = float(noise.sigma_m(np.median(depth[keep]), float(intrinsics[0, 0]))) / depth_filter_px
+        noise_m = float(noise.sigma_m(np.median(depth[keep]), float(intrinsics[0, 0]))) * noise.box_average_factor(depth_filter_px)
     return FrameCloud(stamp_ns, points[keep], color_rgb[keep].astype(np.float64) / 255.0, world_from_camera, noise_m)
 
 

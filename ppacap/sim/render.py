@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ppacap.geometry.camera import CameraSpec, StereoDepthNoise
+from ppacap.geometry.camera import CameraSpec, StereoDepthNoise, correlated_normal
 from ppacap.geometry.o3d import open3d
 from ppacap.geometry.transforms import invert_transform
 
@@ -23,26 +23,27 @@ from ppacap.geometry.transforms import invert_transform
 class NoiseSampler:
     """Stereo depth noise for a stream of frames, drawn from a seeded pool.
 
-    Drawing 300k normal and uniform samples per frame costs about 5 ms here, a sixth of a
-    simulated frame. The pool holds ``frames`` frames' worth of independent samples; each frame
-    reads a window at a random offset. Every pixel's noise is N(0, sigma(z)^2) and neighbouring
-    pixels are independent; successive frames reuse pool values at other pixels, which no
-    consumer of a single frame can tell apart from fresh draws.
+    Drawing and smoothing two fresh 300k-pixel fields per frame would cost several ms, a large
+    share of a simulated frame. The pool holds ``frames`` frames' worth of the two correlated
+    fields (``correlated_normal``) as one tall image each; every frame reads a full-width window
+    at a random row. Each pixel's noise has the model's distribution and correlation;
+    successive frames reuse pool values at other pixels, which no consumer of a single frame
+    can tell apart from fresh draws.
     """
 
     def __init__(self, noise: StereoDepthNoise, shape: tuple[int, int], seed: int, *, frames: int = 8) -> None:
         self.noise = noise
-        self._shape = shape
-        self._size = shape[0] * shape[1]
+        self._height = shape[0]
         self._rng = np.random.default_rng(seed)
-        self._normal = self._rng.standard_normal(self._size * (frames + 1), dtype=np.float32)
-        self._uniform = self._rng.random(self._size * (frames + 1), dtype=np.float32)
+        pool_shape = ((frames + 1) * shape[0], shape[1])
+        self._normal = correlated_normal(pool_shape, noise.correlation_px, self._rng)
+        self._holes = correlated_normal(pool_shape, noise.correlation_px, self._rng)
 
     def apply(self, depth_m: np.ndarray, focal_px: float) -> np.ndarray:
-        start = int(self._rng.integers(0, len(self._normal) - self._size))
-        window = slice(start, start + self._size)
-        normal = self._normal[window].reshape(self._shape)
-        return self.noise.apply(depth_m, focal_px, normal, self._uniform[window].reshape(self._shape))
+        """Noisy depth (H, W) float32 for one frame, 0 = dropped."""
+        row = int(self._rng.integers(0, len(self._normal) - self._height + 1))
+        window = slice(row, row + self._height)
+        return self.noise.apply(depth_m, focal_px, self._normal[window], self._holes[window])
 
 
 @dataclass

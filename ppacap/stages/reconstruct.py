@@ -187,7 +187,7 @@ class ReconstructProcessor(FrameProcessor):
 
 RECONSTRUCT = Stage(
     name="reconstruct",
-    version=2,
+    version=3,  # 3: the depth filter leaves of correlated stereo noise what StereoDepthNoise.box_average_factor says
     summary="Reconstruct the moving actor: fuse short windows of RGB-D frames with multi-scale colored ICP.",
     params_model=ReconstructParams,
     factory=Framewise(ReconstructProcessor),

@@ -24,7 +24,7 @@ class DepthConversion(str, Enum):
     """Depth images stay as recorded."""
     PNG = "png"
     """Raw 16UC1 depth (foxglove.RawImage, what ppacap fly wrote before PNG depth) becomes a lossless
-    16-bit PNG (foxglove.CompressedImage), about 2.3x smaller; 32FC1 depth stays raw."""
+    16-bit PNG (foxglove.CompressedImage), about 6x smaller on D435 depth; 32FC1 depth stays raw."""
     RAW = "raw"
     """PNG depth becomes RawImage 16UC1, losslessly: for tools that read only raw depth, and for
     Foxglove's colour maps, which apply to a 16UC1 RawImage, not to a PNG the browser decodes."""
@@ -39,7 +39,7 @@ class TrimParams(Params):
     )
     depth: DepthConversion = Field(
         DepthConversion.KEEP,
-        description="keep: depth as recorded; png: raw 16UC1 depth becomes lossless 16-bit PNG (2.3x smaller); raw: PNG depth becomes 16UC1",
+        description="keep: depth as recorded; png: raw 16UC1 depth becomes lossless 16-bit PNG (about 6x smaller); raw: PNG depth becomes 16UC1",
     )
 
     @model_validator(mode="after")
