@@ -18,7 +18,7 @@ from ppacap.cli import app
 
 COMMANDS = [
     "fly", "detect", "localize", "heading", "track", "plan", "run", "reconstruct", "eval", "eval flight", "eval flights",
-    "info", "train-heading", "trim", "drone-path",
+    "info", "train-heading", "trim", "drone-path", "view",
 ]  # fmt: skip
 
 
@@ -64,7 +64,7 @@ def test_every_command_has_help(command):
 
 
 HEAVY = ("torch", "anny", "warp", "roma", "open3d", "numba", "scipy", "filterpy", "cv2", "onnxruntime", "pymavlink", "pyrealsense2",
-         "dask", "distributed", "matplotlib", "rich")  # fmt: skip
+         "dask", "distributed", "matplotlib", "rich", "rerun", "pyarrow")  # fmt: skip
 """Libraries that take a noticeable part of a second (or seconds) to import: loaded by the code that uses them."""
 _LOADED_AFTER_MAIN = (
     "import sys\nfrom ppacap.cli import main\ntry:\n    main()\nfinally:\n"
@@ -72,7 +72,9 @@ _LOADED_AFTER_MAIN = (
 )
 
 
-@pytest.mark.parametrize("args", [("--help",), ("fly", "--help"), ("eval", "flights", "--help"), ("reconstruct", "--help")])
+@pytest.mark.parametrize(
+    "args", [("--help",), ("fly", "--help"), ("eval", "flights", "--help"), ("reconstruct", "--help"), ("view", "--help")]
+)
 def test_help_starts_without_the_heavy_libraries(args):
     """Help comes in a fraction of a second because building the command line imports none of them
     (benchmarks/cli_startup.py times it)."""

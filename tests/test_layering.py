@@ -25,7 +25,8 @@ ALLOWED = {
     "stages": BELOW_STAGES,
     "live": BELOW_STAGES | {"stages"},
     "evaluation": BELOW_STAGES | {"stages", "live"},
-    "cli": BELOW_STAGES | {"stages", "live", "evaluation"},
+    "viewer": {"messages", "geometry", "artifacts", "pipeline"},  # pipeline: the input checks
+    "cli": BELOW_STAGES | {"stages", "live", "evaluation", "viewer"},
 }
 """The ppacap folders each folder may import. A new folder is added here with its place."""
 

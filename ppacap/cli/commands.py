@@ -34,6 +34,8 @@ from ppacap.stages import STAGES
 if TYPE_CHECKING:
     from rich.console import Console, JustifyMethod
 
+    from ppacap.viewer.view import ViewOutcome
+
 
 @functools.cache
 def _stderr() -> Console:
@@ -288,6 +290,79 @@ def info(
         raise PpacapError(
             unreadable[0] if len(files) == 1 else f"{len(unreadable)} of {len(files)} files unreadable: {'; '.join(unreadable)}"
         )
+
+
+@app.command()
+def view(
+    files: Annotated[
+        list[Path], typer.Argument(help="Flights, reconstructions (MCAP) and `ppacap eval flight` outputs (its directory or CSV).")
+    ],
+    web: Annotated[
+        bool, typer.Option("--web", help="Serve the web viewer on 127.0.0.1 and print its address (the default without a display).")
+    ] = False,
+    save: Annotated[
+        Path | None, typer.Option("--save", help="Write the recording to this .rrd file instead (open it with `rerun FILE`).")
+    ] = None,
+    web_port: Annotated[
+        int | None, typer.Option("--web-port", help="HTTP port of the web viewer (default: a free one).", min=1, max=65535)
+    ] = None,
+    grpc_port: Annotated[
+        int | None, typer.Option("--grpc-port", help="gRPC port its data is served on (default: a free one).", min=1, max=65535)
+    ] = None,
+    mkdir: Annotated[bool, typer.Option("--mkdir", help="Create the --save file's missing directories.")] = False,
+) -> None:
+    """Show flights, their reconstructions and evaluation scores in Rerun, on one timeline.
+
+    The colour image with the detection box and skeleton, the depth, the camera frustum, the
+    drone's trail, the actor mesh preview, the planner's cuboid and view, the reconstruction's
+    window clouds, and the track, latency and scores as plots. With a display it opens Rerun's
+    native viewer; --web serves the web viewer on 127.0.0.1 until Ctrl-C; --save writes an .rrd.
+    """
+    from ppacap.viewer.view import ViewTarget, check_view_inputs, has_display, open_view
+
+    if web and save is not None:
+        raise PpacapError("--web and --save: give one (the web viewer serves what it is given; --save writes it)")
+    target = ViewTarget.RRD if save is not None else ViewTarget.WEB if web else ViewTarget.NATIVE
+    if save is not None:
+        check_output(save, dirs=MissingDirs.CREATE if mkdir else MissingDirs.REFUSE)
+    inputs = check_view_inputs(files)
+    if target is ViewTarget.NATIVE and not has_display():
+        typer.echo("no display ($DISPLAY, $WAYLAND_DISPLAY): serving the web viewer instead (--web)", err=True)
+        target = ViewTarget.WEB
+    if save is not None:
+        save.parent.mkdir(parents=True, exist_ok=True)
+    with _progress("view", plain_every_s=1.0) as on_progress:
+        outcome = open_view(inputs, target=target, rrd=save, web_port=web_port, grpc_port=grpc_port, on_progress=on_progress)
+    for what, count in outcome.skipped.items():
+        typer.echo(f"warning: not shown: {count} messages on {what}", err=True)
+    logged = f"{outcome.messages} messages" + (f" and {outcome.scores} scores" if outcome.scores else "")
+    if target is ViewTarget.RRD:
+        typer.echo(f"wrote {save}: {logged}, ready in {outcome.ready_s:.1f} s")
+    elif target is ViewTarget.NATIVE:
+        typer.echo(f"sent {logged} to the Rerun viewer in {outcome.ready_s:.1f} s")
+    else:
+        typer.echo(f"serving {logged} at {outcome.address} (ready in {outcome.ready_s:.1f} s; Ctrl-C stops it)")
+        _serve_until_stopped(outcome)
+
+
+def _serve_until_stopped(outcome: ViewOutcome) -> None:
+    """Wait while the web viewer serves; Ctrl-C or SIGTERM stops its server and removes its files."""
+    import signal
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        while outcome.server is not None and outcome.server.poll() is None:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        typer.echo("stopped the web viewer", err=True)
+        return
+    finally:
+        outcome.stop()
+        signal.signal(signal.SIGTERM, previous)
+    raise PpacapError(f"the web viewer's server stopped by itself (exit code {outcome.server.returncode if outcome.server else '?'})")
 
 
 @app.command()
