@@ -114,6 +114,29 @@ def test_the_rrd_holds_every_panel_of_the_flight_and_its_reconstruction(tmp_path
     assert np.allclose(strip[-1], [states[-1].pose.position.x, states[-1].pose.position.y, states[-1].pose.position.z], atol=1e-5)
 
 
+def test_evaluation_scores_join_the_timeline_and_a_wrong_csv_is_refused(tmp_path, flight_and_recon):
+    """`ppacap eval flight`'s directory (its flight_scores.csv) plots coverage and Chamfer distance per source at their times."""
+    flight, recon = flight_and_recon
+    scores = tmp_path / "eval-flight"
+    rows = [
+        {"source": source, "stamp_ns": i * 66_666_666, "points": 900, "coverage": 0.25 + 0.01 * i, "chamfer_mm": 9.0 - i,
+         "chamfer_forward_mm": 8.0, "chamfer_backward_mm": 10.0}
+        for i, source in enumerate(["frame", "frame", "window"])
+    ]  # fmt: skip
+    from ppacap.evaluation.scoring import write_csv
+
+    write_csv(scores / "flight_scores.csv", rows)
+    rrd = tmp_path / "view.rrd"
+    result = run("view", str(flight), str(recon), str(scores), "--save", str(rrd))
+    assert result.returncode == 0 and "and 3 scores" in result.stdout, result.stderr
+    found = _rrd_columns(rrd)
+    assert [v for v in found["/plots/eval/coverage_pct/frame"]["Scalars:scalars"] if v is not None] == [[25.0], [26.0]]
+    assert [v for v in found["/plots/eval/chamfer_mm/window"]["Scalars:scalars"] if v is not None] == [[7.0]]
+    other = tmp_path / "table.csv"
+    other.write_text("a,b\n1,2\n")
+    assert_clean_error(run("view", str(flight), str(other), "--save", str(rrd)), "not a flight_scores.csv of `ppacap eval flight`")
+
+
 class WebDriver:
     """The few WebDriver calls the test needs, spoken to chromedriver over HTTP on 127.0.0.1."""
 

@@ -393,8 +393,11 @@ def _primitives(rr: Any, entity: SceneEntity) -> dict[str, Any]:
             faces = np.asarray(mesh.indices, dtype=np.uint32) if mesh.indices else np.arange(len(points), dtype=np.uint32)
             positions.append(points)
             indices.append(faces.reshape(-1, 3) + offset)
-            per_vertex = mesh.colors if len(mesh.colors) == len(points) else [mesh.color] * len(points)
-            vertex_colors.append(np.array([rgba8(c) for c in per_vertex], dtype=np.uint8).reshape(-1, 4))
+            if len(mesh.colors) == len(points):
+                rgba = np.array([[c.r, c.g, c.b, c.a] for c in mesh.colors], dtype=np.float64).reshape(-1, 4)
+                vertex_colors.append(np.rint(255 * np.clip(rgba, 0.0, 1.0)).astype(np.uint8))
+            else:
+                vertex_colors.append(np.tile(np.array(rgba8(mesh.color), dtype=np.uint8), (len(points), 1)))
             offset += len(points)
         parts["mesh"] = rr.Mesh3D(
             vertex_positions=np.vstack(positions), triangle_indices=np.vstack(indices), vertex_colors=np.vstack(vertex_colors),

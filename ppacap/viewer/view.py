@@ -321,12 +321,17 @@ def open_view(
 def _serve_web(rrd: Path, *, web_port: int, grpc_port: int) -> tuple[subprocess.Popen[bytes], str]:
     """``rerun --serve-web`` of the .rrd, bound to 127.0.0.1; returns once its web viewer answers."""
     command = [
-        sys.executable, "-m", "rerun", "--serve-web", "--bind", HOST, "--web-viewer-port", str(web_port), "--port", str(grpc_port),
+        str(_rerun_binary()), "--serve-web", "--bind", HOST, "--web-viewer-port", str(web_port), "--port", str(grpc_port),
         "--server-memory-limit", SERVER_MEMORY_LIMIT, str(rrd),
     ]  # fmt: skip
     log_path = rrd.with_suffix(".log")
     with log_path.open("wb") as log:
-        server = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+        server = subprocess.Popen(
+            command,
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
     address = f"http://{HOST}:{web_port}/?url=rerun%2Bhttp://{HOST}:{grpc_port}/proxy"
     deadline = time.monotonic() + SERVE_TIMEOUT_S
     while time.monotonic() < deadline:
@@ -339,6 +344,21 @@ def _serve_web(rrd: Path, *, web_port: int, grpc_port: int) -> tuple[subprocess.
     server.kill()
     server.wait()
     raise PpacapError(f"the web viewer did not answer on {HOST}:{web_port} within {SERVE_TIMEOUT_S:.0f} s")
+
+
+def _rerun_binary() -> Path:
+    """The viewer binary inside the rerun-sdk wheel, run directly: ``python -m rerun`` would put a
+    Python process between, whose end would leave the server running."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("rerun_cli")
+    folder = Path(spec.origin).parent if spec is not None and spec.origin else None
+    if folder is None:
+        raise PpacapError("the rerun-sdk package has no viewer binary (rerun_cli): reinstall it with `pip install rerun-sdk`")
+    for candidate in (folder / "Rerun.app" / "Contents" / "MacOS" / "Rerun", folder / "rerun.exe", folder / "rerun"):
+        if candidate.is_file():
+            return candidate
+    raise PpacapError(f"no rerun viewer binary in {folder}: reinstall it with `pip install rerun-sdk`")
 
 
 def _answers(port: int) -> bool:
