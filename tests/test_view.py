@@ -68,6 +68,21 @@ def test_a_file_with_no_known_topics_says_so(tmp_path):
     assert_clean_error(result, "no topic that ppacap view shows; it holds /lidar/scan (acme.Scan)")
 
 
+@pytest.mark.skipif(sys.platform != "linux", reason="an X11 display that does not exist is a Linux notion")
+def test_a_native_viewer_that_cannot_open_its_window_is_one_error(tmp_path):
+    path = tmp_path / "small.mcap"
+    write_small(path)
+    env = {**os.environ, "DISPLAY": ":12345"}
+    env.pop("WAYLAND_DISPLAY", None)
+    result = subprocess.run(
+        [sys.executable, "-m", "ppacap", "view", str(path)], check=False, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 2 and result.stderr.strip().splitlines()[-1].startswith("error: the Rerun viewer did not start"), (
+        result.stderr
+    )
+    assert "Traceback" not in result.stderr
+
+
 def test_web_and_save_are_one_or_the_other(tmp_path):
     path = tmp_path / "small.mcap"
     write_small(path)

@@ -293,8 +293,7 @@ def open_view(
     layout = blueprint(inputs, look)
     workdir = None
     if target is ViewTarget.NATIVE:
-        beside = Path(sys.executable).with_name("rerun")  # the wheel's viewer, whether or not its venv is on PATH
-        rr.spawn(default_blueprint=layout, recording=stream, executable_path=str(beside) if beside.is_file() else None)
+        stream.connect_grpc(_spawn_native(), default_blueprint=layout)
     else:
         if rrd is None:
             workdir = Path(tempfile.mkdtemp(prefix="ppacap-view-"))
@@ -302,7 +301,10 @@ def open_view(
         stream.save(rrd, default_blueprint=layout)
     try:
         logger, messages = _log_all(stream, inputs, look, on_progress)
-        stream.flush()
+        try:
+            stream.flush()
+        except RuntimeError as exc:  # the native viewer went away before it had everything
+            raise PpacapError(f"the Rerun viewer stopped taking data: {str(exc).splitlines()[0]}") from None
         stream.disconnect()
         outcome = ViewOutcome(
             messages=messages, scores=sum(len(s) for _, s in inputs.scores), ready_s=0.0, skipped=logger.skipped,
@@ -318,6 +320,36 @@ def open_view(
     return outcome
 
 
+def _spawn_native() -> str:
+    """Start the native viewer on a free port on 127.0.0.1, detached (it stays open after ppacap
+    ends), and return its address once it listens; one error if it cannot open its window."""
+    port = free_port()
+    command = [str(_rerun_binary()), "--bind", HOST, "--port", str(port), "--expect-data-soon", "--memory-limit", "75%"]
+    with tempfile.NamedTemporaryFile(prefix="ppacap-viewer-", suffix=".log", delete=False) as log:
+        viewer = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        _wait_listening(viewer, Path(log.name), [port], what="the Rerun viewer")
+    finally:
+        Path(log.name).unlink(missing_ok=True)  # the viewer keeps its open file; nothing is left behind
+    return f"rerun+http://{HOST}:{port}/proxy"
+
+
+def _wait_listening(process: subprocess.Popen[bytes], log: Path, ports: Sequence[int], *, what: str) -> None:
+    """Return once ``process`` listens on every port; an error with its last log line if it ends or
+    does not listen within SERVE_TIMEOUT_S (then it is stopped)."""
+    deadline = time.monotonic() + SERVE_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            detail = log.read_text(errors="replace").strip().splitlines()
+            raise PpacapError(f"{what} did not start: {detail[-1] if detail else f'exit code {process.returncode}'}")
+        if all(_answers(port) for port in ports):
+            return
+        time.sleep(0.1)
+    process.kill()
+    process.wait()
+    raise PpacapError(f"{what} did not listen on {HOST}:{', '.join(map(str, ports))} within {SERVE_TIMEOUT_S:.0f} s")
+
+
 def _serve_web(rrd: Path, *, web_port: int, grpc_port: int) -> tuple[subprocess.Popen[bytes], str]:
     """``rerun --serve-web`` of the .rrd, bound to 127.0.0.1; returns once its web viewer answers."""
     command = [
@@ -326,24 +358,9 @@ def _serve_web(rrd: Path, *, web_port: int, grpc_port: int) -> tuple[subprocess.
     ]  # fmt: skip
     log_path = rrd.with_suffix(".log")
     with log_path.open("wb") as log:
-        server = subprocess.Popen(
-            command,
-            stdin=subprocess.DEVNULL,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
-    address = f"http://{HOST}:{web_port}/?url=rerun%2Bhttp://{HOST}:{grpc_port}/proxy"
-    deadline = time.monotonic() + SERVE_TIMEOUT_S
-    while time.monotonic() < deadline:
-        if server.poll() is not None:
-            detail = log_path.read_text(errors="replace").strip().splitlines()
-            raise PpacapError(f"the web viewer did not start: {detail[-1] if detail else f'exit code {server.returncode}'}")
-        if all(_answers(port) for port in (web_port, grpc_port)):
-            return server, address
-        time.sleep(0.1)
-    server.kill()
-    server.wait()
-    raise PpacapError(f"the web viewer did not answer on {HOST}:{web_port} within {SERVE_TIMEOUT_S:.0f} s")
+        server = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+    _wait_listening(server, log_path, [web_port, grpc_port], what="the web viewer")
+    return server, f"http://{HOST}:{web_port}/?url=rerun%2Bhttp://{HOST}:{grpc_port}/proxy"
 
 
 def _rerun_binary() -> Path:
