@@ -160,7 +160,7 @@ STAGE_KEYS = {
     "heading": "f0077ea487d03f8ee3043f8a7fe128e28dcb27fa42088c690a28dfa4734d5267",  # version 2: flags mean "inside the image" (issue 16)
     "track": "39d5199b635a0a72311930f43dfe3cea18f5cb3f596e9fb7c5436ceabe913258",
     "plan": "3d8fed892a4fb0a455735ef15094a57caa39304942ac1f80bc3d02c51ee6220b",  # version 2: the enumeration bounds; box_depth_tolerance_m (ppa-observed, issue 15)
-    "reconstruct": "084e479dd37e2c0d75abbc3c0c8f2c4fbfaf11958e46a5cfef9593ffe5034504",  # version 2: alignment limits from the voxel and the depth noise (issue 17)
+    "reconstruct": "0d6b3fe7f72a40eb159d0ee6b68a375d11c8f59f923fb00f8e970703ed78a365",  # version 3: the mixed-pixel filter (issue 14)
 }
 """Every stage's key with its default parameters: a refactoring that changes one (a renamed or
 moved field, a new default) would silently invalidate every user's cached results."""

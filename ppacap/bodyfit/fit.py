@@ -38,7 +38,7 @@ from ppacap.bodyfit.skeleton import PosableBody
 from ppacap.errors import PpacapError
 from ppacap.pipeline.stage import Params
 from ppacap.progress import ProgressCallback, report_progress
-from ppacap.reconstruction.fusion import GroundAlignment
+from ppacap.reconstruction.fusion import DepthNoise, GroundAlignment
 from ppacap.sim.body import ACTOR_FROM_ANNY_ROTATION, PHENOTYPES, BodyShape, anny_model, body_model
 from ppacap.sim.gait import DRIVEN_BONES, standing_pose
 
@@ -78,6 +78,16 @@ class BodyFitParams(Params):
     min_frames: int = Field(3, ge=1, description="Refuse a flight with fewer usable frames (depth, actor pixels, camera pose, track)")
     max_depth_m: float = Field(10.0, gt=0.0, description="Ignore depth readings beyond this range")
     depth_filter_px: int = Field(5, ge=1, le=31, description="Average the actor's depth over this many pixels square (1: raw depth)")
+    mixed_pixel_sigmas: float = Field(
+        3.0,
+        ge=0.0,
+        description="Drop actor pixels more than this many depth-noise sigmas off their neighbourhood's median depth, "
+        "and average only within it (0: off)",
+    )
+    depth_noise: DepthNoise = Field(
+        DepthNoise.D435,
+        description="Depth noise the mixed-pixel filter allows for: d435 (active stereo, sigma ~ z^2) or none (exact depth)",
+    )
     box_depth_tolerance_m: float = Field(
         0.5, gt=0.0, description="Without a mask: keep detection-box pixels this close to the depth at the box's centre"
     )
@@ -90,6 +100,7 @@ class BodyFitParams(Params):
     def observation_settings(self) -> ObservationSettings:
         return ObservationSettings(
             max_points=self.max_points, max_depth_m=self.max_depth_m, depth_filter_px=self.depth_filter_px,
+            mixed_pixel_sigmas=self.mixed_pixel_sigmas, depth_noise=self.depth_noise,
             box_depth_tolerance_m=self.box_depth_tolerance_m, silhouette_scale=self.silhouette_scale, ground=self.ground,
             pose_noise_m=self.pose_noise_m, pose_noise_deg=self.pose_noise_deg, seed=self.seed,
         )  # fmt: skip

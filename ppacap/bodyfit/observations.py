@@ -21,7 +21,7 @@ from ppacap.pipeline.frames import Frame, FrameGrouper, world_from_camera
 from ppacap.pipeline.stage import Envelope
 from ppacap.progress import ProgressCallback, report_progress
 from ppacap.reconstruction.actor_pixels import actor_mask
-from ppacap.reconstruction.fusion import GroundAlignment, frame_cloud, ground_correction, perturb_pose
+from ppacap.reconstruction.fusion import DepthNoise, GroundAlignment, frame_cloud, ground_correction, perturb_pose
 
 FIT_TOPICS = (topics.DEPTH, topics.MASK, topics.CALIBRATION, topics.TF, topics.DETECTION, topics.ACTOR_TRACK)
 """What the fit reads of a recording (no color: the fit is geometric)."""
@@ -56,6 +56,8 @@ class ObservationSettings:
     max_points: int
     max_depth_m: float
     depth_filter_px: int
+    mixed_pixel_sigmas: float
+    depth_noise: DepthNoise
     box_depth_tolerance_m: float
     silhouette_scale: int
     ground: GroundAlignment
@@ -109,8 +111,9 @@ class Observer:
                 camera_pose = correction @ camera_pose
         no_color = np.zeros((*depth_m.shape, 3), dtype=np.uint8)
         cloud = frame_cloud(
-            frame.stamp_ns, depth_m, no_color, mask, k, camera_pose, max_depth_m=s.max_depth_m, depth_filter_px=s.depth_filter_px
-        )
+            frame.stamp_ns, depth_m, no_color, mask, k, camera_pose, max_depth_m=s.max_depth_m, depth_filter_px=s.depth_filter_px,
+            mixed_pixel_sigmas=s.mixed_pixel_sigmas, noise=s.depth_noise.model(),
+        )  # fmt: skip
         points = cloud.points_m
         if len(points) > s.max_points:
             points = points[np.sort(self._rng.choice(len(points), s.max_points, replace=False))]

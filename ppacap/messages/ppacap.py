@@ -203,6 +203,10 @@ class ReconWindow(Message):
     fallback: bool = Field(False, description="Some frame fell back to its recorded pose")
     skipped: bool = Field(False, description="The window was not fused (see reason)")
     reason: str = Field("", description="Why a window was skipped or fell back")
+    actor_pixels: int = Field(
+        0, ge=0, description="Actor pixels with a depth reading in the window's frames, before the mixed-pixel filter"
+    )
+    mixed_pixels: int = Field(0, ge=0, description="Of them, those the mixed-pixel filter dropped before back-projection")
 
 
 class LoopStep(Message):

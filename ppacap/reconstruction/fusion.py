@@ -83,6 +83,12 @@ class ReconstructParams(Params):
     stride: int = Field(3, ge=1, le=100, description="Frames from one window's start to the next's")
     voxel_m: float = Field(0.01, gt=0.0, le=0.2, description="Voxel size of the merged cloud; ICP runs at 16x, 8x, 4x and 2x it")
     depth_filter_px: int = Field(5, ge=1, le=31, description="Average the actor's depth over this many pixels square (1: raw depth)")
+    mixed_pixel_sigmas: float = Field(
+        3.0,
+        ge=0.0,
+        description="Drop actor pixels more than this many depth-noise sigmas off their neighbourhood's median depth, "
+        "and average only within it (0: off)",
+    )
     registration: Registration = Field(Registration.COLORED_ICP, description="colored-icp or none (the recorded poses)")
     ground: GroundAlignment = Field(
         GroundAlignment.PLANE,
@@ -122,6 +128,10 @@ class FrameCloud:
     world_from_camera: np.ndarray
     noise_m: float = 0.0
     """RMS depth error of its points at the actor's range, after the depth filter (0: exact depth)."""
+    actor_pixels: int = 0
+    """Actor pixels with a depth reading in range, before the mixed-pixel filter."""
+    mixed_pixels: int = 0
+    """Of them, those the mixed-pixel filter dropped (``same_surface_depth``)."""
 
 
 @dataclass
@@ -193,6 +203,67 @@ def smooth_masked_depth(depth_m: np.ndarray, mask: np.ndarray, size_px: int) -> 
     return np.where(weight > 0, total / np.maximum(count, 1.0), 0.0)
 
 
+MIXED_PIXEL_SIGMA_FLOOR = 0.005
+"""The depth noise the mixed-pixel filter assumes at least, as a fraction of the depth: 0.5 %, the
+D435 model's at 1.45 m (640x480), where the model itself gives less, or for a camera without a
+noise model (``DepthNoise.NONE``); 3 sigmas of it is a 6 cm step at 4 m."""
+
+
+def same_surface_depth(
+    depth_m: np.ndarray, mask: np.ndarray, *, size_px: int, sigmas: float, noise: StereoDepthNoise | None, focal_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The actor's depth averaged over size x size actor pixels of its own surface, and the mixed
+    pixels it leaves out: those off the surface their neighbourhood shows.
+
+    ``depth_m`` (H, W) is the optical z of each pixel in the camera frame, in metres (0 or NaN:
+    no reading); ``mask`` (H, W) bool the actor's pixels. Around each pixel, the median of the
+    actor readings in a size x size window (3 x 3 at least) is the depth of the surface there; the
+    tolerance is ``sigmas`` times the depth noise at that depth (``noise.sigma_m``, at least
+    ``MIXED_PIXEL_SIGMA_FLOOR`` of it). A pixel is dropped unless more than half of its window's
+    readings lie within the tolerance of its own: a mixed reading between two surfaces (a real
+    sensor's flying pixels along a depth step, even a whole line of them, which can hold the
+    median), a reading of the background through the mask's margin, or a pixel on the far side
+    of a step where its window mostly shows the near one. A kept pixel (its median then lies
+    within the tolerance of it) averages only the readings within the tolerance of the median, so
+    an average never reaches across a step between a limb and the body behind it (the plain box
+    average puts points in the gap between the legs, in straight lines along the camera's rays).
+    Only the per-pixel tolerance comes from
+    the noise model, so the filter holds for noise correlated between neighbours as for
+    independent noise. Returns the (H, W) float32 depth (0 where dropped or outside the mask) and
+    the (H, W) bool dropped pixels.
+    """
+    valid = mask & np.isfinite(depth_m) & (depth_m > 0)
+    out = np.zeros(depth_m.shape, dtype=np.float32)
+    dropped = np.zeros(depth_m.shape, dtype=bool)
+    if not valid.any():
+        return out, dropped
+    rows, cols = np.nonzero(valid)
+    r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+    window = max(size_px, 3)
+    before, after = window // 2, window - 1 - window // 2  # as cv2's box filter anchors an even window
+    roi = np.where(valid[r0:r1, c0:c1], depth_m[r0:r1, c0:c1], np.inf).astype(np.float32)
+    padded = np.pad(roi, ((before, after), (before, after)), constant_values=np.inf)
+    values = np.sort(np.lib.stride_tricks.sliding_window_view(padded, (window, window)).reshape(*roi.shape, -1), axis=-1)
+    count = np.isfinite(values).sum(axis=-1)
+    median = np.take_along_axis(values, np.maximum(count - 1, 0)[..., None] // 2, axis=-1)[..., 0]
+    median = np.where(count > 0, median, 0.0).astype(np.float32)
+    sigma = np.maximum(noise.sigma_m(median, focal_px) if noise is not None else 0.0, np.float32(MIXED_PIXEL_SIGMA_FLOOR) * median)
+    tolerance = np.float32(sigmas) * sigma
+    inside = valid[r0:r1, c0:c1]
+    own = np.where(inside, roi, np.float32(0.0))
+    agree = (np.abs(values - own[..., None]) <= tolerance[..., None]).sum(axis=-1)
+    keep = inside & (2 * agree > count)
+    if size_px > 1:
+        near = np.abs(values - median[..., None]) <= tolerance[..., None]
+        members = near.sum(axis=-1)
+        average = np.where(near, values, 0.0).sum(axis=-1) / np.maximum(members, 1)
+    else:
+        average = roi
+    out[r0:r1, c0:c1] = np.where(keep, average, 0.0)
+    dropped[r0:r1, c0:c1] = inside & ~keep
+    return out, dropped
+
+
 def frame_cloud(
     stamp_ns: int,
     depth_m: np.ndarray,
@@ -203,19 +274,29 @@ def frame_cloud(
     *,
     max_depth_m: float,
     depth_filter_px: int = 1,
+    mixed_pixel_sigmas: float = 0.0,
     noise: StereoDepthNoise | None = None,
 ) -> FrameCloud:
     """The actor's colored points of one frame, back-projected with the given camera pose, and
     their depth noise (``noise`` at the median actor depth, divided by ``depth_filter_px``: the
-    filter averages that many pixels squared)."""
-    in_range = np.isfinite(depth_m) & (depth_m <= max_depth_m)
-    depth = smooth_masked_depth(np.where(in_range, depth_m, 0.0), mask, depth_filter_px)
+    filter averages that many pixels squared). With ``mixed_pixel_sigmas`` > 0 the depth is
+    averaged on each pixel's own surface and mixed pixels are dropped (``same_surface_depth``);
+    0 keeps the plain average over the mask (``smooth_masked_depth``)."""
+    in_range = np.where(np.isfinite(depth_m) & (depth_m <= max_depth_m), depth_m, 0.0)
+    if mixed_pixel_sigmas > 0:
+        focal_px = float(intrinsics[0, 0])
+        depth, dropped = same_surface_depth(
+            in_range, mask, size_px=depth_filter_px, sigmas=mixed_pixel_sigmas, noise=noise, focal_px=focal_px
+        )
+    else:
+        depth, dropped = smooth_masked_depth(in_range, mask, depth_filter_px), np.zeros(mask.shape, dtype=bool)
     points, valid = backproject_grid(depth, intrinsics, world_from_camera)
     keep = valid & mask
     noise_m = 0.0
     if noise is not None and keep.any():
         noise_m = float(noise.sigma_m(np.median(depth[keep]), float(intrinsics[0, 0]))) / depth_filter_px
-    return FrameCloud(stamp_ns, points[keep], color_rgb[keep].astype(np.float64) / 255.0, world_from_camera, noise_m)
+    colors = color_rgb[keep].astype(np.float64) / 255.0
+    return FrameCloud(stamp_ns, points[keep], colors, world_from_camera, noise_m, int((keep | dropped).sum()), int(dropped.sum()))
 
 
 GROUND_BANDS_M = (0.3, 0.15, 0.08, 0.05)

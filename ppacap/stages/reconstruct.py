@@ -116,7 +116,8 @@ class ReconstructProcessor(FrameProcessor):
                 camera_pose = correction @ camera_pose
         return frame_cloud(
             frame.stamp_ns, depth_m, rgb, mask, k, camera_pose,
-            max_depth_m=self.params.max_depth_m, depth_filter_px=self.params.depth_filter_px, noise=self._noise,
+            max_depth_m=self.params.max_depth_m, depth_filter_px=self.params.depth_filter_px,
+            mixed_pixel_sigmas=self.params.mixed_pixel_sigmas, noise=self._noise,
         )  # fmt: skip
 
     def on_frame(self, frame: Frame) -> list[Envelope]:
@@ -173,6 +174,8 @@ class ReconstructProcessor(FrameProcessor):
             accepted=[a.accepted for a in fused.alignments],
             fallback=fused.fallback,
             reason="; ".join(reasons),
+            actor_pixels=sum(c.actor_pixels for c in present),
+            mixed_pixels=sum(c.mixed_pixels for c in present),
         )
         poses = PosesInFrame(
             timestamp=Time.from_ns(fused.stamp_ns), frame_id="world", poses=[pose_from_transform(p) for p in fused.world_from_cameras]
@@ -187,7 +190,7 @@ class ReconstructProcessor(FrameProcessor):
 
 RECONSTRUCT = Stage(
     name="reconstruct",
-    version=2,
+    version=3,
     summary="Reconstruct the moving actor: fuse short windows of RGB-D frames with multi-scale colored ICP.",
     params_model=ReconstructParams,
     factory=Framewise(ReconstructProcessor),
