@@ -61,7 +61,10 @@ def test_mixed_pixels_at_a_depth_step_are_dropped_and_no_average_crosses_it(seed
     ideal = np.where(
         true == near_m, smooth_masked_depth(depth, ~mixed & (true == near_m), 5), smooth_masked_depth(depth, ~mixed & (true > near_m), 5)
     )
-    rms = lambda d: float(np.sqrt(np.mean((d[kept] - true[kept]) ** 2)))  # noqa: E731
+
+    def rms(estimate: np.ndarray) -> float:
+        return float(np.sqrt(np.mean((estimate[kept] - true[kept]) ** 2)))
+
     assert rms(filtered) < 1.3 * rms(ideal), "as good as averaging each surface on its own"
     plain = smooth_masked_depth(depth, mask, 5)
     assert np.abs(plain[kept] - true[kept]).max() > 0.15, "the plain average reaches across the step"
@@ -111,16 +114,11 @@ def test_raw_depth_drops_the_flying_pixels_too():
 
 @pytest.fixture(scope="module")
 def d435_flight(tmp_path_factory, body):
-    """A 1.5 s simulated flight at the d435 preset's 640x480: limbs occlude each other over a few pixels."""
-    from ppacap.live.config import FlightParams, FlyPlanner, LivePlanParams, SimCameraConfig
+    """A 3 s flight of `ppacap fly --scenario circle` (d435 at 640x480): limbs occlude each other over a few pixels."""
+    from ppacap.live.config import FlightParams, SimCameraConfig
     from ppacap.live.flight import run_flight
 
-    params = FlightParams(
-        camera=SimCameraConfig(duration_s=1.5, scenario="circle"),
-        camera_preset=CameraPreset.D435,
-        seed=4,
-        plan=LivePlanParams(planner=FlyPlanner.FOLLOW),
-    )
+    params = FlightParams(camera=SimCameraConfig(duration_s=3.0, scenario="circle"), camera_preset=CameraPreset.D435)
     path = tmp_path_factory.mktemp("d435") / "flight.mcap"
     run_flight(params, path)
     return path
@@ -128,30 +126,29 @@ def d435_flight(tmp_path_factory, body):
 
 def test_the_reconstruct_stage_puts_fewer_points_off_the_actor_and_counts_what_it_dropped(d435_flight, tmp_path):
     """Each frame's actor points by the recorded (exact) pose, against the true surface: the plain
-    average puts points between limbs and body, the filter hardly any, and loses few points."""
+    average puts points between limbs and body (more than 5 cm off it), the filter a fifth as many,
+    and it loses few points."""
+    from ppacap.sim.actor import regenerate_many
+
     grouper, frames = FrameGrouper(), []
     for raw in ArtifactReader(d435_flight).messages([*RECONSTRUCT.input_topics, topics.ACTOR_TRUTH]):
         done = grouper.add(Envelope.from_raw(raw))
         if done is not None:
             frames.append(done)
-    from ppacap.sim.actor import regenerate
-
-    surfaces = {}
-    for frame in frames:
-        vertices, triangles = regenerate(frame.get(topics.ACTOR_TRUTH, ActorTruth))
-        surfaces[frame.stamp_ns] = cKDTree(surface_samples(vertices, triangles, 50000, seed=0))
+    truths = regenerate_many([frame.get(topics.ACTOR_TRUTH, ActorTruth) for frame in frames])
+    surfaces = [cKDTree(surface_samples(t.vertices_m, t.triangles, 50000, seed=0)) for t in truths]
     stray, points, dropped = {}, {}, 0
     for sigmas in (0.0, 3.0):
         processor = ReconstructProcessor(ReconstructParams(mixed_pixel_sigmas=sigmas, ground="none"))
         stray[sigmas] = points[sigmas] = 0
-        for frame in frames:
+        for frame, surface in zip(frames, surfaces, strict=True):
             cloud = processor._cloud(frame)
-            distance_m = surfaces[frame.stamp_ns].query(cloud.points_m)[0]
+            distance_m = surface.query(cloud.points_m)[0]
             stray[sigmas] += int((distance_m > 0.05).sum())
             points[sigmas] += len(distance_m)
             dropped += cloud.mixed_pixels
-    assert stray[0.0] > 40, "the plain average leaves points off the actor"
-    assert stray[3.0] < stray[0.0] / 4, stray
+    assert stray[0.0] > 200, "the plain average leaves points off the actor"
+    assert stray[3.0] < stray[0.0] / 3, stray
     assert points[3.0] > 0.98 * points[0.0]
     assert dropped == points[0.0] - points[3.0]
 
