@@ -49,13 +49,15 @@ def main() -> None:
     parser.add_argument("--sigmas", type=float, default=ReconstructParams().mixed_pixel_sigmas, help="the filter's tolerance")
     args = parser.parse_args()
     for flight in args.flight:
-        grouper, frames = FrameGrouper(), []
+        grouper, frames, recorded = FrameGrouper(), [], []
         for raw in ArtifactReader(flight).messages([*RECONSTRUCT.input_topics, topics.ACTOR_TRUTH]):
             done = grouper.add(Envelope.from_raw(raw))
-            if done is not None and done.get(topics.ACTOR_TRUTH, ActorTruth) is not None:
+            truth = None if done is None else done.get(topics.ACTOR_TRUTH, ActorTruth)
+            if done is not None and truth is not None:
                 frames.append(done)
-        frames = frames[:: args.every]
-        truths = regenerate_many([frame.get(topics.ACTOR_TRUTH, ActorTruth) for frame in frames])
+                recorded.append(truth)
+        frames, recorded = frames[:: args.every], recorded[:: args.every]
+        truths = regenerate_many(recorded)
         surfaces = [cKDTree(surface_samples(t.vertices_m, t.triangles, SAMPLES, seed=0)) for t in truths]
         for sigmas, label in ((0.0, "off"), (args.sigmas, "on")):
             processor = ReconstructProcessor(ReconstructParams(mixed_pixel_sigmas=sigmas, ground=GroundAlignment.NONE))
