@@ -237,30 +237,24 @@ def same_surface_depth(
     dropped = np.zeros(depth_m.shape, dtype=bool)
     if not valid.any():
         return out, dropped
-    rows, cols = np.nonzero(valid)
-    r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
     window = max(size_px, 3)
     before, after = window // 2, window - 1 - window // 2  # as cv2's box filter anchors an even window
-    roi = np.where(valid[r0:r1, c0:c1], depth_m[r0:r1, c0:c1], np.inf).astype(np.float32)
-    padded = np.pad(roi, ((before, after), (before, after)), constant_values=np.inf)
-    values = np.sort(np.lib.stride_tricks.sliding_window_view(padded, (window, window)).reshape(*roi.shape, -1), axis=-1)
+    padded = np.pad(np.where(valid, depth_m, np.inf).astype(np.float32), ((before, after), (before, after)), constant_values=np.inf)
+    rows, cols = np.nonzero(valid)
+    own = padded[rows + before, cols + before]
+    windows = np.lib.stride_tricks.sliding_window_view(padded, (window, window))[rows, cols]
+    values = np.sort(windows.reshape(len(rows), -1), axis=-1)  # (N, window^2), no reading (inf) last
     count = np.isfinite(values).sum(axis=-1)
-    median = np.take_along_axis(values, np.maximum(count - 1, 0)[..., None] // 2, axis=-1)[..., 0]
-    median = np.where(count > 0, median, 0.0).astype(np.float32)
+    median = values[np.arange(len(rows)), (count - 1) // 2]
     sigma = np.maximum(noise.sigma_m(median, focal_px) if noise is not None else 0.0, np.float32(MIXED_PIXEL_SIGMA_FLOOR) * median)
-    tolerance = np.float32(sigmas) * sigma
-    inside = valid[r0:r1, c0:c1]
-    own = np.where(inside, roi, np.float32(0.0))
-    agree = (np.abs(values - own[..., None]) <= tolerance[..., None]).sum(axis=-1)
-    keep = inside & (2 * agree > count)
+    tolerance = (np.float32(sigmas) * sigma)[:, None]
+    keep = 2 * (np.abs(values - own[:, None]) <= tolerance).sum(axis=-1) > count
+    depth = own
     if size_px > 1:
-        near = np.abs(values - median[..., None]) <= tolerance[..., None]
-        members = near.sum(axis=-1)
-        average = np.where(near, values, 0.0).sum(axis=-1) / np.maximum(members, 1)
-    else:
-        average = roi
-    out[r0:r1, c0:c1] = np.where(keep, average, 0.0)
-    dropped[r0:r1, c0:c1] = inside & ~keep
+        near = np.abs(values - median[:, None]) <= tolerance
+        depth = np.where(near, values, 0.0).sum(axis=-1) / np.maximum(near.sum(axis=-1), 1)
+    out[rows[keep], cols[keep]] = depth[keep]
+    dropped[rows[~keep], cols[~keep]] = True
     return out, dropped
 
 
