@@ -7,8 +7,9 @@ Every --every-th frame's actor points, as the reconstruct stage back-projects th
 ``ReconstructProcessor``) by the recorded camera pose (exact in simulation; ground alignment
 off, so only the depth processing differs), with the filter on (--sigmas) and off (0, the plain
 average of the mask's pixels, the baseline of the same run): points, the share of actor pixels
-dropped, and the points farther than 5 and 8 cm from the true surface at the frame's time
-(100,000 samples of it), the stray points the filter is for. Window coverage and Chamfer
+dropped, the points farther than 5 and 8 cm from the true surface at the frame's time
+(100,000 samples of it), the stray points the filter is for, and the median time of a frame's
+decoding and back-projection (the filter's cost is the difference). Window coverage and Chamfer
 distance come from ``ppacap reconstruct`` then ``ppacap eval flight``, with
 ``--mixed-pixel-sigmas 0`` for the baseline.
 
@@ -19,6 +20,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
+import time
 from pathlib import Path
 
 import numpy as np
@@ -61,9 +64,11 @@ def main() -> None:
         surfaces = [cKDTree(surface_samples(t.vertices_m, t.triangles, SAMPLES, seed=0)) for t in truths]
         for sigmas, label in ((0.0, "off"), (args.sigmas, "on")):
             processor = ReconstructProcessor(ReconstructParams(mixed_pixel_sigmas=sigmas, ground=GroundAlignment.NONE))
-            points, pixels, dropped, stray = 0, 0, 0, np.zeros(len(STRAY_M), dtype=int)
+            points, pixels, dropped, stray, seconds = 0, 0, 0, np.zeros(len(STRAY_M), dtype=int), []
             for frame, surface in zip(frames, surfaces, strict=True):
+                start = time.perf_counter()
                 cloud = processor._cloud(frame)
+                seconds.append(time.perf_counter() - start)
                 if cloud is None:
                     continue
                 distance_m = surface.query(cloud.points_m)[0]
@@ -72,6 +77,7 @@ def main() -> None:
             name = f"mixed-pixels-{flight.stem}-{label}"
             emit(f"{name}-points", points, "points")
             emit(f"{name}-dropped", 100.0 * dropped / max(pixels, 1), "%")
+            emit(f"{name}-time-per-frame", 1000 * statistics.median(seconds), "ms")
             for limit, count in zip(STRAY_M, stray, strict=True):
                 emit(f"{name}-beyond-{round(limit * 100)}cm", count, "points")
                 emit(f"{name}-beyond-{round(limit * 100)}cm-share", 100.0 * count / max(points, 1), "%")
