@@ -81,8 +81,8 @@ class BodyFitParams(Params):
     mixed_pixel_sigmas: float = Field(
         3.0,
         ge=0.0,
-        description="Drop actor pixels more than this many depth-noise sigmas off their neighbourhood's median depth, "
-        "and average only within it (0: off)",
+        description="Drop actor pixels that no more than half their neighbours agree with to this many depth-noise sigmas, "
+        "and average each pixel's depth on its own surface (0: off, the plain average)",
     )
     depth_noise: DepthNoise = Field(
         DepthNoise.D435,

@@ -86,8 +86,8 @@ class ReconstructParams(Params):
     mixed_pixel_sigmas: float = Field(
         3.0,
         ge=0.0,
-        description="Drop actor pixels more than this many depth-noise sigmas off their neighbourhood's median depth, "
-        "and average only within it (0: off)",
+        description="Drop actor pixels that no more than half their neighbours agree with to this many depth-noise sigmas, "
+        "and average each pixel's depth on its own surface (0: off, the plain average)",
     )
     registration: Registration = Field(Registration.COLORED_ICP, description="colored-icp or none (the recorded poses)")
     ground: GroundAlignment = Field(
@@ -98,7 +98,9 @@ class ReconstructParams(Params):
         7, ge=0, le=60, description="Re-anchor each frame on the actor's apparent path smoothed over this many frames either side (0: off)"
     )
     depth_noise: DepthNoise = Field(
-        DepthNoise.D435, description="Depth noise the alignment limits allow for: d435 (active stereo, sigma ~ z^2) or none (exact depth)"
+        DepthNoise.D435,
+        description="Depth noise the alignment limits and the mixed-pixel filter allow for: d435 (active stereo, sigma ~ z^2) "
+        "or none (exact depth)",
     )
     min_fitness_ratio: float = Field(
         0.7, gt=0.0, le=1.0, description="Reject an alignment matching fewer of its points than this part of what a correct one matches"
@@ -227,9 +229,8 @@ def same_surface_depth(
     within the tolerance of it) averages only the readings within the tolerance of the median, so
     an average never reaches across a step between a limb and the body behind it (the plain box
     average puts points in the gap between the legs, in straight lines along the camera's rays).
-    Only the per-pixel tolerance comes from
-    the noise model, so the filter holds for noise correlated between neighbours as for
-    independent noise. Returns the (H, W) float32 depth (0 where dropped or outside the mask) and
+    Only the per-pixel tolerance comes from the noise model, so the filter holds for noise
+    correlated between neighbours as for independent noise. Returns the (H, W) float32 depth (0 where dropped or outside the mask) and
     the (H, W) bool dropped pixels.
     """
     valid = mask & np.isfinite(depth_m) & (depth_m > 0)
