@@ -88,13 +88,14 @@ def test_an_impossible_report_stops_commanding_and_no_setpoint_ever_leaves_the_l
             assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
             vehicle.lie(lie_ned_m, 1.5)
             assert wait_until(lambda: fault in drone.fault, 1.0), drone.fault
+            # the lie is not believed (an estimator reset's new position is, once plausible for 1 s: look at once)
+            assert np.all(np.isfinite(drone.world_from_drone())) and np.allclose(drone.position_m, [0.0, 0.0, 2.0], atol=0.05)
             during = drone.setpoints_sent
-            deadline = time.monotonic() + 1.0
+            deadline = time.monotonic() + 0.5
             while time.monotonic() < deadline:  # the loop keeps asking for holds, as ppacap fly's failsafe does
                 drone.hold()
                 time.sleep(0.02)
             assert drone.setpoints_sent == during, "setpoints sent while the reported position was implausible"
-            assert np.all(np.isfinite(drone.world_from_drone())) and np.allclose(drone.position_m, [0.0, 0.0, 2.0], atol=0.05)
             assert wait_until(lambda: drone.fault == "", 3.0), "commanding resumes once reports are plausible again"
             drone.hold()
             assert wait_until(lambda: drone.setpoints_sent > during)
