@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from ppacap.backends.drone import DroneBackend, Setpoint
 from ppacap.backends.mavlink import ned
-from ppacap.backends.mavlink.emulator import Autopilot, VehicleEmulator
+from ppacap.backends.mavlink.emulator import Autopilot, Failsafes, Start, VehicleEmulator
 from ppacap.backends.mavlink.link import Engage, LinkState, MavlinkDrone, load_signing_key, mavutil_module
 from ppacap.errors import PpacapError
 from ppacap.messages.images import decode_mask
@@ -120,7 +120,7 @@ def test_setpoints_stream_engage_the_right_mode_and_are_followed_in_the_world_fr
             # the mode table came from the heartbeat: ArduCopter GUIDED is 4 (not PX4's OFFBOARD number)
             expected = (29.0, 6.0) if autopilot is Autopilot.PX4 else (1.0, 4.0)
             assert vehicle.mode_requests == [expected]
-            assert wait_until(lambda: np.allclose(drone.position_m, [3.0, 1.0, 2.5], atol=0.05))
+            assert wait_until(lambda: np.allclose(drone.position_m, [3.0, 1.0, 2.5], atol=0.05), 15.0)
             assert np.allclose(vehicle.position_ned_m, [1.0, 3.0, -2.5], atol=0.05)  # north 1, east 3, 2.5 up
             assert wait_until(lambda: abs(ned.world_yaw_from_ned(vehicle.yaw_ned_rad) - math.pi / 2) < 0.02)  # looking north
             state = drone.state(123)
@@ -135,7 +135,7 @@ def test_setpoints_stream_at_least_10_hz_before_and_while_engaged():
         drone.hold()
         time.sleep(2.0)
         before = vehicle.setpoints_accepted
-        assert drone.link_state is LinkState.STREAMING and vehicle.mode == "POSCTL" and vehicle.mode_requests == []
+        assert drone.link_state is LinkState.STREAMING and vehicle.mode == "LOITER" and vehicle.mode_requests == []
         assert before >= 2.0 * 10
         vehicle.set_mode("OFFBOARD")  # the operator engages
         assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
@@ -143,10 +143,12 @@ def test_setpoints_stream_at_least_10_hz_before_and_while_engaged():
         assert vehicle.setpoints_accepted - before >= 10
 
 
-def test_a_dropped_link_stops_commanding_and_px4_needs_the_operator_to_resume():
+def test_a_dropped_link_stops_commanding_and_ppacap_stays_silent_through_px4s_failsafe():
+    """PX4's offboard loss is a Return (no RC), reported MAV_STATE_CRITICAL; a stream would put it back in
+    OFFBOARD by itself, so ppacap sends nothing until the operator takes over, then streams and waits for OFFBOARD."""
     port = free_port()
     with (
-        VehicleEmulator(port, autopilot=Autopilot.PX4, offboard_loss_s=0.5) as vehicle,
+        VehicleEmulator(port, autopilot=Autopilot.PX4, position_ned_m=(0.0, -4.0, -2.0), offboard_loss_s=0.5) as vehicle,
         MavlinkDrone(f"udpin:127.0.0.1:{port}", link_timeout_s=1.5) as drone,
     ):
         drone.wait_for_position(2.0)
@@ -157,17 +159,144 @@ def test_a_dropped_link_stops_commanding_and_px4_needs_the_operator_to_resume():
         sent = drone.setpoints_sent
         time.sleep(1.0)
         assert drone.setpoints_sent == sent, "setpoints sent while the link was lost"
-        assert wait_until(lambda: drone.link_alive, 4.0)
-        time.sleep(0.5)
-        # PX4 fell back to Hold (offboard loss); ppacap streams but never re-engages on its own
-        assert vehicle.mode == "LOITER" and drone.link_state is LinkState.STREAMING
+        assert wait_until(lambda: drone.link_state is LinkState.FAILSAFE, 4.0), drone.link_state
+        time.sleep(1.0)
+        assert vehicle.mode == "RTL" and vehicle.failsafe == "offboard loss", "ppacap's stream ended the failsafe"
+        assert drone.setpoints_sent == sent and drone.fault == "vehicle failsafe (RTL)"
         assert len(vehicle.mode_requests) == 1
         events = " | ".join(drone.events())
-        assert "heartbeat lost" in events and "waiting for the operator to select OFFBOARD" in events
+        assert "heartbeat lost" in events and "link back, vehicle in a failsafe (RTL): setpoints stopped" in events
+        vehicle.set_mode("LOITER")  # the operator takes over: the failsafe ends
+        assert wait_until(lambda: drone.link_state is LinkState.STREAMING, 3.0)
+        assert "waiting for the operator to select OFFBOARD" in " | ".join(drone.events())
         drone.send_setpoint(Setpoint(position_m=np.array([2.0, 0.0, 2.0]), look_at_m=np.array([10.0, 0.0, 1.0])))
+        assert wait_until(lambda: drone.setpoints_sent > sent)
         vehicle.set_mode("OFFBOARD")
         assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
-        assert wait_until(lambda: np.allclose(drone.position_m, [2.0, 0.0, 2.0], atol=0.05))
+        assert wait_until(lambda: np.allclose(drone.position_m, [2.0, 0.0, 2.0], atol=0.05), 15.0)
+
+
+def test_the_emulated_px4_returns_to_offboard_when_setpoints_stream_again_in_its_failsafe():
+    """What PX4 SITL did after a 3 s link loss, and why ppacap is silent in a failsafe: its user's intention stays OFFBOARD."""
+    port = free_port()
+    mavutil = mavutil_module()
+    with VehicleEmulator(port, offboard_loss_s=0.5) as vehicle:
+        link = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=191)
+        try:
+            assert link.wait_heartbeat(timeout=5.0) is not None
+
+            def stream(seconds: float) -> None:
+                end = time.monotonic() + seconds
+                while time.monotonic() < end:
+                    link.mav.set_position_target_local_ned_send(0, 1, 1, 1, 2552, 0.0, 0.0, -2.0, 0, 0, 0, 0, 0, 0, 0.0, 0)
+                    time.sleep(0.05)
+
+            stream(0.3)
+            link.mav.command_long_send(1, 1, 176, 0, 29, 6, 0, 0, 0, 0, 0)  # OFFBOARD
+            stream(0.5)
+            assert vehicle.mode == "OFFBOARD"
+            assert wait_until(lambda: vehicle.mode == "RTL", 2.0) and vehicle.failsafe == "offboard loss"
+            statuses = [link.recv_match(type="HEARTBEAT", blocking=True, timeout=1.5) for _ in range(2)]
+            assert statuses[-1] is not None and statuses[-1].system_status == mavutil.mavlink.MAV_STATE_CRITICAL
+            stream(0.3)
+            assert vehicle.mode == "OFFBOARD" and not vehicle.failsafe, "back in OFFBOARD without being asked"
+        finally:
+            link.close()
+
+
+@pytest.mark.parametrize("autopilot", [Autopilot.PX4, Autopilot.ARDUPILOT])
+def test_streams_acks_and_refusals_are_the_real_stacks(autopilot):
+    """PX4 streams position and attitude unasked and acknowledges twice; ArduCopter sends only heartbeats until
+    SET_MESSAGE_INTERVAL; a refused mode is TEMPORARILY_REJECTED (PX4) or FAILED (ArduPilot)."""
+    port = free_port()
+    mavutil = mavutil_module()
+    mavlink = mavutil.mavlink
+    with VehicleEmulator(port, autopilot=autopilot):
+        link = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=191)
+        try:
+            seen: list[str] = []
+            end = time.monotonic() + 1.5
+            while time.monotonic() < end:
+                message = link.recv_match(blocking=True, timeout=0.1)
+                if message is not None:
+                    seen.append(message.get_type())
+            unasked = "LOCAL_POSITION_NED" in seen and "ATTITUDE" in seen
+            assert unasked is (autopilot is Autopilot.PX4) and "HEARTBEAT" in seen
+            link.mav.command_long_send(1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 32, 1e6 / 10, 0, 0, 0, 0, 0)
+            link.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 99, 0, 0, 0, 0, 0)  # no such mode
+            acks, positions = [], 0
+            end = time.monotonic() + 1.5
+            while time.monotonic() < end:
+                message = link.recv_match(blocking=True, timeout=0.1)
+                if message is not None and message.get_type() == "COMMAND_ACK":
+                    acks.append((message.command, message.result))
+                positions += message is not None and message.get_type() == "LOCAL_POSITION_NED"
+            refused = mavlink.MAV_RESULT_TEMPORARILY_REJECTED if autopilot is Autopilot.PX4 else mavlink.MAV_RESULT_FAILED
+            copies = 2 if autopilot is Autopilot.PX4 else 1
+            assert (
+                acks
+                == [(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_RESULT_ACCEPTED)] * copies
+                + [(mavlink.MAV_CMD_DO_SET_MODE, refused)] * copies
+            )
+            assert 8 <= positions <= 20, "LOCAL_POSITION_NED at the asked 10 Hz"
+        finally:
+            link.close()
+
+
+@pytest.mark.parametrize("autopilot", [Autopilot.PX4, Autopilot.ARDUPILOT])
+def test_the_safety_pilot_flies_the_emulated_vehicle_as_the_real_one(autopilot):
+    """The steps tests/sitl.py takes against SITL: arming refused until the estimator is ready, then arm,
+    take off (PX4: an altitude above sea level; ArduCopter: a height, in GUIDED), fly to the start, hold."""
+    from sitl import Pilot
+
+    port = free_port()
+    with VehicleEmulator(port, autopilot=autopilot, start=Start.LANDED, ready_s=2.0) as vehicle:
+        pilot = Pilot(f"udpin:127.0.0.1:{port}", timeout_s=5.0)
+        try:
+            assert not vehicle.armed and vehicle.mode == ("LOITER" if autopilot is Autopilot.PX4 else "STABILIZE")
+            if autopilot is Autopilot.ARDUPILOT:
+                assert pilot.set_mode("GUIDED") == 0
+            armed_s = pilot.arm(timeout_s=10.0)
+            assert armed_s >= 1.5 and any(text.startswith(("Arming denied", "Arm: Need")) for text in vehicle.texts)
+            pilot.take_off(2.0)
+            assert -vehicle.position_ned_m[2] == pytest.approx(2.0, abs=0.3)
+            pilot.fly_to((0.0, -4.0, -2.0), math.pi / 2, hold_mode="LOITER")
+            assert vehicle.mode == "LOITER" and np.allclose(vehicle.position_ned_m, [0.0, -4.0, -2.0], atol=0.25)
+        finally:
+            pilot.close()
+
+
+def test_ardupilot_guided_never_times_out_and_its_gcs_failsafe_returns():
+    """GUIDED holds the last target through a link loss; with FS_GCS_ENABLE the lost GCS heartbeat (ppacap's,
+    system id 255) is an RTL, which clears when it is back; the vehicle never goes back to GUIDED by itself."""
+    port = free_port()
+    with (
+        VehicleEmulator(port, autopilot=Autopilot.ARDUPILOT) as vehicle,
+        MavlinkDrone(f"udpin:127.0.0.1:{port}", link_timeout_s=1.5) as drone,
+    ):
+        drone.wait_for_position(2.0)
+        drone.hold()
+        assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
+        vehicle.drop_link(3.0)
+        time.sleep(3.5)
+        assert vehicle.mode == "GUIDED" and not vehicle.failsafe
+        assert wait_until(lambda: drone.link_state is LinkState.COMMANDING, 3.0), "back in GUIDED: commanding again"
+    port = free_port()
+    failsafes = Failsafes(gcs_loss_s=1.0)
+    with (
+        VehicleEmulator(port, autopilot=Autopilot.ARDUPILOT, failsafes=failsafes) as vehicle,
+        MavlinkDrone(f"udpin:127.0.0.1:{port}", link_timeout_s=1.5) as drone,
+    ):
+        drone.wait_for_position(2.0)
+        drone.hold()
+        assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
+        vehicle.drop_link(3.0)
+        assert wait_until(lambda: vehicle.mode == "RTL", 3.0) and vehicle.failsafe == "GCS loss"
+        assert wait_until(lambda: not vehicle.failsafe, 4.0), "the GCS heartbeat is back: the failsafe clears"
+        assert wait_until(lambda: drone.link_state is LinkState.STREAMING, 3.0)
+        time.sleep(1.0)
+        assert vehicle.mode == "RTL" and len(vehicle.mode_requests) == 1, "nobody asked for GUIDED again"
+        assert "link back, vehicle in RTL; waiting for the operator to select GUIDED" in " | ".join(drone.events())
 
 
 def test_signing_refuses_a_spoofed_unsigned_setpoint_and_a_wrong_key():
@@ -230,18 +359,19 @@ def test_fly_over_mavlink_follows_the_actor_and_rides_out_a_dropped_link(tmp_pat
         elif raw.topic == topics.LOG:
             logs.append(message.message)
         elif raw.topic == topics.MASK:
-            in_view[raw.log_time_ns] = decode_mask(message).mean() >= 0.01
+            in_view[raw.log_time_ns] = decode_mask(message).mean() > 0.0
         else:
             sources.add(message.source.name)
     assert not reader.report.truncated and sources == {"MAVLINK"}
-    # While the link is down (2 s of the 8) the vehicle holds and the actor walks on, out of view
-    # for a while after the link is back (the longer the more the machine is loaded): the loop
-    # keeps the actor in view before the drop and has it back in view by the flight's last second.
+    # While the link is down (2 s of the 8) the vehicle holds and the actor walks on. The emulated
+    # vehicle is as slow as PX4 and ArduCopter (a target 1 m ahead, the step limit, moves it at
+    # under 1 m/s), so the walking actor draws away and shrinks below the 1 % of pixels the flight
+    # counts as in view; the loop keeps it in the image before the drop and in the last second.
     actions = [action for _, action in steps]
     first_silent, last_silent = actions.index("silent"), len(actions) - 1 - actions[::-1].index("silent")
     before = [in_view[stamp_ns] for stamp_ns, action in steps[:first_silent] if action == "fly"]
-    assert len(before) >= 15 and all(before), "the actor in view while the loop flies, before the drop"
-    assert all(in_view[stamp_ns] for stamp_ns, _ in steps[-15:]), "the actor back in view after the link came back"
+    assert len(before) >= 15 and all(before), "the actor in the image while the loop flies, before the drop"
+    assert all(in_view[stamp_ns] for stamp_ns, _ in steps[-15:]), "the actor in the image after the link came back"
     text = " | ".join(logs)
     assert "vehicle in GUIDED: commanding" in text and "heartbeat lost" in text and "link back, vehicle in GUIDED" in text
     assert "fly" in actions[:first_silent] and actions[last_silent + 1 :].count("fly") >= 15, (

@@ -28,6 +28,8 @@ class VehicleLimits:
     max_altitude_m: float = 20.0
     max_vehicle_speed_mps: float = 25.0
     """Faster than any multirotor ppacap flies: a report that moved faster is a glitch or a spoof."""
+    max_speed_mps: float = 3.0
+    """The fastest the setpoints move (the safety module's max_speed_mps): the velocity sent with one is at most this."""
     report_jitter_m: float = 0.5
     """Allowed on top of speed x interval (estimator noise between two reports)."""
     settle_s: float = 1.0

@@ -48,7 +48,7 @@ class SafetyParams(Params):
         """The limits a drone backend enforces itself on what it sends and on what the vehicle reports."""
         return VehicleLimits(
             geofence_m=self.geofence_m, min_altitude_m=self.min_altitude_m, max_altitude_m=self.max_altitude_m,
-            max_vehicle_speed_mps=self.max_vehicle_speed_mps,
+            max_vehicle_speed_mps=self.max_vehicle_speed_mps, max_speed_mps=self.max_speed_mps,
         )  # fmt: skip
 
     @model_validator(mode="after")

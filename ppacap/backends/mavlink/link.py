@@ -5,7 +5,9 @@ streams the latest position setpoint at ``setpoint_rate_hz`` (also before the ve
 OFFBOARD / GUIDED, which PX4 requires to enter it), sends its own heartbeat at 1 Hz, and
 tracks the link: when the vehicle's heartbeat is missing for ``link_timeout_s`` it stops
 commanding, and it resumes only once heartbeats are back and the vehicle is in OFFBOARD /
-GUIDED again, a mode the operator (or ``Engage.AUTO`` once, at the start) selects. Every
+GUIDED again, a mode the operator (or ``Engage.AUTO`` once, at the start) selects. While the
+vehicle's heartbeat reports a failsafe (MAV_STATE_CRITICAL) nothing is sent at all: a PX4 in its
+offboard-loss failsafe (RTL) returns to OFFBOARD by itself when setpoints stream again. Every
 reported position is checked against ``VehicleLimits`` (ppacap.backends.limits): an implausible
 one stops commanding until reports are plausible again, and no setpoint outside the limits is
 ever sent, a hold included. The vehicle is the one ``vehicle_sysid`` names, or the only one
@@ -36,6 +38,10 @@ from ppacap.messages.ppacap import DroneSource, DroneState
 
 POSITION_ONLY_MASK = 8 | 16 | 32 | 64 | 128 | 256 | 2048
 """SET_POSITION_TARGET type_mask: use x, y, z and yaw; ignore velocity, acceleration and yaw rate."""
+POSITION_VELOCITY_MASK = 64 | 128 | 256 | 2048
+"""The same with the velocity as a feed-forward (PX4 OFFBOARD and ArduCopter GUIDED both take one)."""
+FEEDFORWARD_S = 0.2
+"""A setpoint's velocity is sent for this long after it (three frames at 15 Hz), then the target is held still."""
 
 
 def mavutil_module() -> ModuleType:
@@ -88,6 +94,9 @@ class LinkState(str, Enum):
     """The vehicle follows the setpoints."""
     LOST = "lost"
     """No heartbeat for link_timeout_s: nothing is sent until it is back."""
+    FAILSAFE = "failsafe"
+    """The vehicle's heartbeat reports a failsafe (MAV_STATE_CRITICAL or EMERGENCY): nothing is sent until it
+    clears, since PX4 ends its offboard-loss failsafe and returns to OFFBOARD by itself once setpoints stream again."""
 
 
 class MavlinkDrone:
@@ -137,9 +146,13 @@ class MavlinkDrone:
         self._velocity_ned_mps = np.zeros(3)
         self._attitude_rad = (0.0, 0.0, 0.0)
         self._desired: tuple[np.ndarray, float, float] | None = None  # NED position, NED yaw, gimbal pitch (down > 0)
+        self._previous_setpoint: tuple[np.ndarray, float] | None = None  # NED position, when it came
+        self._feedforward: tuple[np.ndarray, float] | None = None  # NED velocity of the setpoints, when
         self.gimbal_pitch_rad = 0.0
         """The commanded camera pitch below the horizon (the gimbal's own report is not read)."""
         self.mode = ""
+        self._vehicle_failsafe = False
+        self._mode_requested = False
         self.link_state = LinkState.STREAMING
         self._engaged_once = False
         self.setpoints_sent = 0
@@ -161,13 +174,18 @@ class MavlinkDrone:
     # the drone interface
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
-        """Stream this target from now on: the position, yaw and gimbal pitch that aim at ``look_at_m``."""
+        """Stream this target from now on: the position, yaw and gimbal pitch that aim at ``look_at_m``,
+        with the velocity the setpoints move at as a feed-forward. Without it the position controllers
+        lag: PX4 SIH moved at 0.76 m/s towards a target held 1 m ahead (the loop's step limit)."""
         position = np.asarray(setpoint.position_m, dtype=float)
         view = np.asarray(setpoint.look_at_m, dtype=float) - position
         yaw = math.atan2(view[1], view[0]) if math.hypot(view[0], view[1]) > 1e-6 else self._world_yaw()
         pitch = min(max(math.atan2(-view[2], math.hypot(view[0], view[1])), GIMBAL_PITCH_LIMITS_RAD[0]), GIMBAL_PITCH_LIMITS_RAD[1])
+        target, now = ned.ned_from_world_point(position), time.monotonic()
         with self._lock:
-            self._desired = (ned.ned_from_world_point(position), ned.ned_yaw_from_world(yaw), pitch)
+            self._feedforward = (self._setpoint_velocity(target, now), now)
+            self._previous_setpoint = (target, now)
+            self._desired = (target, ned.ned_yaw_from_world(yaw), pitch)
             self.gimbal_pitch_rad = pitch
         self._fresh.set()  # the I/O thread sends it at once (within its 5 ms poll), not at the next stream tick
 
@@ -182,7 +200,23 @@ class MavlinkDrone:
             else:
                 target = None
             self._desired = None if target is None else (target, self._attitude_rad[2], self.gimbal_pitch_rad)
+            self._previous_setpoint = self._feedforward = None
         self._fresh.set()
+
+    def _setpoint_velocity(self, target_ned_m: np.ndarray, now: float) -> np.ndarray:
+        """How fast the setpoints move (NED, m/s): from the previous one, if it came within half a
+        second, and never faster than ``limits.max_speed_mps``; still otherwise."""
+        if self._previous_setpoint is None:
+            return np.zeros(3)
+        previous, then = self._previous_setpoint
+        interval = now - then
+        if not 0.0 < interval <= 0.5:
+            return np.zeros(3)
+        velocity = (target_ned_m - previous) / max(interval, 1.0 / 60.0)
+        speed = float(np.linalg.norm(velocity))
+        if not math.isfinite(speed):
+            return np.zeros(3)
+        return velocity * min(1.0, self.limits.max_speed_mps / speed) if speed > 0.0 else velocity
 
     def advance(self, dt_s: float) -> None:
         """Nothing to integrate: a real vehicle moves on the wall clock."""
@@ -199,6 +233,8 @@ class MavlinkDrone:
     def fault(self) -> str:
         if not self.link_alive:
             return "link lost"
+        if self.link_state is LinkState.FAILSAFE:
+            return f"vehicle failsafe ({self.mode})"
         return self._position_fault
 
     def world_from_drone(self) -> np.ndarray:
@@ -261,6 +297,10 @@ class MavlinkDrone:
     def _is_vehicle(self, message) -> bool:
         return message.get_srcSystem() == self._target_system and message.get_srcComponent() == self._target_component
 
+    def _reports_failsafe(self, heartbeat) -> bool:
+        """PX4 (armed, in a failsafe) and ArduCopter (any failsafe triggered) say MAV_STATE_CRITICAL."""
+        return heartbeat.system_status in (self._mavlink.MAV_STATE_CRITICAL, self._mavlink.MAV_STATE_EMERGENCY)
+
     def _is_other_vehicle(self, message) -> bool:
         """A heartbeat of an autopilot that is not the one commanded (GCS and companion heartbeats are not vehicles)."""
         return (
@@ -281,6 +321,7 @@ class MavlinkDrone:
             self._autopilot = message.autopilot
             self._vehicle_type = message.type
             self.mode = self._mavutil.mode_string_v10(message)
+            self._vehicle_failsafe = self._reports_failsafe(message)
             self._pin_destination()
             if sysid is None:
                 self._check_alone(identify_s)
@@ -351,6 +392,7 @@ class MavlinkDrone:
                 self._note(f"mode {name} is unknown to this vehicle type")
                 return
             base, main, sub = self._mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, table[name], 0
+        self._mode_requested = True
         self._connection.mav.command_long_send(
             self._target_system, self._target_component, self._mavlink.MAV_CMD_DO_SET_MODE, 0, base, main, sub, 0, 0, 0, 0
         )
@@ -360,6 +402,7 @@ class MavlinkDrone:
         if kind == "HEARTBEAT" and self._is_vehicle(message):
             self._last_heartbeat_s = now
             mode = self._mavutil.mode_string_v10(message)
+            self._vehicle_failsafe = self._reports_failsafe(message)
             with self._lock:
                 self.mode = mode
         elif kind == "HEARTBEAT" and self._is_other_vehicle(message) and message.get_srcSystem() not in self._others:
@@ -374,7 +417,8 @@ class MavlinkDrone:
             if all(math.isfinite(angle) for angle in attitude):
                 with self._lock:
                     self._attitude_rad = attitude
-        elif kind == "COMMAND_ACK" and message.command == self._mavlink.MAV_CMD_DO_SET_MODE:
+        elif kind == "COMMAND_ACK" and message.command == self._mavlink.MAV_CMD_DO_SET_MODE and self._mode_requested:
+            self._mode_requested = False  # PX4 acknowledges every command twice on its onboard link: one note a request
             result = self._mavlink.enums["MAV_RESULT"][message.result].name
             self._note(f"mode change: {result}")
 
@@ -406,7 +450,8 @@ class MavlinkDrone:
             self._velocity_ned_mps = velocity_ned_mps if np.all(np.isfinite(velocity_ned_mps)) else np.zeros(3)
 
     def _update_link(self, now: float) -> None:
-        """The link state machine: lost on missing heartbeats, commanding only in OFFBOARD / GUIDED."""
+        """The link state machine: lost on missing heartbeats, silent while the vehicle is in a
+        failsafe, commanding only in OFFBOARD / GUIDED."""
         offboard = self._offboard_mode()
         alive = now - self._last_heartbeat_s < self._link_timeout_s
         state = self.link_state
@@ -414,11 +459,18 @@ class MavlinkDrone:
             if state is not LinkState.LOST:
                 self._note(f"heartbeat lost for {self._link_timeout_s:.1f} s: setpoints stopped")
             new = LinkState.LOST
+        elif self._vehicle_failsafe:
+            if state is not LinkState.FAILSAFE:
+                back = "link back, " if state is LinkState.LOST else ""
+                self._note(f"{back}vehicle in a failsafe ({self.mode}): setpoints stopped until it clears (the operator takes over)")
+            new = LinkState.FAILSAFE
         else:
             new = LinkState.COMMANDING if self.mode == offboard else LinkState.STREAMING
+            waiting = "" if new is LinkState.COMMANDING else f"; waiting for the operator to select {offboard}"
             if state is LinkState.LOST:
-                waiting = "" if new is LinkState.COMMANDING else f"; waiting for the operator to select {offboard}"
                 self._note(f"link back, vehicle in {self.mode}{waiting}")
+            elif state is LinkState.FAILSAFE:
+                self._note(f"vehicle failsafe cleared, vehicle in {self.mode}{waiting}")
             elif state is LinkState.STREAMING and new is LinkState.COMMANDING:
                 self._note(f"vehicle in {offboard}: commanding")
             elif state is LinkState.COMMANDING and new is LinkState.STREAMING:
@@ -447,11 +499,17 @@ class MavlinkDrone:
                 self._desired = None
             self._note(f"refused to send setpoint NED ({x:.1f}, {y:.1f}, {z:.1f}) m: outside the limits or not finite")
             return
+        with self._lock:
+            feedforward = self._feedforward
+        if feedforward is not None and now - feedforward[1] <= FEEDFORWARD_S and bool(np.any(feedforward[0])):
+            (vx, vy, vz), mask = feedforward[0], POSITION_VELOCITY_MASK
+        else:
+            (vx, vy, vz), mask = (0.0, 0.0, 0.0), POSITION_ONLY_MASK
         boot_ms = int(now * 1000) & 0xFFFFFFFF
         mav = self._connection.mav
         mav.set_position_target_local_ned_send(
-            boot_ms, self._target_system, self._target_component, self._mavlink.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
-            x, y, z, 0, 0, 0, 0, 0, 0, yaw, 0,
+            boot_ms, self._target_system, self._target_component, self._mavlink.MAV_FRAME_LOCAL_NED, mask,
+            x, y, z, vx, vy, vz, 0, 0, 0, yaw, 0,
         )  # fmt: skip
         mav.gimbal_manager_set_pitchyaw_send(self._target_system, self._target_component, 0, 0, -pitch, math.nan, math.nan, math.nan)
         self.setpoints_sent += 1
