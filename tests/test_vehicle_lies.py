@@ -81,7 +81,8 @@ def test_a_report_is_trusted_only_when_finite_inside_the_limits_and_no_faster_th
 def test_an_impossible_report_stops_commanding_and_no_setpoint_ever_leaves_the_limits(lie_ned_m, fault):
     port = free_port()
     limits = VehicleLimits(geofence_m=100.0, min_altitude_m=1.0, max_altitude_m=20.0)
-    with VehicleEmulator(port, position_ned_m=(0.0, 0.0, -2.0)) as vehicle:
+    # ArduCopter: GUIDED holds through the silence; a PX4 silent for over COM_OF_LOSS_T (1 s) returns, and ppacap stays silent then
+    with VehicleEmulator(port, autopilot=Autopilot.ARDUPILOT, position_ned_m=(0.0, 0.0, -2.0)) as vehicle:
         with MavlinkDrone(f"udpin:127.0.0.1:{port}", limits=limits) as drone:
             drone.wait_for_position(2.0)
             drone.hold()
