@@ -210,13 +210,17 @@ class Pilot:
         return time.monotonic() - start
 
     def arm(self, timeout_s: float = 120.0) -> float:
-        """Arm as soon as the vehicle allows it (ArduCopter refuses until its EKF uses GPS); seconds since the link opened."""
+        """Arm as soon as the vehicle allows it (ArduCopter refuses until its EKF uses GPS, and is armed in GUIDED,
+        where its takeoff command works); seconds since the link opened."""
         deadline = time.monotonic() + timeout_s
         while not self.state.armed:
             if time.monotonic() > deadline:
                 texts = "; ".join(text for _, text in self.state.texts[-5:])
                 raise AssertionError(f"not armed within {timeout_s:g} s: {texts}")
-            self.command(self.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout_s=2.0)
+            if not self.px4 and self.state.mode != "GUIDED":
+                self.set_mode("GUIDED")
+            else:
+                self.command(self.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout_s=2.0)
             time.sleep(0.5)
         return time.monotonic() - self.started_s
 

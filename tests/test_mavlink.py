@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from ppacap.backends.drone import DroneBackend, Setpoint
 from ppacap.backends.mavlink import ned
-from ppacap.backends.mavlink.emulator import Autopilot, Failsafes, Start, VehicleEmulator
+from ppacap.backends.mavlink.emulator import Autopilot, Failsafes, Rc, Start, VehicleEmulator
 from ppacap.backends.mavlink.link import Engage, LinkState, MavlinkDrone, load_signing_key, mavutil_module
 from ppacap.errors import PpacapError
 from ppacap.messages.images import decode_mask
@@ -125,7 +125,8 @@ def test_setpoints_stream_engage_the_right_mode_and_are_followed_in_the_world_fr
             assert wait_until(lambda: abs(ned.world_yaw_from_ned(vehicle.yaw_ned_rad) - math.pi / 2) < 0.02)  # looking north
             state = drone.state(123)
             assert state.mode == vehicle.offboard_mode and state.source.name == "MAVLINK"
-        assert wait_until(lambda: vehicle.mode == "LOITER")  # closing hands the vehicle to LOITER
+        hold = "LOITER" if autopilot is Autopilot.PX4 else "BRAKE"  # ArduCopter's LOITER flies the RC throttle
+        assert wait_until(lambda: vehicle.mode == hold)  # closing hands the vehicle to its hold mode
 
 
 def test_setpoints_stream_at_least_10_hz_before_and_while_engaged():
@@ -254,8 +255,6 @@ def test_the_safety_pilot_flies_the_emulated_vehicle_as_the_real_one(autopilot):
         pilot = Pilot(f"udpin:127.0.0.1:{port}", timeout_s=5.0)
         try:
             assert not vehicle.armed and vehicle.mode == ("LOITER" if autopilot is Autopilot.PX4 else "STABILIZE")
-            if autopilot is Autopilot.ARDUPILOT:
-                assert pilot.set_mode("GUIDED") == 0
             armed_s = pilot.arm(timeout_s=10.0)
             assert armed_s >= 1.5 and any(text.startswith(("Arming denied", "Arm: Need")) for text in vehicle.texts)
             pilot.take_off(2.0)
@@ -264,6 +263,22 @@ def test_the_safety_pilot_flies_the_emulated_vehicle_as_the_real_one(autopilot):
             assert vehicle.mode == "LOITER" and np.allclose(vehicle.position_ned_m, [0.0, -4.0, -2.0], atol=0.25)
         finally:
             pilot.close()
+
+
+def test_ardupilot_is_handed_to_brake_as_its_loiter_without_an_rc_descends():
+    """ArduCopter SITL handed to LOITER, no RC, descended and hit the ground: ppacap hands ArduPilot to BRAKE."""
+    port = free_port()
+    with VehicleEmulator(port, autopilot=Autopilot.ARDUPILOT, rc=Rc.NONE) as vehicle:
+        with MavlinkDrone(f"udpin:127.0.0.1:{port}") as drone:
+            drone.wait_for_position(2.0)
+            drone.hold()
+            assert wait_until(lambda: drone.link_state is LinkState.COMMANDING)
+            assert drone.hand_off_mode == "BRAKE"
+        assert wait_until(lambda: vehicle.mode == "BRAKE")
+        time.sleep(1.0)
+        assert vehicle.position_ned_m[2] == pytest.approx(-2.0, abs=0.05), "BRAKE holds"
+        vehicle.set_mode("LOITER")
+        assert wait_until(lambda: vehicle.position_ned_m[2] > -0.05, 3.0), "LOITER at the throttle's minimum: down"
 
 
 def test_ardupilot_guided_never_times_out_and_its_gcs_failsafe_returns():

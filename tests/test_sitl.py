@@ -38,7 +38,7 @@ def stack(request, tmp_path):
 
 
 def test_the_loop_flies_a_real_flight_stack_and_hands_it_back_holding(stack, tmp_path):
-    """Pilot: arm, take off to 2 m, fly to the start facing the actor. ppacap: engage, fly 20 s, hand back in LOITER."""
+    """Pilot: arm, take off to 2 m, fly to the start facing the actor. ppacap: engage, fly 20 s, hand back holding (PX4 Hold, ArduCopter BRAKE)."""
     sitl, pilot = stack
     params = FlightParams(
         camera_preset=CameraPreset.D435_424, drone=MavlinkConfig(connect=sitl.ppacap_url, heartbeat_timeout_s=20.0),
@@ -52,11 +52,11 @@ def test_the_loop_flies_a_real_flight_stack_and_hands_it_back_holding(stack, tmp
     summary = run_flight(params, tmp_path / "flight.mcap", camera=camera, on_notice=notices.append)
     text = " | ".join(notices)
     offboard = "OFFBOARD" if pilot.px4 else "GUIDED"
-    assert f"vehicle in {offboard}: commanding" in text and "closing: vehicle handed to LOITER" in text
+    assert f"vehicle in {offboard}: commanding" in text
     assert summary.frames == camera.frame_count
     assert summary.actor_in_view >= 0.8, summary
     assert summary.min_range_m >= params.safety.safe_radius_m - 0.5, summary
-    assert wait_until(lambda: pilot.state.mode == "LOITER", 5.0), pilot.state.mode
+    assert wait_until(lambda: pilot.state.mode == ("LOITER" if pilot.px4 else "BRAKE"), 5.0), pilot.state.mode
     assert pilot.state.armed and -pilot.state.position_ned_m[2] > 1.0, "handed back in the air"
 
 

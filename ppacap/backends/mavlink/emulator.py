@@ -35,6 +35,15 @@ class Autopilot(str, Enum):
     ARDUPILOT = "ardupilot"
 
 
+class Rc(str, Enum):
+    """The operator's radio, as ArduCopter's LOITER reads its throttle stick."""
+
+    CENTRED = "centred"
+    """An RC with its sticks centred: LOITER holds its altitude."""
+    NONE = "none"
+    """No RC, as SITL without a joystick: the throttle reads minimum and LOITER descends at PILOT_SPEED_DN (2.5 m/s)."""
+
+
 class Start(str, Enum):
     """Where the emulated vehicle is when the emulator starts."""
 
@@ -101,6 +110,7 @@ class VehicleEmulator:
         offboard_loss_s: float = 1.0,
         failsafes: Failsafes | None = None,
         ready_s: float | None = None,
+        rc: Rc = Rc.CENTRED,
         dynamics: EmulatorDynamics = EmulatorDynamics(),
         rate_hz: float = 50.0,
         system_id: int = 1,
@@ -150,6 +160,7 @@ class VehicleEmulator:
         self._armed_on_ground_s: float | None = None
         self._link_down_until_s = -math.inf
         self._dynamics = dynamics
+        self._rc = Rc(rc)
         self._period_s = 1.0 / rate_hz
         self._boot_s = time.monotonic()
         self._ready_at_s = self._boot_s + (READY_S[self.autopilot] if ready_s is None else ready_s) if landed else self._boot_s
@@ -371,8 +382,8 @@ class VehicleEmulator:
             mode = self._mavutil.interpret_px4_mode(int(message.param1), custom)
         else:
             mode = self._mavutil.mode_mapping_bynumber(self._mavlink.MAV_TYPE_QUADROTOR).get(int(message.param2), "UNKNOWN")
-        if mode == "UNKNOWN":
-            return self._refused()
+        if mode == "UNKNOWN" or (self.autopilot is Autopilot.ARDUPILOT and mode in ("GUIDED", "LOITER", "RTL") and now < self._ready_at_s):
+            return self._refused()  # ArduCopter's position modes need its position estimate
         if mode == "OFFBOARD" and now - self._last_setpoint_s > self.failsafes.offboard_loss_s:
             return self._refused()  # PX4 enters OFFBOARD only while setpoints stream
         self._enter(mode)
@@ -417,6 +428,8 @@ class VehicleEmulator:
             return goal, math.nan
         if self.mode == "RTL":
             return self._return_goal(), math.nan
+        if self.autopilot is Autopilot.ARDUPILOT and self.mode == "LOITER" and self._rc is Rc.NONE:
+            return np.array([self.position_ned_m[0], self.position_ned_m[1], 0.0]), math.nan  # down at the throttle's minimum
         if self.mode == self.offboard_mode and self._target is not None:
             return self._target
         return None
@@ -447,7 +460,8 @@ class VehicleEmulator:
         speed = float(np.hypot(velocity[0], velocity[1]))
         if speed > dynamics.max_speed_mps:
             velocity[:2] *= dynamics.max_speed_mps / speed
-        velocity[2] = min(max(velocity[2], -dynamics.max_climb_mps), dynamics.max_climb_mps)
+        descent = 2.5 if self.mode == "LOITER" and self._rc is Rc.NONE else dynamics.max_climb_mps  # ArduCopter PILOT_SPEED_DN
+        velocity[2] = min(max(velocity[2], -dynamics.max_climb_mps), descent)
         self.velocity_ned_mps = velocity
         self.position_ned_m = self.position_ned_m + velocity * dt_s
         self.position_ned_m[2] = min(self.position_ned_m[2], 0.0)  # the ground

@@ -271,13 +271,13 @@ class MavlinkDrone:
             time.sleep(0.01)
 
     def close(self, *, hold_s: float = 0.5) -> None:
-        """Hold for ``hold_s``, hand a commanded vehicle to LOITER, stop the I/O thread and close the link."""
+        """Hold for ``hold_s``, hand a commanded vehicle to its hold mode (``hand_off_mode``), stop the I/O thread and close the link."""
         if not self._stop.is_set():
             self.hold()
             if self.link_state is LinkState.COMMANDING:
                 time.sleep(hold_s)
-                self._set_mode("LOITER")
-                self._note("closing: vehicle handed to LOITER")
+                self._set_mode(self.hand_off_mode)
+                self._note(f"closing: vehicle handed to {self.hand_off_mode}")
             self._stop.set()
             self._thread.join(timeout=5.0)
         self._connection.close()
@@ -287,6 +287,13 @@ class MavlinkDrone:
     def _note(self, text: str) -> None:
         with self._lock:
             self._events.append(text)
+
+    @property
+    def hand_off_mode(self) -> str:
+        """Where ppacap leaves the vehicle: a mode that holds position with no pilot input. PX4 Hold
+        (LOITER); ArduCopter BRAKE, since its LOITER flies the RC throttle, which SITL without an RC
+        reads at minimum: handed to LOITER it descended from 2.3 m and hit the ground at 2.5 m/s."""
+        return "LOITER" if self._autopilot == self._mavlink.MAV_AUTOPILOT_PX4 else "BRAKE"
 
     def _offboard_mode(self) -> str:
         return "OFFBOARD" if self._autopilot == self._mavlink.MAV_AUTOPILOT_PX4 else "GUIDED"
