@@ -204,8 +204,9 @@ class MavlinkDrone:
         self._fresh.set()
 
     def _setpoint_velocity(self, target_ned_m: np.ndarray, now: float) -> np.ndarray:
-        """How fast the setpoints move (NED, m/s): from the previous one, if it came within half a
-        second, and never faster than ``limits.max_speed_mps``; still otherwise."""
+        """How fast the setpoints move horizontally (NED, m/s): from the previous one, if it came
+        within half a second, and never faster than ``limits.max_speed_mps``; still otherwise. Not
+        vertically: with a vertical one PX4 SIH overshot a descent to the 1 m floor down to 0.14 m."""
         if self._previous_setpoint is None:
             return np.zeros(3)
         previous, then = self._previous_setpoint
@@ -213,6 +214,7 @@ class MavlinkDrone:
         if not 0.0 < interval <= 0.5:
             return np.zeros(3)
         velocity = (target_ned_m - previous) / max(interval, 1.0 / 60.0)
+        velocity[2] = 0.0
         speed = float(np.linalg.norm(velocity))
         if not math.isfinite(speed):
             return np.zeros(3)
