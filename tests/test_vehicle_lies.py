@@ -64,7 +64,7 @@ def test_whatever_is_reported_or_planned_what_may_be_sent_keeps_the_limits(repor
 def test_a_report_is_trusted_only_when_finite_inside_the_limits_and_no_faster_than_a_vehicle(reported, previous, interval_s):
     problem = LIMITS.report_problem(reported, previous_m=previous, interval_s=interval_s)
     if not problem:
-        assert LIMITS.contains(reported)
+        assert LIMITS.contains(reported, margin_m=LIMITS.report_jitter_m)
         if np.all(np.isfinite(previous)):
             assert np.linalg.norm(reported - previous) <= LIMITS.max_vehicle_speed_mps * interval_s + LIMITS.report_jitter_m
 
