@@ -174,9 +174,11 @@ class MavlinkDrone:
     # the drone interface
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
-        """Stream this target from now on: the position, yaw and gimbal pitch that aim at ``look_at_m``,
-        with the velocity the setpoints move at as a feed-forward. Without it the position controllers
-        lag: PX4 SIH moved at 0.76 m/s towards a target held 1 m ahead (the loop's step limit)."""
+        """Stream this target from now on: the position, yaw and gimbal pitch that aim at ``look_at_m``;
+        to PX4 with the velocity the setpoints move at as a feed-forward, without which it lagged: PX4
+        SIH moved at 0.76 m/s towards a target held 1 m ahead (the loop's step limit). Not to ArduPilot:
+        ArduCopter's GUIDED moves a position target by its velocity until GUID_TIMEOUT (3 s), so a
+        3 s link loss let SITL fly on 14 m past the last setpoint."""
         position = np.asarray(setpoint.position_m, dtype=float)
         view = np.asarray(setpoint.look_at_m, dtype=float) - position
         yaw = math.atan2(view[1], view[0]) if math.hypot(view[0], view[1]) > 1e-6 else self._world_yaw()
@@ -509,7 +511,7 @@ class MavlinkDrone:
             self._note(f"refused to send setpoint NED ({x:.1f}, {y:.1f}, {z:.1f}) m: outside the limits or not finite")
             return
         with self._lock:
-            feedforward = self._feedforward
+            feedforward = self._feedforward if self._autopilot == self._mavlink.MAV_AUTOPILOT_PX4 else None
         if feedforward is not None and now - feedforward[1] <= FEEDFORWARD_S and bool(np.any(feedforward[0])):
             (vx, vy, vz), mask = feedforward[0], POSITION_VELOCITY_MASK
         else:
