@@ -256,13 +256,31 @@ def test_the_safety_pilot_flies_the_emulated_vehicle_as_the_real_one(autopilot):
         try:
             assert not vehicle.armed and vehicle.mode == ("LOITER" if autopilot is Autopilot.PX4 else "STABILIZE")
             armed_s = pilot.arm(timeout_s=10.0)
-            assert armed_s >= 1.5 and any(text.startswith(("Arming denied", "Arm: Need")) for text in vehicle.texts)
+            refusals = ("Arming denied", "Mode change failed: GUIDED requires position")  # ArduCopter is armed in GUIDED
+            assert armed_s >= 1.5 and any(text.startswith(refusals) for text in vehicle.texts), vehicle.texts
             pilot.take_off(2.0)
             assert -vehicle.position_ned_m[2] == pytest.approx(2.0, abs=0.3)
             pilot.fly_to((0.0, -4.0, -2.0), math.pi / 2, hold_mode="LOITER")
             assert vehicle.mode == "LOITER" and np.allclose(vehicle.position_ned_m, [0.0, -4.0, -2.0], atol=0.25)
         finally:
             pilot.close()
+
+
+def test_setpoints_carry_their_velocity_to_px4_only():
+    """PX4 takes the velocity as a feed-forward; ArduCopter's GUIDED would move the target by it for 3 s after a link loss."""
+    for autopilot in (Autopilot.PX4, Autopilot.ARDUPILOT):
+        port = free_port()
+        with VehicleEmulator(port, autopilot=autopilot) as vehicle, MavlinkDrone(f"udpin:127.0.0.1:{port}") as drone:
+            drone.wait_for_position(2.0)
+            for step in range(10):  # setpoints moving east at 1 m/s, 10 Hz
+                drone.send_setpoint(Setpoint(position_m=np.array([0.1 * step, 0.0, 2.0]), look_at_m=np.array([10.0, 0.0, 1.0])))
+                time.sleep(0.1)
+            assert wait_until(lambda: vehicle.setpoints_accepted > 10)
+            velocity = vehicle._target_velocity
+            if autopilot is Autopilot.PX4:
+                assert velocity[1] == pytest.approx(1.0, abs=0.5) and velocity[0] == velocity[2] == 0.0  # NED: east, horizontal only
+            else:
+                assert not np.any(velocity)
 
 
 def test_ardupilot_is_handed_to_brake_as_its_loiter_without_an_rc_descends():
@@ -276,6 +294,7 @@ def test_ardupilot_is_handed_to_brake_as_its_loiter_without_an_rc_descends():
             assert drone.hand_off_mode == "BRAKE"
         assert wait_until(lambda: vehicle.mode == "BRAKE")
         time.sleep(1.0)
+        assert vehicle.mode_requests == [(1.0, 17.0)], "the vehicle was in GUIDED from the start: only BRAKE was asked for"
         assert vehicle.position_ned_m[2] == pytest.approx(-2.0, abs=0.05), "BRAKE holds"
         vehicle.set_mode("LOITER")
         assert wait_until(lambda: vehicle.position_ned_m[2] > -0.05, 3.0), "LOITER at the throttle's minimum: down"

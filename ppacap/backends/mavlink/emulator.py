@@ -7,8 +7,9 @@ ArduCopter streams nothing but its heartbeat until asked with MAV_CMD_SET_MESSAG
 honour that command, DO_SET_MODE (refused: PX4 TEMPORARILY_REJECTED, ArduPilot FAILED), arming
 (refused until the estimator is ready) and takeoff (ArduCopter: in GUIDED, to a height above
 home; PX4: to an altitude above mean sea level, then Hold), and disarm when left on the ground.
-Position targets (with a velocity feed-forward when they carry one) are followed in OFFBOARD /
-GUIDED with first-order dynamics as slow as the real position controllers. PX4's offboard loss (COM_OF_LOSS_T) with no RC is a Return (RTL), reported
+Position targets (with a velocity feed-forward when they carry one, which ArduCopter also adds to
+the target until GUID_TIMEOUT) are followed in OFFBOARD / GUIDED with first-order dynamics as slow
+as the real position controllers. PX4's offboard loss (COM_OF_LOSS_T) with no RC is a Return (RTL), reported
 as MAV_STATE_CRITICAL, which setpoints streaming again end by putting the vehicle back in OFFBOARD;
 ArduPilot's GUIDED targets never time out, and its GCS failsafe (FS_GCS_ENABLE, off by default)
 returns when the ground station's heartbeat (system id 255) stops. ``drop_link`` cuts the link
@@ -48,7 +49,7 @@ class Start(str, Enum):
     """Where the emulated vehicle is when the emulator starts."""
 
     HOVERING = "hovering"
-    """Armed and hovering at ``position_ned_m`` in the hold mode (PX4 Hold, ArduCopter LOITER), as after the operator's takeoff."""
+    """Armed and hovering at ``position_ned_m`` in the hold mode (PX4 Hold, ArduCopter LOITER; GUIDED with ``Rc.NONE``), as after the operator's takeoff."""
     LANDED = "landed"
     """Disarmed on the ground below ``position_ned_m``, its estimator not yet ready: the operator arms and takes off."""
 
@@ -91,6 +92,8 @@ HOME_LATLON_DEG = (47.397742, 8.545594)
 HOME_AMSL_M = 489.0
 GCS_SYSTEM_ID = 255
 """ArduPilot's SYSID_MYGCS: only this system's heartbeats keep its GCS failsafe quiet."""
+GUIDED_TIMEOUT_S = 3.0
+"""ArduCopter GUID_TIMEOUT: how long it moves a position target by the target's velocity after the last one."""
 DISARM_ON_GROUND_S = 10.0
 """Both stacks disarm a vehicle armed and left on the ground (PX4 COM_DISARM_PRFLT, ArduCopter DISARM_DELAY)."""
 
@@ -138,7 +141,12 @@ class VehicleEmulator:
         self.gimbal_pitch_rad = 0.0
         """Last commanded gimbal pitch (MAVLink sign: positive up)."""
         self.armed = not landed
-        self.mode = HOLD_MODE[self.autopilot] if self.autopilot is Autopilot.PX4 or not landed else "STABILIZE"
+        if landed:
+            self.mode = HOLD_MODE[self.autopilot] if self.autopilot is Autopilot.PX4 else "STABILIZE"
+        elif self.autopilot is Autopilot.ARDUPILOT and Rc(rc) is Rc.NONE:
+            self.mode = "GUIDED"  # with no RC, LOITER would descend: where SITL's pilot leaves ArduCopter
+        else:
+            self.mode = HOLD_MODE[self.autopilot]
         self.failsafe = ""
         """The failsafe in force ("offboard loss", "GCS loss"), empty when none."""
         self._resume_mode = ""  # PX4: the mode its user intended when the failsafe began, resumed when it clears
@@ -382,7 +390,10 @@ class VehicleEmulator:
             mode = self._mavutil.interpret_px4_mode(int(message.param1), custom)
         else:
             mode = self._mavutil.mode_mapping_bynumber(self._mavlink.MAV_TYPE_QUADROTOR).get(int(message.param2), "UNKNOWN")
-        if mode == "UNKNOWN" or (self.autopilot is Autopilot.ARDUPILOT and mode in ("GUIDED", "LOITER", "RTL") and now < self._ready_at_s):
+        if mode == "UNKNOWN":
+            return self._refused()
+        if self.autopilot is Autopilot.ARDUPILOT and mode in ("GUIDED", "LOITER", "RTL", "BRAKE") and now < self._ready_at_s:
+            self._text(f"Mode change failed: {mode} requires position", self._mavlink.MAV_SEVERITY_WARNING)
             return self._refused()  # ArduCopter's position modes need its position estimate
         if mode == "OFFBOARD" and now - self._last_setpoint_s > self.failsafes.offboard_loss_s:
             return self._refused()  # PX4 enters OFFBOARD only while setpoints stream
@@ -449,6 +460,9 @@ class VehicleEmulator:
         return np.array([home[0], home[1], -altitude])
 
     def _move(self, dt_s: float, now: float) -> None:
+        if self.autopilot is Autopilot.ARDUPILOT and self._target is not None and now - self._last_setpoint_s < GUIDED_TIMEOUT_S:
+            position, yaw = self._target  # ArduCopter's GUIDED moves a position target by its velocity
+            self._target = (position + self._target_velocity * dt_s, yaw)
         goal = self._goal()
         if goal is None:
             self.velocity_ned_mps = np.zeros(3)
@@ -456,12 +470,14 @@ class VehicleEmulator:
         target, yaw = goal
         dynamics = self._dynamics
         following = self.mode == self.offboard_mode and self._climb_to_m is None
-        velocity = dynamics.gain_per_s * (target - self.position_ned_m) + (self._target_velocity if following else 0.0)
+        feedforward = self._target_velocity if following and now - self._last_setpoint_s < GUIDED_TIMEOUT_S else 0.0
+        velocity = dynamics.gain_per_s * (target - self.position_ned_m) + feedforward
         speed = float(np.hypot(velocity[0], velocity[1]))
         if speed > dynamics.max_speed_mps:
             velocity[:2] *= dynamics.max_speed_mps / speed
-        descent = 2.5 if self.mode == "LOITER" and self._rc is Rc.NONE else dynamics.max_climb_mps  # ArduCopter PILOT_SPEED_DN
-        velocity[2] = min(max(velocity[2], -dynamics.max_climb_mps), descent)
+        velocity[2] = min(max(velocity[2], -dynamics.max_climb_mps), dynamics.max_climb_mps)
+        if self.autopilot is Autopilot.ARDUPILOT and self.mode == "LOITER" and self._rc is Rc.NONE:
+            velocity = np.array([0.0, 0.0, 2.5])  # the throttle at its minimum: down at PILOT_SPEED_DN
         self.velocity_ned_mps = velocity
         self.position_ned_m = self.position_ned_m + velocity * dt_s
         self.position_ned_m[2] = min(self.position_ned_m[2], 0.0)  # the ground

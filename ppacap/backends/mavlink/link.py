@@ -487,6 +487,7 @@ class MavlinkDrone:
             elif state is LinkState.COMMANDING and new is LinkState.STREAMING:
                 self._note(f"vehicle left {offboard} for {self.mode}: streaming only until {offboard} is selected again")
         self.link_state = new
+        self._engaged_once = self._engaged_once or new is LinkState.COMMANDING  # a vehicle already engaged counts: never asked again
         streamed_s = None if self._stream_start_s is None else now - self._stream_start_s
         if (
             new is LinkState.STREAMING
