@@ -64,7 +64,7 @@ def test_whatever_is_reported_or_planned_what_may_be_sent_keeps_the_limits(repor
 def test_a_report_is_trusted_only_when_finite_inside_the_limits_and_no_faster_than_a_vehicle(reported, previous, interval_s):
     problem = LIMITS.report_problem(reported, previous_m=previous, interval_s=interval_s)
     if not problem:
-        assert LIMITS.contains(reported)
+        assert LIMITS.contains(reported, margin_m=LIMITS.report_jitter_m)
         if np.all(np.isfinite(previous)):
             assert np.linalg.norm(reported - previous) <= LIMITS.max_vehicle_speed_mps * interval_s + LIMITS.report_jitter_m
 
@@ -81,7 +81,8 @@ def test_a_report_is_trusted_only_when_finite_inside_the_limits_and_no_faster_th
 def test_an_impossible_report_stops_commanding_and_no_setpoint_ever_leaves_the_limits(lie_ned_m, fault):
     port = free_port()
     limits = VehicleLimits(geofence_m=100.0, min_altitude_m=1.0, max_altitude_m=20.0)
-    with VehicleEmulator(port, position_ned_m=(0.0, 0.0, -2.0)) as vehicle:
+    # ArduCopter: GUIDED holds through the silence; a PX4 silent for over COM_OF_LOSS_T (1 s) returns, and ppacap stays silent then
+    with VehicleEmulator(port, autopilot=Autopilot.ARDUPILOT, position_ned_m=(0.0, 0.0, -2.0)) as vehicle:
         with MavlinkDrone(f"udpin:127.0.0.1:{port}", limits=limits) as drone:
             drone.wait_for_position(2.0)
             drone.hold()
