@@ -330,7 +330,8 @@ def test_ardupilot_guided_never_times_out_and_its_gcs_failsafe_returns():
         assert wait_until(lambda: drone.link_state is LinkState.STREAMING, 3.0)
         time.sleep(1.0)
         assert vehicle.mode == "RTL" and len(vehicle.mode_requests) == 1, "nobody asked for GUIDED again"
-        assert "link back, vehicle in RTL; waiting for the operator to select GUIDED" in " | ".join(drone.events())
+        # said once the link and the failsafe have both cleared, whichever clears last
+        assert "vehicle in RTL; waiting for the operator to select GUIDED" in " | ".join(drone.events())
 
 
 def test_signing_refuses_a_spoofed_unsigned_setpoint_and_a_wrong_key():
