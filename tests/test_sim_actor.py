@@ -9,7 +9,7 @@ import pytest
 
 from ppacap.messages.ppacap import COCO_KEYPOINTS, ActorTruth
 from ppacap.sim.actor import Actor, regenerate
-from ppacap.sim.body import BodyModel, BodyShape, triangle_normals
+from ppacap.sim.body import BodyModel, BodyShape, triangle_normals, vertex_normals
 from ppacap.sim.gait import DUTY
 from ppacap.sim.path import MAX_SPEED_MPS, ActorPath, Scenario, SegmentKind
 
@@ -134,6 +134,20 @@ def test_body_geometry_and_colors(body):
     assert keypoints[0, KP["nose"], 0] > keypoints[0, KP["left_ear"], 0], "the actor faces +x"
     assert keypoints[0, KP["left_hip"], 1] > keypoints[0, KP["right_hip"], 1], "its left is +y"
     assert len(np.unique(body.vertex_colors.reshape(-1, 3) // 32, axis=0)) > 10, "textured"
+
+
+def test_vertex_normals_point_outward_on_a_sphere_for_a_batch_of_meshes():
+    """Area-weighted vertex normals of a closed counter-clockwise mesh point away from its centre, batch by batch."""
+    import open3d as o3d
+
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=0.3, resolution=12)
+    vertices, triangles = np.asarray(sphere.vertices), np.asarray(sphere.triangles)
+    batch = np.stack([vertices, 2.0 * vertices + [1.0, -2.0, 0.5]])
+    normals = vertex_normals(batch, triangles)
+    assert normals.shape == batch.shape
+    radial = vertices / np.linalg.norm(vertices, axis=1, keepdims=True)
+    assert np.einsum("ij,ij->i", normals[0], radial).min() > 0.99
+    assert np.allclose(normals[1], normals[0])
 
 
 def test_the_body_cache_is_built_by_one_process_at_a_time(tmp_path, monkeypatch):

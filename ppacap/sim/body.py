@@ -282,3 +282,17 @@ def triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     a, b, c = (vertices[triangles[:, i]] for i in range(3))
     normals = np.cross(b - a, c - a)
     return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-15)
+
+
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (..., V, 3) of meshes (..., V, 3) sharing ``triangles`` (F, 3)."""
+    meshes = np.asarray(vertices, dtype=np.float64).reshape(-1, *np.shape(vertices)[-2:])
+    count, size = meshes.shape[:2]
+    a, b, c = (meshes[:, triangles[:, i]] for i in range(3))
+    face = np.cross(b - a, c - a)  # (B, F, 3), twice the area along the normal
+    corner = (np.arange(count)[:, None, None] * size + triangles[None]).reshape(-1)  # each face's three corners
+    normals = np.stack(
+        [np.bincount(corner, np.repeat(face[..., k], 3, axis=1).reshape(-1), minlength=count * size) for k in range(3)], axis=-1
+    ).reshape(meshes.shape)
+    normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-15)
+    return normals.reshape(np.shape(vertices))
