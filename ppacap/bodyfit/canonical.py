@@ -1,0 +1,381 @@
+"""The whole-body model: every frame's coloured actor points carried onto the fitted body and
+fused there, as one offset (along the posed vertex normal) and one colour per anny vertex.
+
+Per frame, the fitted body is posed at the frame's time; each actor point is matched to its
+nearest posed vertex (within ``max_match_m``) and its signed distance along that vertex's normal
+is one sample of the vertex's offset, weighted by the viewing angle (cos^2 of the angle between
+the normal and the direction to the camera; nothing below ``min_cos``, so back faces, the
+silhouette's grazing rim and points of one limb matched to the far side of another add nothing).
+Samples accumulate per vertex in a weighted histogram of offsets (``bin_m`` wide), with each
+bin's weighted offset and colour sums, so the clouds stream through once; at the end each
+vertex's offset and colour are the weighted means of the samples within ``trim_m`` of its
+weighted median (a trimmed mean: a few mixed pixels or a frame whose pose fit is off move it
+little). The offsets are then smoothed over the seen vertices (``smoothing_iterations`` of a
+Laplacian), never-seen vertices keep offset 0 (the fitted body's surface) and take their colour
+from seen neighbours up to ``fill_rings`` edges away (grey beyond).
+
+Offsets lie along the posed vertex normal, so the same offsets dress the body in every pose
+(``CanonicalModel.posed_vertices``) and in the standing rest pose (``rest_vertices``). What no
+offset along the normal can express (a fitted limb that is off sideways) remains the fit's.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field
+
+from ppacap.bodyfit.fit import BodyFit, FittedPose
+from ppacap.errors import PpacapError
+from ppacap.pipeline.stage import Params
+from ppacap.progress import ProgressCallback, report_progress
+from ppacap.reconstruction.fusion import FrameCloud
+from ppacap.sim.body import POSE_BATCH, BodyShape, body_model, vertex_normals
+from ppacap.sim.gait import standing_pose
+
+SMOOTHING_STEP = 0.5
+"""Each smoothing iteration moves a seen vertex's offset this far towards its seen neighbours' mean."""
+UNSEEN_GREY = 128
+"""The colour of vertices too far from every seen one to borrow a colour."""
+MESH_SUFFIXES = (".ply", ".glb")
+
+
+class CanonicalParams(Params):
+    """Parameters of the whole-body fusion: which points count for which vertex, and how samples combine."""
+
+    max_match_m: float = Field(0.05, gt=0.0, le=0.5, description="A point farther than this from every posed model vertex is not fused")
+    max_offset_m: float = Field(0.06, gt=0.0, le=0.3, description="Samples farther than this along the vertex normal are dropped")
+    min_cos: float = Field(
+        0.2, ge=0.0, lt=1.0, description="A vertex seen at a cosine below this (normal against the direction to the camera) takes no sample"
+    )
+    bin_m: float = Field(0.005, gt=0.0, le=0.05, description="Width of each vertex's histogram of offset samples")
+    trim_m: float = Field(0.02, gt=0.0, le=0.3, description="Average the samples within this much of each vertex's weighted median")
+    min_weight: float = Field(
+        2.0, gt=0.0, description="A vertex with less viewing weight than this (cos^2 per sample) counts as never seen"
+    )
+    smoothing_iterations: int = Field(3, ge=0, le=100, description="Laplacian smoothing iterations of the offsets over the seen vertices")
+    fill_rings: int = Field(4, ge=0, le=50, description="Never-seen vertices take the colour of seen ones up to this many edges away")
+
+
+@dataclass
+class CanonicalModel:
+    """The fused whole-body model: the fitted shape plus a per-vertex offset and colour."""
+
+    shape: BodyShape
+    offsets_m: np.ndarray
+    """(V,) per anny vertex, along the posed vertex normal (0 where never seen)."""
+    colors: np.ndarray
+    """(V, 3) uint8."""
+    weights: np.ndarray
+    """(V,) the viewing weight (sum of cos^2) each vertex gathered; 0 where never seen (below ``min_weight``)."""
+    frames: int = 0
+    """Clouds fused (those with a pose in the fit)."""
+    skipped: int = 0
+    """Clouds skipped: the fit has no pose at their time."""
+
+    @property
+    def triangles(self) -> np.ndarray:
+        """anny's (F, 3) triangles."""
+        return body_model(self.shape).triangles
+
+    @property
+    def seen(self) -> np.ndarray:
+        """(V,) bool: the vertices that gathered at least the fusion's ``min_weight``."""
+        return self.weights > 0
+
+    def _dressed(self, actor_vertices: np.ndarray) -> np.ndarray:
+        return actor_vertices + self.offsets_m[:, None] * vertex_normals(actor_vertices, self.triangles)
+
+    def posed_vertices(self, poses: list[FittedPose]) -> list[np.ndarray]:
+        """World-frame vertices (V, 3) at each pose: the fitted body posed, plus the offsets along its posed vertex normals."""
+        if not poses:
+            return []
+        vertices, _ = body_model(self.shape).pose(np.stack([p.rotvecs for p in poses]))
+        dressed = self._dressed(vertices)
+        return [v @ p.world_from_actor[:3, :3].T + p.world_from_actor[:3, 3] for v, p in zip(dressed, poses, strict=True)]
+
+    def rest_vertices(self) -> np.ndarray:
+        """(V, 3) actor frame (x forward, y left, z up), the standing pose, offsets applied."""
+        vertices, _ = body_model(self.shape).pose(standing_pose().rotvecs[None])
+        return self._dressed(vertices)[0]
+
+
+class _Samples:
+    """Each vertex's weighted histogram of offset samples, with the bins' weighted offset and colour sums."""
+
+    def __init__(self, vertex_count: int, params: CanonicalParams) -> None:
+        self.params = params
+        self.bins = max(1, math.ceil(2 * params.max_offset_m / params.bin_m))
+        size = vertex_count * self.bins
+        self.weight = np.zeros(size)
+        self.offset = np.zeros(size)
+        self.color = np.zeros((size, 3))
+
+    def add(self, cloud: FrameCloud, vertices: np.ndarray, normals: np.ndarray) -> None:
+        """Match one cloud's points (world frame) to the posed vertices and normals (world frame) and add their samples."""
+        from scipy.spatial import cKDTree
+
+        p = self.params
+        if len(cloud.points_m) == 0:
+            return
+        distance, nearest = cKDTree(vertices).query(cloud.points_m, distance_upper_bound=p.max_match_m)
+        matched = np.isfinite(distance)
+        index = nearest[matched]
+        normal = normals[index]
+        offset = np.einsum("ij,ij->i", cloud.points_m[matched] - vertices[index], normal)
+        toward = cloud.world_from_camera[:3, 3] - vertices[index]
+        cos = np.einsum("ij,ij->i", toward, normal) / np.maximum(np.linalg.norm(toward, axis=1), 1e-9)
+        keep = (cos >= p.min_cos) & (np.abs(offset) <= p.max_offset_m)
+        index, offset, weight = index[keep], offset[keep], cos[keep] ** 2
+        colors = cloud.colors[matched][keep]
+        bin_index = np.clip(((offset + p.max_offset_m) / p.bin_m).astype(np.int64), 0, self.bins - 1)
+        flat = index * self.bins + bin_index
+        size = len(self.weight)
+        self.weight += np.bincount(flat, weight, minlength=size)
+        self.offset += np.bincount(flat, weight * offset, minlength=size)
+        for channel in range(3):
+            self.color[:, channel] += np.bincount(flat, weight * colors[:, channel], minlength=size)
+
+    def trimmed_means(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per vertex: the total weight, and the weighted mean offset and colour of the samples within ``trim_m`` of the weighted median."""
+        weight = self.weight.reshape(-1, self.bins)
+        total = weight.sum(axis=1)
+        cumulative = np.cumsum(weight, axis=1)
+        median_bin = np.argmax(cumulative >= 0.5 * total[:, None], axis=1)
+        reach = round(self.params.trim_m / self.params.bin_m)
+        near = np.abs(np.arange(self.bins)[None, :] - median_bin[:, None]) <= reach
+        kept = np.where(near, weight, 0.0).sum(axis=1)
+        safe = np.maximum(kept, 1e-12)
+        offset = np.where(near, self.offset.reshape(-1, self.bins), 0.0).sum(axis=1) / safe
+        color = np.where(near[..., None], self.color.reshape(-1, self.bins, 3), 0.0).sum(axis=1) / safe[:, None]
+        return total, offset, color
+
+
+def fuse_canonical(
+    clouds: Iterable[FrameCloud], fit: BodyFit, params: CanonicalParams | None = None, *, on_progress: ProgressCallback | None = None
+) -> CanonicalModel:
+    """Fuse a flight's actor clouds (in time order, streamed) onto the fitted body: per-vertex offsets and colours (progress: frames)."""
+    params = params or CanonicalParams()
+    body = body_model(fit.shape)
+    poses = {p.stamp_ns: p for p in fit.poses}
+    samples = _Samples(len(body.vertex_colors), params)
+    pending: list[tuple[FrameCloud, FittedPose]] = []
+    fused = skipped = 0
+
+    def flush() -> None:
+        nonlocal fused
+        vertices, _ = body.pose(np.stack([pose.rotvecs for _, pose in pending]))
+        normals = vertex_normals(vertices, body.triangles)
+        for (cloud, pose), actor_vertices, actor_normals in zip(pending, vertices, normals, strict=True):
+            rotation, translation = pose.world_from_actor[:3, :3], pose.world_from_actor[:3, 3]
+            samples.add(cloud, actor_vertices @ rotation.T + translation, actor_normals @ rotation.T)
+            fused += 1
+            report_progress(on_progress, fused + skipped, None, "frames", phase="fusing")
+        pending.clear()
+
+    for cloud in clouds:
+        pose = poses.get(cloud.stamp_ns)
+        if pose is None:
+            skipped += 1
+            continue
+        pending.append((cloud, pose))
+        if len(pending) == POSE_BATCH:
+            flush()
+    if pending:
+        flush()
+    total, offset, color = samples.trimmed_means()
+    seen = total >= params.min_weight
+    neighbours = _adjacency(body.triangles, len(total))
+    offsets = _smoothed(np.where(seen, offset, 0.0), seen, neighbours, params.smoothing_iterations)
+    colors = _filled_colors(color, seen, neighbours, params.fill_rings)
+    return CanonicalModel(fit.shape, offsets, colors, np.where(seen, total, 0.0), frames=fused, skipped=skipped)
+
+
+def _adjacency(triangles: np.ndarray, vertex_count: int):
+    """The mesh's vertex adjacency (V x V, 1 per edge) as a scipy sparse matrix."""
+    from scipy.sparse import coo_matrix
+
+    edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    edges = np.concatenate([edges, edges[:, ::-1]])
+    matrix = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(vertex_count, vertex_count)).tocsr()
+    matrix.data[:] = 1.0  # an edge shared by two triangles counts once
+    return matrix
+
+
+def _smoothed(offsets: np.ndarray, seen: np.ndarray, neighbours, iterations: int) -> np.ndarray:
+    """Laplacian smoothing restricted to the seen vertices: each moves towards the mean of its seen neighbours."""
+    mask = seen.astype(np.float64)
+    count = neighbours @ mask
+    for _ in range(iterations):
+        mean = (neighbours @ (offsets * mask)) / np.maximum(count, 1.0)
+        offsets = np.where(seen & (count > 0), (1 - SMOOTHING_STEP) * offsets + SMOOTHING_STEP * mean, offsets)
+    return np.where(seen, offsets, 0.0)
+
+
+def _filled_colors(colors: np.ndarray, seen: np.ndarray, neighbours, rings: int) -> np.ndarray:
+    """uint8 colours: the seen vertices' own; each never-seen one the mean of coloured neighbours, ring by ring; grey beyond."""
+    colors = np.where(seen[:, None], colors, 0.0)
+    known = seen.copy()
+    for _ in range(rings):
+        count = neighbours @ known.astype(np.float64)
+        grow = ~known & (count > 0)
+        if not grow.any():
+            break
+        colors[grow] = (neighbours @ (colors * known[:, None]))[grow] / count[grow, None]
+        known |= grow
+    out = np.clip(np.rint(colors * 255.0), 0, 255).astype(np.uint8)
+    out[~known] = UNSEEN_GREY
+    return out
+
+
+def write_mesh(model: CanonicalModel, path: Path) -> Path:
+    """Write the model standing (``rest_vertices``) as a coloured triangle mesh, by suffix: .ply
+    (binary, actor frame: x forward, y left, z up) or .glb (glTF 2.0, y up and facing +z as glTF has it)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        raise PpacapError(f"cannot write a mesh as {path.name!r}: give a .ply or .glb file")
+    vertices, triangles = model.rest_vertices(), model.triangles
+    data = _ply_bytes(vertices, triangles, model.colors) if suffix == ".ply" else _glb_bytes(vertices, triangles, model.colors)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+    except OSError as exc:
+        raise PpacapError(f"cannot write {path}: {exc.strerror or exc}") from exc
+    return path
+
+
+def _ply_bytes(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray) -> bytes:
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment ppacap whole-body model, actor frame (x forward, y left, z up), metres\n"
+        f"element vertex {len(vertices)}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+        f"element face {len(triangles)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    vertex = np.empty(len(vertices), dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3)])
+    vertex["xyz"], vertex["rgb"] = vertices, colors
+    face = np.empty(len(triangles), dtype=[("n", "u1"), ("index", "<i4", 3)])
+    face["n"], face["index"] = 3, triangles
+    return header.encode() + vertex.tobytes() + face.tobytes()
+
+
+GLTF_FROM_ACTOR = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+"""glTF's axes (x left of the figure, y up, z its front) from the actor frame's (x forward, y left, z up)."""
+
+
+def _glb_bytes(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray) -> bytes:
+    """glTF 2.0 binary: one mesh, POSITION and NORMAL (float32), COLOR_0 (normalized uint8 RGBA), uint32 indices."""
+    positions = (vertices @ GLTF_FROM_ACTOR.T).astype("<f4")
+    normals = (vertex_normals(vertices, triangles) @ GLTF_FROM_ACTOR.T).astype("<f4")
+    rgba = np.concatenate([colors, np.full((len(colors), 1), 255, dtype=np.uint8)], axis=1)
+    indices = triangles.astype("<u4")
+    parts = [positions.tobytes(), normals.tobytes(), rgba.tobytes(), indices.tobytes()]
+    offsets = np.cumsum([0] + [len(p) for p in parts[:-1]])  # every part's length is a multiple of 4
+    views = [
+        {"buffer": 0, "byteOffset": int(o), "byteLength": len(p), "target": 34963 if i == 3 else 34962}
+        for i, (o, p) in enumerate(zip(offsets, parts, strict=True))
+    ]
+    accessors = [
+        {"bufferView": 0, "componentType": 5126, "count": len(vertices), "type": "VEC3",
+         "min": positions.min(axis=0).tolist(), "max": positions.max(axis=0).tolist()},
+        {"bufferView": 1, "componentType": 5126, "count": len(vertices), "type": "VEC3"},
+        {"bufferView": 2, "componentType": 5121, "normalized": True, "count": len(vertices), "type": "VEC4"},
+        {"bufferView": 3, "componentType": 5125, "count": indices.size, "type": "SCALAR"},
+    ]  # fmt: skip
+    document = {
+        "asset": {"version": "2.0", "generator": "ppacap"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0, "name": "whole-body model"}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0, "NORMAL": 1, "COLOR_0": 2}, "indices": 3, "mode": 4}]}],
+        "buffers": [{"byteLength": sum(len(p) for p in parts)}],
+        "bufferViews": views,
+        "accessors": accessors,
+    }
+    text = json.dumps(document, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 4)
+    binary = b"".join(parts)
+    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text + struct.pack("<II", len(binary), 0x004E4942) + binary
+    return struct.pack("<III", 0x46546C67, 2, 12 + len(chunks)) + chunks
+
+
+VIEWS = (
+    ("front", (1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
+    ("back", (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0)),
+    ("left", (0.0, 1.0, 0.0), (-1.0, 0.0, 0.0)),
+    ("right", (0.0, -1.0, 0.0), (1.0, 0.0, 0.0)),
+)
+"""Each view's name, the direction from the figure to the viewer, and the image's rightward axis (actor frame)."""
+
+
+def four_view_figure(
+    vertices_m: np.ndarray,
+    triangles: np.ndarray,
+    path: Path,
+    *,
+    colors: np.ndarray | None = None,
+    values: np.ndarray | None = None,
+    value_label: str = "",
+    title: str,
+) -> Path:
+    """A PNG of a mesh (actor frame: x forward, y left, z up) from its front, back, left and right,
+    orthographic and lit from the viewer: in its vertex ``colors`` (uint8), or its per-vertex
+    ``values`` through a colour map with a colour bar labelled ``value_label`` (NaN: grey)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PolyCollection
+    from matplotlib.colors import Normalize
+
+    if (colors is None) == (values is None):
+        raise PpacapError("four_view_figure takes either vertex colours or vertex values")
+    vertices_m, triangles = np.asarray(vertices_m, dtype=np.float64), np.asarray(triangles)
+    corners = vertices_m[triangles]  # (F, 3, 3)
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-15)
+    colormap, norm = plt.get_cmap("viridis"), None
+    if values is not None:
+        face_values = np.asarray(values, dtype=np.float64)[triangles].mean(axis=1)
+        finite = face_values[np.isfinite(face_values)]
+        top = float(np.percentile(finite, 99)) if len(finite) else 1.0
+        norm = Normalize(0.0, max(top, 1e-9))
+        base = np.where(np.isfinite(face_values)[:, None], colormap(norm(np.nan_to_num(face_values)))[:, :3], UNSEEN_GREY / 255)
+    else:
+        base = np.asarray(colors, dtype=np.float64)[triangles].mean(axis=1) / 255.0
+    up = np.array([0.0, 0.0, 1.0])
+    height = np.ptp(vertices_m[:, 2])
+    half_width = 0.5 * max(np.ptp(vertices_m[:, 0]), np.ptp(vertices_m[:, 1]), 1e-3) * 1.05
+    figure, axes = plt.subplots(1, 4, figsize=(12.0, 5.2), layout="constrained")
+    for axis, (name, toward, right) in zip(axes, VIEWS, strict=True):
+        toward_v, right_v = np.array(toward), np.array(right)
+        facing = normals @ toward_v
+        visible = np.flatnonzero(facing > 0)
+        depth = corners[visible].mean(axis=1) @ toward_v
+        order = visible[np.argsort(depth, kind="stable")]  # far to near: nearer faces paint over
+        light = (toward_v + 0.5 * up) / np.linalg.norm(toward_v + 0.5 * up)
+        shade = 0.45 + 0.55 * np.clip(normals[order] @ light, 0.0, 1.0)
+        face_colors = np.clip(base[order] * shade[:, None], 0.0, 1.0)
+        polygons = np.stack([corners[order] @ right_v, corners[order] @ up], axis=-1)
+        axis.add_collection(PolyCollection(polygons, facecolors=face_colors, edgecolors=face_colors, linewidths=0.2))
+        centre = float(vertices_m.mean(axis=0) @ right_v)
+        axis.set_xlim(centre - half_width, centre + half_width)
+        axis.set_ylim(vertices_m[:, 2].min() - 0.02 * height, vertices_m[:, 2].max() + 0.02 * height)
+        axis.set_aspect("equal")
+        axis.set_axis_off()
+        axis.set_title(name)
+    if norm is not None:
+        mappable = plt.cm.ScalarMappable(norm=norm, cmap=colormap)
+        figure.colorbar(mappable, ax=list(axes), shrink=0.8, label=value_label)
+    figure.suptitle(title, fontsize=11)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=120, metadata={"Title": title})
+    plt.close(figure)
+    return path
