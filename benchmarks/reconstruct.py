@@ -2,9 +2,13 @@
 
 Prints one JSON object per figure: {"bench": NAME, "value": V, "unit": U}.
 
-Speed: a simulated 30 s flight at 15 Hz, 640x480 (the d435 preset), windows of 3 frames,
-reconstructed by the reconstruct stage (cache bypassed); the baseline in the same run is the
-same stage without registration (back-projection, merging and downsampling only).
+Speed: a simulated 30 s flight at 15 Hz, 640x480 (the d435 preset, the default ppa-cuboid
+planner, so the flight records the track the whole-body model starts from), reconstructed by the
+reconstruct stage (cache bypassed): windows of 3 frames and the whole-body model
+(reconstruct-30s-flight), and in the same run the windows alone (-windows-only; the whole-body
+model's time is the difference) and the windows without registration (-no-registration:
+back-projection, merging and downsampling only). The stage's progress lines (windows, then the
+fit's iterations and the fusion's frames) go to stderr.
 
 Quality: the mean over the first --quality-windows windows of the Chamfer distance (mm, mean of
 both directions; forward alone in *-forward) and the coverage (%) of each window's cloud
@@ -19,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,12 +32,13 @@ from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader
 from ppacap.evaluation.scoring import TruthScorer, score_windows
 from ppacap.geometry.camera import CameraPreset
-from ppacap.live.config import FlightParams, FlyPlanner, LivePlanParams, SimCameraConfig
+from ppacap.live.config import FlightParams, SimCameraConfig
 from ppacap.live.flight import run_flight
 from ppacap.pipeline.cache import CacheStore
 from ppacap.pipeline.runner import CachePolicy, run_stage
-from ppacap.reconstruction.fusion import ReconstructParams, Registration
-from ppacap.stages.reconstruct import RECONSTRUCT
+from ppacap.progress import Progress
+from ppacap.reconstruction.fusion import Registration
+from ppacap.stages.reconstruct import RECONSTRUCT, ReconstructStageParams
 from ppacap.stages.trim import TRIM, TrimParams
 
 
@@ -42,8 +48,15 @@ def emit(name: str, value: float, unit: str) -> None:
 
 def reconstruct(flight: Path, out: Path, cache: CacheStore, **params) -> float:
     start = time.perf_counter()
-    run_stage(RECONSTRUCT, ReconstructParams(**params), [flight], out, cache=cache, policy=CachePolicy.FORCE)
+    run_stage(RECONSTRUCT, ReconstructStageParams(**params), [flight], out, cache=cache, policy=CachePolicy.FORCE, on_progress=_progress)
     return time.perf_counter() - start
+
+
+def _progress(progress: Progress) -> None:
+    """The stage's progress on stderr, at most one line per 100 units of each phase (the JSON figures stay on stdout)."""
+    if progress.done % 100 == 0 or progress.done == progress.total:
+        phase = f" ({progress.phase})" if progress.phase else ""
+        print(f"reconstruct{phase}: {progress.done}/{progress.total or '?'} {progress.unit}", file=sys.stderr, flush=True)
 
 
 def main() -> None:
@@ -64,7 +77,6 @@ def main() -> None:
                     camera=SimCameraConfig(duration_s=30.0),
                     camera_preset=CameraPreset.D435,
                     seed=0,
-                    plan=LivePlanParams(planner=FlyPlanner.FOLLOW),
                 ),
                 flight,
             )
@@ -74,7 +86,15 @@ def main() -> None:
         windows = sum(1 for _ in ArtifactReader(work / "recon.mcap").messages([topics.RECON_CLOUD]))
         emit("reconstruct-30s-flight", seconds, "s")
         emit("reconstruct-per-window", 1000 * seconds / max(windows, 1), "ms")
-        emit("reconstruct-30s-flight-no-registration", reconstruct(flight, work / "plain.mcap", cache, registration=Registration.NONE), "s")
+        windows_only = {"body": {"model": "none"}}
+        alone = reconstruct(flight, work / "windows.mcap", cache, **windows_only)
+        emit("reconstruct-30s-flight-windows-only", alone, "s")
+        emit("reconstruct-30s-flight-whole-body-model", seconds - alone, "s")
+        emit(
+            "reconstruct-30s-flight-no-registration",
+            reconstruct(flight, work / "plain.mcap", cache, registration=Registration.NONE, **windows_only),
+            "s",
+        )
 
         # Quality on the first windows only: scoring regenerates the true mesh of every window.
         end_s = args.quality_windows * 3 / 15.0
@@ -84,7 +104,7 @@ def main() -> None:
         for poses, noise in (("exact", {}), ("perturbed", {"pose_noise_m": args.noise_m, "pose_noise_deg": args.noise_deg})):
             for registration in Registration:
                 out = work / f"{poses}-{registration.value}.mcap"
-                reconstruct(short, out, cache, registration=registration, **noise)
+                reconstruct(short, out, cache, registration=registration, body={"model": "none"}, **noise)
                 scores = score_windows(out, scorer)
                 name = f"{poses}-{registration.value}"
                 emit(f"cd-{name}", statistics.mean(s.chamfer_mm for s in scores), "mm")

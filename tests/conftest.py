@@ -72,3 +72,10 @@ def short_flight(tmp_path_factory, body):
     path = tmp_path_factory.mktemp("flight") / "flight.mcap"
     summary = run_flight(params, path)
     return path, params, summary
+
+
+def windows_only(**params):
+    """The reconstruct stage's parameters without the whole-body model: for tests of the windows alone."""
+    from ppacap.stages.reconstruct import ReconstructStageParams
+
+    return ReconstructStageParams(**params, body={"model": "none"})

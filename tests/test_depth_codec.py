@@ -10,7 +10,7 @@ import pytest
 from mcap.reader import make_reader
 from PIL import Image
 
-from conftest import EXAMPLE
+from conftest import EXAMPLE, windows_only
 from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader, Compression, RecordingWriter
 from ppacap.errors import PpacapError
@@ -26,7 +26,7 @@ from ppacap.messages.images import (
 )
 from ppacap.pipeline.frames import Frame
 from ppacap.pipeline.runner import run_stage
-from ppacap.stages.reconstruct import RECONSTRUCT, ReconstructParams
+from ppacap.stages.reconstruct import RECONSTRUCT
 from ppacap.stages.trim import TRIM, DepthConversion, TrimParams
 
 
@@ -132,7 +132,7 @@ def test_reconstruct_reads_an_old_raw_depth_flight_as_it_reads_a_png_one(tmp_pat
         flight = converted_example(tmp_path / f"{codec.value}.mcap", codec)
         schema = "foxglove.RawImage" if codec is DepthCodec.RAW else "foxglove.CompressedImage"
         assert {raw.schema_name for raw in ArtifactReader(flight).messages([topics.DEPTH])} == {schema}
-        run_stage(RECONSTRUCT, ReconstructParams(), [flight], tmp_path / f"recon-{codec.value}.mcap")
+        run_stage(RECONSTRUCT, windows_only(), [flight], tmp_path / f"recon-{codec.value}.mcap")
         clouds.append([(raw.topic, raw.log_time_ns, raw.data) for raw in ArtifactReader(tmp_path / f"recon-{codec.value}.mcap")])
     assert clouds[0] and clouds[0] == clouds[1]
 

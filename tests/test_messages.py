@@ -19,6 +19,8 @@ from ppacap.messages.ppacap import (
     ActorObservation,
     ActorTrack,
     ActorTruth,
+    BodyModel,
+    BodyPose,
     BoundingBox,
     Constraint,
     Detection,
@@ -111,6 +113,16 @@ def populated_examples() -> dict[str, fg.Message]:
         ),
         LoopStep(stamp_ns=5, latency_ms=12.5, action="fly", verdict="clamped", reasons=["step limit"], setpoint=fg.Vector3(x=1.0)),
         ReconWindow(stamp_ns=5, frame_stamps_ns=[1, 5, 9], points=100, fitness=[0.9, 0.8], rmse_m=[0.01, 0.01], accepted=[True, False]),
+        BodyModel(
+            stamp_ns=5,
+            model="anny",
+            shape=[NamedValue(name="height", value=0.5)],
+            poses=[BodyPose(stamp_ns=5, world_from_actor=POSE, pose_params=[0.1, 0.2, 0.3], fitted=False)],
+            vertex_offsets_m=[0.01, -0.02],
+            vertex_weights=[3.0, 0.0],
+            vertex_colors=[10, 20, 30, 40, 50, 60],
+            terms=[NamedValue(name="points", value=1e-4)],
+        ),
     ]
     return {type(m).schema_name: m for m in messages}
 

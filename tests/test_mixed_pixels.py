@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from conftest import windows_only
 from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader
 from ppacap.geometry.camera import CameraPreset, StereoDepthNoise
@@ -153,6 +154,6 @@ def test_the_reconstruct_stage_puts_fewer_points_off_the_actor_and_counts_what_i
     assert dropped == points[0.0] - points[3.0]
 
     out = tmp_path / "recon.mcap"
-    run_stage(RECONSTRUCT, ReconstructParams(), [d435_flight], out, cache=CacheStore(tmp_path / "c"))
+    run_stage(RECONSTRUCT, windows_only(), [d435_flight], out, cache=CacheStore(tmp_path / "c"))
     windows = [raw.decode_as(ReconWindow) for raw in ArtifactReader(out).messages([topics.RECON_WINDOW])]
     assert windows and sum(w.mixed_pixels for w in windows) > 0 and all(w.mixed_pixels < 0.05 * w.actor_pixels for w in windows)

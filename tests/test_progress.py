@@ -64,7 +64,18 @@ def test_the_summary_counts_alike_warnings_and_shows_the_others_whole():
 
 def test_warnings_are_summarized_listed_with_verbose_and_repeated_from_the_cache(tmp_path):
     """A tight RMSE limit makes windows keep their recorded poses: one line says how many."""
-    args = ("reconstruct", str(EXAMPLE), "-o", str(tmp_path / "r.mcap"), "--cache-dir", str(tmp_path / "c"), "--max-rmse-ratio", "1.0")
+    args = (
+        "reconstruct",
+        str(EXAMPLE),
+        "-o",
+        str(tmp_path / "r.mcap"),
+        "--cache-dir",
+        str(tmp_path / "c"),
+        "--max-rmse-ratio",
+        "1.0",
+        "--body.model",
+        "none",
+    )
 
     def told(result) -> list[str]:
         return [line for line in result.stderr.splitlines() if not line.startswith("reconstruct: ")]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from test_cli import assert_clean_error, invoke, run
 
-from conftest import EXAMPLE
+from conftest import EXAMPLE, windows_only
 from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader, RecordingWriter
 from ppacap.evaluation.plots import png_title
@@ -48,14 +48,16 @@ def test_reconstruct_the_example_flight_with_ply_files_progress_in_windows_and_n
 
     monkeypatch.setattr(commands, "PLAIN_EVERY_S", 0.5)  # a line every 5 s on this few seconds' run: every half second
     out, ply = tmp_path / "recon.mcap", tmp_path / "ply"
-    result = invoke("reconstruct", str(EXAMPLE), "-o", str(out), "--ply", str(ply), "--cache-dir", str(tmp_path / "c"))
+    result = invoke(
+        "reconstruct", str(EXAMPLE), "-o", str(out), "--ply", str(ply), "--cache-dir", str(tmp_path / "c"), "--body.model", "none"
+    )
     assert result.exit_code == 0, result.output
     # CliRunner's stderr is no terminal, as a log, nohup or CI is not: plain lines, in windows
     lines = result.stderr.splitlines()
     assert lines and all(re.fullmatch(r"reconstruct: \d+/10 windows, \d+:\d\d elapsed(, about \d+:\d\d left)?", line) for line in lines), (
         lines
     )
-    assert "warning" not in result.stderr, "the shipped example reconstructs without warnings"
+    assert "warning" not in result.stderr, "the shipped example's windows reconstruct without warnings (test_wholebody: its body model)"
     frames = sum(1 for _ in ArtifactReader(EXAMPLE).messages([topics.DEPTH]))
     windows = _windows(out)
     assert len(windows) == frames // 3
@@ -121,7 +123,7 @@ def test_the_alignment_limits_pass_a_correct_alignment_and_reject_one_30_cm_off(
 
 def test_voxels_of_2_cm_do_not_reject_every_window(tmp_path):
     """The limits follow the voxel: at 2 cm (ICP reaching 8 cm) the example's windows pass too."""
-    outcome = run_stage(RECONSTRUCT, ReconstructParams(voxel_m=0.02), [EXAMPLE], tmp_path / "r.mcap", cache=CacheStore(tmp_path / "c"))
+    outcome = run_stage(RECONSTRUCT, windows_only(voxel_m=0.02), [EXAMPLE], tmp_path / "r.mcap", cache=CacheStore(tmp_path / "c"))
     windows = _windows(tmp_path / "r.mcap")
     assert len(windows) == 10 and all(all(w.accepted) for w in windows) and not outcome.warnings, outcome.summary
 
@@ -182,7 +184,7 @@ def test_detection_boxes_stand_in_for_a_missing_mask(tmp_path, example_frames):
                 keypoints = [Keypoint2D() for _ in range(17)]
                 detection = Detection(stamp_ns=frame.stamp_ns, frame_id="camera", bbox=box, score=1.0, keypoints=keypoints)
                 writer.write(topics.DETECTION, detection)
-    run_stage(RECONSTRUCT, ReconstructParams(), [source], tmp_path / "recon.mcap", cache=CacheStore(tmp_path / "c"))
+    run_stage(RECONSTRUCT, windows_only(), [source], tmp_path / "recon.mcap", cache=CacheStore(tmp_path / "c"))
     windows = _windows(tmp_path / "recon.mcap")
     assert len(windows) == len(example_frames) // 3 and all(w.points > 1000 for w in windows)
 
@@ -192,7 +194,7 @@ def test_truncated_flight_reconstructs_up_to_its_last_complete_chunk(tmp_path):
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * 0.6)])
     out = tmp_path / "recon.mcap"
-    outcome = run_stage(RECONSTRUCT, ReconstructParams(), [cut], out, cache=CacheStore(tmp_path / "c"))
+    outcome = run_stage(RECONSTRUCT, windows_only(), [cut], out, cache=CacheStore(tmp_path / "c"))
     assert any("truncated" in w for w in outcome.warnings)
     readable = sum(1 for _ in ArtifactReader(cut).messages([topics.DEPTH]))
     assert readable >= 6
@@ -200,7 +202,7 @@ def test_truncated_flight_reconstructs_up_to_its_last_complete_chunk(tmp_path):
 
 
 def test_windows_with_too_few_points_are_skipped_with_a_warning(tmp_path):
-    outcome = run_stage(RECONSTRUCT, ReconstructParams(min_points=10**7), [EXAMPLE], tmp_path / "r.mcap", cache=CacheStore(tmp_path / "c"))
+    outcome = run_stage(RECONSTRUCT, windows_only(min_points=10**7), [EXAMPLE], tmp_path / "r.mcap", cache=CacheStore(tmp_path / "c"))
     windows = _windows(tmp_path / "r.mcap")
     assert windows and all(w.skipped and "too few" in w.reason for w in windows)
     assert len(outcome.warnings) == len(windows)
@@ -218,7 +220,7 @@ def test_a_flight_without_depth_calibration_color_or_mask_is_one_clear_error(tmp
 
 def test_eval_flight_scores_views_and_windows(tmp_path):
     recon = tmp_path / "recon.mcap"
-    run_stage(RECONSTRUCT, ReconstructParams(), [EXAMPLE], recon, cache=CacheStore(tmp_path / "c"))
+    run_stage(RECONSTRUCT, windows_only(), [EXAMPLE], recon, cache=CacheStore(tmp_path / "c"))
     result = invoke("eval", "flight", str(EXAMPLE), str(recon), "-o", str(tmp_path / "eval"), "--every-n", "5", "--samples", "5000")
     assert result.exit_code == 0, result.output
     assert "reconstruction windows" in result.output
@@ -268,7 +270,7 @@ def test_a_damaged_image_costs_its_window_not_the_run(tmp_path):
                 if colors == 5:
                     data = b'{"timestamp":{"sec":0,"nsec":0},"frame_id":"camera","data":"AAAA","format":"jpeg"}'
             writer.write_raw(raw.topic, schema_name=raw.schema_name, schema_data=raw.schema_data, data=data, log_time_ns=raw.log_time_ns)
-    outcome = run_stage(RECONSTRUCT, ReconstructParams(), [source], tmp_path / "r.mcap", cache=CacheStore(tmp_path / "c"))
+    outcome = run_stage(RECONSTRUCT, windows_only(), [source], tmp_path / "r.mcap", cache=CacheStore(tmp_path / "c"))
     windows = _windows(tmp_path / "r.mcap")
     assert len(windows) == colors // 3 and sum(w.skipped for w in windows) == 1
     assert any("skipped" in w and "jpeg" in w for w in outcome.warnings)

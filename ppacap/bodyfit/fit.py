@@ -38,7 +38,7 @@ from ppacap.bodyfit.skeleton import PosableBody
 from ppacap.errors import PpacapError
 from ppacap.pipeline.stage import Params
 from ppacap.progress import ProgressCallback, report_progress
-from ppacap.reconstruction.fusion import DepthNoise, GroundAlignment
+from ppacap.reconstruction.fusion import ReconstructParams
 from ppacap.sim.body import ACTOR_FROM_ANNY_ROTATION, PHENOTYPES, BodyShape, anny_model, body_model
 from ppacap.sim.gait import DRIVEN_BONES, standing_pose
 
@@ -74,36 +74,19 @@ class BodyFitParams(Params):
     shape_prior_weight: float = Field(1e-5, ge=0.0, description="Weight of the phenotypes' squared distance to the average (0.5)")
     floor_weight: float = Field(1.0, ge=0.0, description="Weight of the model's depth below the ground (z = 0, docs/conventions.md)")
     smoothness_weight: float = Field(1e-4, ge=0.0, description="Weight of the poses' squared second differences between fitted frames")
+    root_smoothing_s: float = Field(
+        0.5,
+        ge=0.0,
+        le=5.0,
+        description="Place the body on its ground path smoothed over this long either side of each frame (local linear fits; 0: off)",
+    )
     robust_scale_m: float = Field(0.05, gt=0.0, description="Residuals beyond about this much count less (Geman-McClure)")
     min_frames: int = Field(3, ge=1, description="Refuse a flight with fewer usable frames (depth, actor pixels, camera pose, track)")
-    max_depth_m: float = Field(10.0, gt=0.0, description="Ignore depth readings beyond this range")
-    depth_filter_px: int = Field(5, ge=1, le=31, description="Average the actor's depth over this many pixels square (1: raw depth)")
-    mixed_pixel_sigmas: float = Field(
-        3.0,
-        ge=0.0,
-        description="Drop actor pixels that no more than half their neighbours agree with to this many depth-noise sigmas, "
-        "and average each pixel's depth on its own surface (0: off, the plain average)",
-    )
-    depth_noise: DepthNoise = Field(
-        DepthNoise.D435,
-        description="Depth noise the mixed-pixel filter allows for: d435 (active stereo, sigma ~ z^2) or none (exact depth)",
-    )
-    box_depth_tolerance_m: float = Field(
-        0.5, gt=0.0, description="Without a mask: keep detection-box pixels this close to the depth at the box's centre"
-    )
     silhouette_scale: int = Field(2, ge=1, le=16, description="The silhouette's distance image is kept at 1/this resolution")
-    ground: GroundAlignment = Field(GroundAlignment.PLANE, description="plane: level each camera on the ground it sees first; none: don't")
-    pose_noise_m: float = Field(0.0, ge=0.0, description="Evaluation aid: perturb each recorded camera position by this std. dev.")
-    pose_noise_deg: float = Field(0.0, ge=0.0, description="Evaluation aid: perturb each recorded camera orientation by this std. dev.")
-    seed: int = Field(0, ge=0, description="Seed of the point samples and the pose perturbation")
 
-    def observation_settings(self) -> ObservationSettings:
-        return ObservationSettings(
-            max_points=self.max_points, max_depth_m=self.max_depth_m, depth_filter_px=self.depth_filter_px,
-            mixed_pixel_sigmas=self.mixed_pixel_sigmas, depth_noise=self.depth_noise,
-            box_depth_tolerance_m=self.box_depth_tolerance_m, silhouette_scale=self.silhouette_scale, ground=self.ground,
-            pose_noise_m=self.pose_noise_m, pose_noise_deg=self.pose_noise_deg, seed=self.seed,
-        )  # fmt: skip
+    def observation_settings(self, reconstruct: ReconstructParams) -> ObservationSettings:
+        """What the fit reads of each frame: its own sampling, the rest as the reconstruct stage reads frames."""
+        return ObservationSettings(max_points=self.max_points, silhouette_scale=self.silhouette_scale, reconstruct=reconstruct)
 
 
 @dataclass
@@ -117,6 +100,9 @@ class FittedPose:
     """(12, 3) rotation vectors of DRIVEN_BONES, anny's local-ref axes (as ActorTruth.pose_params)."""
     fitted: bool
     """False where the pose is interpolated between fitted frames."""
+    world_from_recorded: np.ndarray = field(default_factory=lambda: np.eye(4))
+    """4x4: carries the frame's points, as its recorded camera pose placed them, onto this pose's body
+    (the root path's smoothing moved the body from where that frame alone put it; identity unsmoothed)."""
 
 
 @dataclass
@@ -149,15 +135,20 @@ def posed_vertices(fit: BodyFit, stamps_ns: list[int]) -> list[np.ndarray]:
 
 
 def fit_flight(
-    flight: str | os.PathLike[str], params: BodyFitParams | None = None, *, on_progress: ProgressCallback | None = None
+    flight: str | os.PathLike[str],
+    params: BodyFitParams | None = None,
+    *,
+    reconstruct: ReconstructParams | None = None,
+    on_progress: ProgressCallback | None = None,
 ) -> BodyFit:
-    """Read a recording's usable frames and fit the body to them (progress: fit iterations)."""
+    """Read a recording's usable frames as ``reconstruct`` would and fit the body to them (progress: fit iterations)."""
     params = params or BodyFitParams()
+    reconstruct = reconstruct or ReconstructParams()
     start = time.perf_counter()
-    frames, observer = read_fit_frames(flight, params.observation_settings())
+    frames, observer = read_fit_frames(flight, params.observation_settings(reconstruct))
     read_s = time.perf_counter() - start
-    skipped = [f"{count} frames skipped: {reason}" for reason, count in observer.skipped.items()]
-    fit = fit_body(frames, params, on_progress=on_progress)
+    skipped = [f"{count} frames skipped: they lack {what}" for what, count in observer.skipped.items()]
+    fit = fit_body(frames, params, seed=reconstruct.seed, on_progress=on_progress)
     fit.seconds = {"read": read_s, **fit.seconds}
     fit.warnings = observer.warnings + skipped + fit.warnings
     return fit
@@ -373,13 +364,15 @@ def _one_thread() -> Iterator[None]:
         torch.set_num_threads(threads)
 
 
-def fit_body(frames: list[FitFrame], params: BodyFitParams | None = None, *, on_progress: ProgressCallback | None = None) -> BodyFit:
+def fit_body(
+    frames: list[FitFrame], params: BodyFitParams | None = None, *, seed: int = 0, on_progress: ProgressCallback | None = None
+) -> BodyFit:
     """Fit one shape and per-frame poses to the frames (time order); progress counts Adam iterations."""
     with _one_thread():
-        return _fit_body(frames, params or BodyFitParams(), on_progress)
+        return _fit_body(frames, params or BodyFitParams(), seed, on_progress)
 
 
-def _fit_body(frames: list[FitFrame], params: BodyFitParams, on_progress: ProgressCallback | None) -> BodyFit:
+def _fit_body(frames: list[FitFrame], params: BodyFitParams, seed: int, on_progress: ProgressCallback | None) -> BodyFit:
     import torch
 
     if len(frames) < params.min_frames:
@@ -389,7 +382,7 @@ def _fit_body(frames: list[FitFrame], params: BodyFitParams, on_progress: Progre
         )
     timings: dict[str, float] = {}
     clock = time.perf_counter()
-    torch.manual_seed(params.seed)
+    torch.manual_seed(seed)
     chosen = list(range(0, len(frames), params.frame_step))
     if chosen[-1] != len(frames) - 1:
         chosen.append(len(frames) - 1)
@@ -461,9 +454,35 @@ def _fit_body(frames: list[FitFrame], params: BodyFitParams, on_progress: Progre
         timings["poses"] = time.perf_counter() - clock
     clock = time.perf_counter()
     shape = BodyShape(**{name: float(v) for name, v in zip(PHENOTYPES, phenotypes.tolist(), strict=True)})
-    poses = _all_poses(frames, chosen, *(t.detach().double().numpy() for t in (translation, yaw, rotvecs)), ground_offset_m=ground)
+    fitted_t, fitted_yaw, fitted_rot = (t.detach().double().numpy() for t in (translation, yaw, rotvecs))
+    raw = _all_poses(frames, chosen, fitted_t, fitted_yaw, fitted_rot, ground_offset_m=ground)
+    times_s = np.array([frames[i].stamp_ns / 1e9 for i in chosen])
+    smooth_xy, smooth_yaw = smooth_path(times_s, fitted_t[:, :2], fitted_yaw, half_window_s=params.root_smoothing_s)
+    smooth_t = np.column_stack([smooth_xy, fitted_t[:, 2]])
+    poses = _all_poses(frames, chosen, smooth_t, smooth_yaw, fitted_rot, ground_offset_m=ground)
+    for pose, alone in zip(poses, raw, strict=True):
+        pose.world_from_recorded = pose.world_from_actor @ np.linalg.inv(alone.world_from_actor)
     timings["finish"] = time.perf_counter() - clock
     return BodyFit(shape=shape, poses=poses, terms={k: float(v.detach()) for k, v in terms.items()}, seconds=timings, warnings=warnings)
+
+
+def smooth_path(times_s: np.ndarray, xy_m: np.ndarray, yaw_rad: np.ndarray, *, half_window_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A ground path (N, 2) and its unwrapped heading (N,) at times (N,), each value replaced by a
+    local linear fit over the values within ``half_window_s`` (tricube weights): a walk is smooth,
+    each frame's own estimate carries that frame's camera pose error. Unchanged for 0 or < 3 values."""
+    values = np.column_stack([xy_m, yaw_rad])
+    if half_window_s <= 0 or len(times_s) < 3:
+        return values[:, :2].copy(), values[:, 2].copy()
+    dt = times_s[None, :] - times_s[:, None]  # (N, N): row i, each value's time after value i's
+    w = np.clip(1.0 - np.abs(dt / half_window_s) ** 3, 0.0, None) ** 3
+    s0, s1, s2 = w.sum(1), (w * dt).sum(1), (w * dt**2).sum(1)
+    t0, t1 = w @ values, (w * dt) @ values
+    determinant = s0 * s2 - s1**2
+    linear = determinant > 1e-12 * np.maximum(s0 * s2, 1e-300)  # else too few neighbours for a slope: their mean
+    fitted = np.where(
+        linear[:, None], (s2[:, None] * t0 - s1[:, None] * t1) / np.where(linear, determinant, 1.0)[:, None], t0 / s0[:, None]
+    )
+    return fitted[:, :2], fitted[:, 2]
 
 
 def _clamped(closure, phenotypes):

@@ -16,12 +16,12 @@ from ppacap.errors import PpacapError
 from ppacap.geometry.camera import intrinsics
 from ppacap.messages.foxglove import CameraCalibration
 from ppacap.messages.images import decode_depth
-from ppacap.messages.ppacap import ActorTrack, Detection
+from ppacap.messages.ppacap import COCO_KEYPOINTS, ActorTrack, Detection
 from ppacap.pipeline.frames import Frame, FrameGrouper, world_from_camera
 from ppacap.pipeline.stage import Envelope
 from ppacap.progress import ProgressCallback, report_progress
 from ppacap.reconstruction.actor_pixels import actor_mask
-from ppacap.reconstruction.fusion import DepthNoise, GroundAlignment, frame_cloud, ground_correction, perturb_pose
+from ppacap.reconstruction.fusion import GroundAlignment, ReconstructParams, frame_cloud, ground_correction, perturb_pose
 
 FIT_TOPICS = (topics.DEPTH, topics.MASK, topics.CALIBRATION, topics.TF, topics.DETECTION, topics.ACTOR_TRACK)
 """What the fit reads of a recording (no color: the fit is geometric)."""
@@ -51,19 +51,12 @@ class FitFrame:
 
 @dataclass(frozen=True)
 class ObservationSettings:
-    """How frames become FitFrames (the fit's params model carries these)."""
+    """How frames become FitFrames: the fit's own sampling, the rest as the reconstruct stage sees frames."""
 
     max_points: int
-    max_depth_m: float
-    depth_filter_px: int
-    mixed_pixel_sigmas: float
-    depth_noise: DepthNoise
-    box_depth_tolerance_m: float
     silhouette_scale: int
-    ground: GroundAlignment
-    pose_noise_m: float
-    pose_noise_deg: float
-    seed: int
+    reconstruct: ReconstructParams
+    """Depth filter, mixed-pixel filter, ground alignment, pose perturbation and seed, as in the windows."""
 
 
 class Observer:
@@ -71,8 +64,8 @@ class Observer:
 
     def __init__(self, settings: ObservationSettings) -> None:
         self.settings = settings
-        self._rng = np.random.default_rng(settings.seed)
-        self._noise = np.random.default_rng(settings.seed + 1)
+        self._rng = np.random.default_rng(settings.reconstruct.seed + 1)
+        self._noise = np.random.default_rng(settings.reconstruct.seed)
         self.warnings: list[str] = []
         self.skipped: dict[str, int] = {}
 
@@ -80,46 +73,54 @@ class Observer:
         self.skipped[reason] = self.skipped.get(reason, 0) + 1
 
     def observe(self, frame: Frame) -> FitFrame | None:
-        s = self.settings
+        """The frame's FitFrame, from its depth (standalone fits; the reconstruct stage calls ``fit_frame``)."""
+        r = self.settings.reconstruct
         depth = frame.depth()
         if depth is None:
             return None
         calibration = frame.get(topics.CALIBRATION, CameraCalibration)
         camera_pose = world_from_camera(frame)
-        track = frame.get(topics.ACTOR_TRACK, ActorTrack)
         if calibration is None or camera_pose is None:
-            self._skip("no calibration or camera pose")
-            return None
-        if track is None or not {"x_m", "y_m", "yaw_rad"} <= set(track.state_names):
-            self._skip(f"no {topics.ACTOR_TRACK} position and heading")
+            self._skip("a calibration or camera pose")
             return None
         try:
             depth_m = decode_depth(depth)
-            mask = actor_mask(frame, depth_m, box_depth_tolerance_m=s.box_depth_tolerance_m)
+            mask = actor_mask(frame, depth_m, box_depth_tolerance_m=r.box_depth_tolerance_m)
         except PpacapError as exc:
             self.warnings.append(f"frame at {frame.stamp_ns / 1e9:.3f} s skipped: {exc}")
             return None
         if mask is None or mask.shape != depth_m.shape or not mask.any():
-            self._skip("no actor pixels")
+            self._skip("actor pixels")
             return None
         k = intrinsics(calibration)
-        if s.pose_noise_m > 0 or s.pose_noise_deg > 0:
-            camera_pose = perturb_pose(camera_pose, self._noise, sigma_m=s.pose_noise_m, sigma_rad=math.radians(s.pose_noise_deg))
-        if s.ground is GroundAlignment.PLANE:
+        if r.pose_noise_m > 0 or r.pose_noise_deg > 0:
+            camera_pose = perturb_pose(camera_pose, self._noise, sigma_m=r.pose_noise_m, sigma_rad=math.radians(r.pose_noise_deg))
+        if r.ground is GroundAlignment.PLANE:
             correction = ground_correction(depth_m, mask, k, camera_pose)
             if correction is not None:
                 camera_pose = correction @ camera_pose
         no_color = np.zeros((*depth_m.shape, 3), dtype=np.uint8)
         cloud = frame_cloud(
-            frame.stamp_ns, depth_m, no_color, mask, k, camera_pose, max_depth_m=s.max_depth_m, depth_filter_px=s.depth_filter_px,
-            mixed_pixel_sigmas=s.mixed_pixel_sigmas, noise=s.depth_noise.model(),
+            frame.stamp_ns, depth_m, no_color, mask, k, camera_pose, max_depth_m=r.max_depth_m, depth_filter_px=r.depth_filter_px,
+            mixed_pixel_sigmas=r.mixed_pixel_sigmas, noise=r.depth_noise.model(),
         )  # fmt: skip
-        points = cloud.points_m
+        return self.fit_frame(frame, cloud.points_m, mask, k, camera_pose)
+
+    def fit_frame(
+        self, frame: Frame, points_m: np.ndarray, mask: np.ndarray, k: np.ndarray, world_from_camera_: np.ndarray
+    ) -> FitFrame | None:
+        """The FitFrame of a frame whose actor points (world, by ``world_from_camera_``) and mask are known; None without a track."""
+        track = frame.get(topics.ACTOR_TRACK, ActorTrack)
+        if track is None or not {"x_m", "y_m", "yaw_rad"} <= set(track.state_names):
+            self._skip(f"a {topics.ACTOR_TRACK} position and heading")
+            return None
+        s = self.settings
+        points = points_m
         if len(points) > s.max_points:
             points = points[np.sort(self._rng.choice(len(points), s.max_points, replace=False))]
         detection = frame.get(topics.DETECTION, Detection)
         keypoints, weights = np.zeros((17, 2)), np.zeros(17)
-        if detection is not None:
+        if detection is not None and len(detection.keypoints) == len(COCO_KEYPOINTS):
             keypoints = np.array([[p.x_px, p.y_px] for p in detection.keypoints])
             weights = np.array([p.score if p.visible else 0.0 for p in detection.keypoints])
         state = dict(zip(track.state_names, track.state, strict=True))
@@ -129,7 +130,7 @@ class Observer:
             outside_px=outside_distance(mask, s.silhouette_scale),
             silhouette_scale=s.silhouette_scale,
             intrinsics=k,
-            world_from_camera=camera_pose,
+            world_from_camera=world_from_camera_,
             keypoints_px=keypoints,
             keypoint_weights=weights,
             track_xy_m=np.array([state["x_m"], state["y_m"]]),

@@ -239,6 +239,44 @@ _PLY = inspect.Parameter(
 )
 
 
+def _check_recon_outputs(values: dict[str, Any]) -> None:
+    _check_ply(values)
+    mesh = values["mesh"]
+    if mesh is not None:
+        from ppacap.bodyfit.canonical import MESH_SUFFIXES
+
+        if mesh.suffix.lower() not in MESH_SUFFIXES:
+            raise PpacapError(f"{mesh}: --mesh writes {' or '.join(MESH_SUFFIXES)} files")
+        check_output(mesh, dirs=_dirs(values))
+
+
+def _export_recon(values: dict[str, Any], outcome: RunOutcome) -> None:
+    _export_ply(values, outcome)
+    if values["mesh"] is None:
+        return
+    from ppacap.bodyfit.wholebody import export_whole_body
+
+    try:
+        paths = export_whole_body(outcome.output, values["mesh"])
+    except PpacapError as exc:
+        typer.echo(f"warning: no mesh written: {exc}", err=True)
+        return
+    typer.echo(f"wrote the whole-body model to {paths[0]} and its four views to {paths[1]}")
+
+
+_MESH = inspect.Parameter(
+    "mesh",
+    inspect.Parameter.KEYWORD_ONLY,
+    annotation=Annotated[
+        Path | None,
+        typer.Option(
+            "--mesh", help="Also write the whole-body model as a coloured mesh (.ply or .glb), and a PNG of it from four sides beside it."
+        ),
+    ],
+    default=None,
+)
+
+
 class InfoFormat(str, Enum):
     TABLE = "table"
     JSON = "json"
@@ -398,7 +436,7 @@ def run(
 
 for _stage in STAGES.values():
     if _stage.name == "reconstruct":
-        _add_stage_command(_stage, default_out=Path("recon.mcap"), extra=[_PLY], before=_check_ply, after=_export_ply)
+        _add_stage_command(_stage, default_out=Path("recon.mcap"), extra=[_PLY, _MESH], before=_check_recon_outputs, after=_export_recon)
     else:
         _add_stage_command(_stage)
 
@@ -519,8 +557,8 @@ def eval_flight(**values: Any) -> None:
     coverage of its triangles (prism test, 1 cm) and the Chamfer distance (mean of the forward
     and backward mean nearest distances, mm) to points sampled on its surface.
     """
+    from ppacap.evaluation import scoring
     from ppacap.evaluation.plots import eval_flight_figures
-    from ppacap.evaluation.scoring import TruthScorer, score_frames, score_windows, summarize_scores, trajectories, write_csv
 
     params = build_params(FlightEvalParams, values)
     flight: Path = values["flight"]
@@ -528,26 +566,30 @@ def eval_flight(**values: Any) -> None:
     check_input(flight, FLIGHT_INPUT)
     if values["recon"] is not None:
         check_input(values["recon"], RECON_INPUT)
-    scorer = TruthScorer.from_flight(flight, samples=params.samples, seed=params.seed)
+    scorer = scoring.TruthScorer.from_flight(flight, samples=params.samples, seed=params.seed)
     with _progress("scoring views") as on_progress:
-        scores = score_frames(flight, scorer, every_n=params.every_n, on_progress=on_progress)
+        scores = scoring.score_frames(flight, scorer, every_n=params.every_n, on_progress=on_progress)
+    body = None
     if values["recon"] is not None:
         with _progress("scoring windows") as on_progress:
-            scores += score_windows(values["recon"], scorer, on_progress=on_progress)
+            scores += scoring.score_windows(values["recon"], scorer, on_progress=on_progress)
+        with _progress("scoring the whole-body model") as on_progress:
+            body = scoring.score_whole_body(values["recon"], scorer, instants=params.body_instants, on_progress=on_progress)
+        scores += [] if body is None else body.scores
     if not scores:
         raise PpacapError(f"{flight}: no frame with depth, mask, calibration and camera pose to score")
-    path = write_csv(out / "flight_scores.csv", [score.as_row() for score in scores])
-    eval_flight_figures(scores, trajectories(flight), out, flight=flight, recon=values["recon"])
+    path = scoring.write_csv(out / "flight_scores.csv", [score.as_row() for score in scores])
+    figures = eval_flight_figures(scores, scoring.trajectories(flight), out, flight=flight, recon=values["recon"], body=body)
     _print_table(
         ("source", "count", "points", "coverage %", "CD mm", "forward mm", "backward mm"),
         [
             (s.label, str(s.count), f"{s.points:.0f}", f"{100 * s.coverage:.2f}", f"{s.chamfer_mm:.1f}",
              f"{s.chamfer_forward_mm:.1f}", f"{s.chamfer_backward_mm:.1f}")
-            for s in summarize_scores(scores)
+            for s in scoring.summarize_scores(scores)
         ],
         left=("source",),
     )  # fmt: skip
-    typer.echo(f"wrote {path} ({len(scores)} rows), flight_coverage.png and flight_trajectory.png")
+    typer.echo(f"wrote {path} ({len(scores)} rows), {', '.join(f.name for f in figures)}")
 
 
 _FLIGHT_ARGUMENTS = [

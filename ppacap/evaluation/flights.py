@@ -28,7 +28,7 @@ from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader
 from ppacap.evaluation.cells import map_cells
 from ppacap.evaluation.experiments import check_scheduler_address
-from ppacap.evaluation.scoring import TruthScorer, check_body_names, score_frames, score_windows
+from ppacap.evaluation.scoring import FlightEvalParams, TruthScorer, check_body_names, score_frames, score_whole_body, score_windows
 from ppacap.evaluation.statistics import bootstrap_mean_ci
 from ppacap.geometry.camera import CameraPreset
 from ppacap.live.config import BodyParams, FlightParams, FlyPlanner, LivePlanParams, SimCameraConfig
@@ -155,8 +155,7 @@ def flight_cell(cell: FlightCell) -> dict:
     from ppacap.live.flight import run_flight
     from ppacap.pipeline.cache import CacheStore
     from ppacap.pipeline.runner import run_stage
-    from ppacap.reconstruction.fusion import ReconstructParams
-    from ppacap.stages.reconstruct import RECONSTRUCT
+    from ppacap.stages.reconstruct import RECONSTRUCT, ReconstructStageParams
 
     with tempfile.TemporaryDirectory(prefix="ppacap-flights-") as directory:
         work = Path(directory)
@@ -164,9 +163,11 @@ def flight_cell(cell: FlightCell) -> dict:
         summary = run_flight(cell.flight_params(), flight)
         scorer = TruthScorer.from_flight(flight)
         views = score_frames(flight, scorer)
-        run_stage(RECONSTRUCT, ReconstructParams(), [flight], recon, cache=CacheStore(work / "cache"))
+        run_stage(RECONSTRUCT, ReconstructStageParams(), [flight], recon, cache=CacheStore(work / "cache"))
         has_windows = any(True for _ in ArtifactReader(recon).messages([topics.RECON_CLOUD]))
         windows = score_windows(recon, scorer) if has_windows else []
+        body = score_whole_body(recon, scorer, instants=FlightEvalParams().body_instants)
+        fused, plain = ([s for s in (body.scores if body else []) if s.source == source] for source in ("body", "body-fit"))
         holds = sum(raw.decode_as(LoopStep).action == "hold" for raw in ArtifactReader(flight).messages([topics.LOOP_STEP]))
     return {
         **asdict(cell),
@@ -178,6 +179,9 @@ def flight_cell(cell: FlightCell) -> dict:
         "windows": len(windows),
         "window_coverage_pct": 100.0 * _mean([w.coverage for w in windows]),
         "window_cd_mm": _mean([w.chamfer_mm for w in windows]),
+        "body_coverage_pct": 100.0 * _mean([b.coverage for b in fused]),
+        "body_cd_mm": _mean([b.chamfer_mm for b in fused]),
+        "body_fit_cd_mm": _mean([b.chamfer_mm for b in plain]),
         "actor_in_view_pct": 100.0 * summary.actor_in_view,
         "closest_approach_m": summary.min_range_m,
         "holds": int(holds),
@@ -267,6 +271,8 @@ METRICS = {
     "view_coverage_pct": "mean per-view coverage [%]",
     "window_coverage_pct": "window coverage [%]",
     "window_cd_mm": "window Chamfer distance [mm]",
+    "body_coverage_pct": "whole-body model coverage [%]",
+    "body_cd_mm": "whole-body model Chamfer distance [mm]",
     "actor_in_view_pct": "actor in view [%]",
     "closest_approach_m": "closest approach, camera to actor ground point [m]",
 }

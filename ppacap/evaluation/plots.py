@@ -18,7 +18,7 @@ from ppacap.evaluation.statistics import bootstrap_mean_ci
 from ppacap.planning.ppa import Objective
 
 if TYPE_CHECKING:
-    from ppacap.evaluation.scoring import FlightPaths, ViewScore
+    from ppacap.evaluation.scoring import BodyScores, FlightPaths, ViewScore
 
 DPI = 120
 """Pixels per inch of every figure: a figure of W x H inches is W * DPI x H * DPI pixels."""
@@ -131,14 +131,31 @@ def trajectory_figure(paths: FlightPaths, path: Path, *, command: str) -> Path:
 
 
 def eval_flight_figures(
-    scores: Sequence[ViewScore], paths: FlightPaths, out: Path, *, flight: Path, recon: Path | None = None
+    scores: Sequence[ViewScore], paths: FlightPaths, out: Path, *, flight: Path, recon: Path | None = None, body: BodyScores | None = None
 ) -> list[Path]:
-    """``ppacap eval flight``'s two figures in ``out``: flight_coverage.png and flight_trajectory.png, titled with the files' names."""
+    """``ppacap eval flight``'s figures in ``out``, titled with the files' names: flight_coverage.png,
+    flight_trajectory.png and, for a whole-body model, flight_body_distance.png (its four sides
+    coloured by each vertex's mean distance to the true surface)."""
     command = f"ppacap eval flight {flight.name}" + ("" if recon is None else f" {recon.name}")
-    return [
+    figures = [
         coverage_over_time_figure(scores, out / "flight_coverage.png", command=command),
         trajectory_figure(paths, out / "flight_trajectory.png", command=command),
     ]
+    if body is not None:
+        from ppacap.bodyfit.canonical import four_view_figure
+
+        instants = len({s.stamp_ns for s in body.scores})
+        figures.append(
+            four_view_figure(
+                body.rest_vertices_m,
+                body.triangles,
+                out / "flight_body_distance.png",
+                values=body.distance_mm,
+                value_label="mean distance to the true surface [mm]",
+                title=f"{command}\nthe whole-body model, by its distance to the true actor over {instants} instants",
+            )
+        )
+    return figures
 
 
 def correlation_figure(rows: list[dict], correlations: list[dict], variant: str, path: Path, *, command: str) -> Path:

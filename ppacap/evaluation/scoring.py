@@ -20,7 +20,7 @@ from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader
 from ppacap.errors import PpacapError
 from ppacap.geometry.camera import intrinsics
-from ppacap.geometry.metrics import PrismIndex, chamfer_parts_mm, surface_samples
+from ppacap.geometry.metrics import PrismIndex, chamfer_parts_mm, mesh_chamfer_parts_mm, mesh_samples, surface_distances_m, surface_samples
 from ppacap.geometry.pointcloud import backproject
 from ppacap.messages import Message
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCloud
@@ -101,6 +101,32 @@ class TruthScorer:
             self.seen = covered if self.seen is None else self.seen | covered
         forward, backward = chamfer_parts_mm(points_m, surface_samples(vertices, triangles, self._samples, seed=self._seed))
         return ViewScore(source, stamp_ns, len(points_m), float(covered.mean()), 0.5 * (forward + backward), forward, backward)
+
+    def score_meshes(
+        self, stamp_ns: int, models: dict[str, tuple[np.ndarray, np.ndarray | None]], triangles: np.ndarray
+    ) -> list[ViewScore]:
+        """Scores of meshes sharing the true mesh's triangles (``source: (vertices, region)``): the
+        coverage of the true triangles by dense samples of the model (``mesh_samples``), and the
+        Chamfer distance between the two surfaces (``mesh_chamfer_parts_mm``); a region (triangle
+        mask) scores only those triangles of both the model and the truth."""
+        from ppacap.sim.actor import regenerate
+
+        truth = self._truths.get(stamp_ns)
+        if truth is None:
+            raise PpacapError(f"no {topics.ACTOR_TRUTH} at {stamp_ns} ns to score the whole-body model against")
+        true_vertices, true_triangles = regenerate(truth)
+        if true_triangles.shape != triangles.shape:
+            raise PpacapError(
+                f"the whole-body model has {len(triangles)} triangles, the true mesh {len(true_triangles)}: not the same body model"
+            )
+        scores = []
+        for source, (vertices, region) in models.items():
+            chosen = slice(None) if region is None else region
+            points = mesh_samples(vertices, triangles[chosen], seed=self._seed)
+            covered = PrismIndex(true_vertices, true_triangles[chosen]).counts(points) > 0
+            forward, backward = mesh_chamfer_parts_mm(vertices, triangles[chosen], true_vertices, true_triangles[chosen], seed=self._seed)
+            scores.append(ViewScore(source, stamp_ns, len(points), float(covered.mean()), 0.5 * (forward + backward), forward, backward))
+        return scores
 
     @property
     def cumulative_coverage(self) -> float:
@@ -213,15 +239,63 @@ def score_windows(recon: str | os.PathLike[str], scorer: TruthScorer, *, on_prog
     return scores
 
 
+@dataclass
+class BodyScores:
+    """How well a reconstruction's whole-body model matches the true actor over the flight."""
+
+    scores: list[ViewScore]
+    """Per scored instant: ``body-fit`` (the plain anny fit), ``body`` (the fused model) and ``body-seen`` (its parts ever seen)."""
+    distance_mm: np.ndarray
+    """(V,) each model vertex's mean distance to the true surface over the scored instants."""
+    rest_vertices_m: np.ndarray
+    """(V, 3) the model standing, actor frame (where the picture draws ``distance_mm``)."""
+    triangles: np.ndarray
+
+
+def score_whole_body(
+    recon: str | os.PathLike[str], scorer: TruthScorer, *, instants: int, on_progress: ProgressCallback | None = None
+) -> BodyScores | None:
+    """Scores of a reconstruction's whole-body model posed at ``instants`` frames spread over the flight
+    (None when it has none); progress counts the instants."""
+    from ppacap.bodyfit.wholebody import read_whole_body
+    from ppacap.sim.actor import regenerate
+
+    whole = read_whole_body(recon)
+    if whole is None:
+        return None
+    poses = [p for p in whole.fit.poses if p.stamp_ns in scorer._truths]
+    if not poses:
+        raise PpacapError(f"{recon}: no pose of its whole-body model is at a time of the flight's {topics.ACTOR_TRUTH}")
+    poses = [poses[i] for i in np.unique(np.linspace(0, len(poses) - 1, min(instants, len(poses))).round().astype(int))]
+    model, plain = whole.model, whole.plain().model
+    triangles = model.triangles
+    seen = (model.weights[triangles] > 0).all(axis=1)
+    scores: list[ViewScore] = []
+    distance = np.zeros(len(model.offsets_m))
+    for done, (pose, fused, bare) in enumerate(zip(poses, model.posed_vertices(poses), plain.posed_vertices(poses), strict=True), start=1):
+        models = {"body-fit": (bare, None), "body": (fused, None)} | ({"body-seen": (fused, seen)} if seen.any() else {})
+        scores += scorer.score_meshes(pose.stamp_ns, models, triangles)
+        distance += surface_distances_m(fused, *regenerate(scorer._truths[pose.stamp_ns]))
+        report_progress(on_progress, done, len(poses), "instants")
+    return BodyScores(scores, 1000.0 * distance / len(poses), model.rest_vertices(), triangles)
+
+
 class FlightEvalParams(Params):
     """What ``ppacap eval flight`` scores: which recorded frames, and the samples of the true surface."""
 
     every_n: int = Field(1, ge=1, description="Score every n-th recorded frame.")
     samples: int = Field(20000, ge=100, description="Points sampled on the true surface for the Chamfer distance.")
     seed: int = Field(0, ge=0, description="Seed of the surface samples.")
+    body_instants: int = Field(10, ge=1, le=1000, description="Score the whole-body model at this many frames spread over the flight.")
 
 
-SOURCE_LABELS = {"frame": "recorded views", "window": "reconstruction windows"}
+SOURCE_LABELS = {
+    "frame": "recorded views",
+    "window": "reconstruction windows",
+    "body-fit": "whole-body model: plain anny fit",
+    "body": "whole-body model: fused",
+    "body-seen": "whole-body model: fused, parts ever seen",
+}
 
 
 @dataclass(frozen=True)

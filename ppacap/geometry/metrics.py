@@ -164,3 +164,51 @@ def chamfer_mm(points_m: np.ndarray, reference_m: np.ndarray) -> float:
     (the paper's definition); inf when either set is empty."""
     forward, backward = chamfer_parts_mm(points_m, reference_m)
     return 0.5 * (forward + backward)
+
+
+MESH_SAMPLE_AREA_M2 = 5e-6
+"""Surface per sample when a mesh is scored (5 mm^2: about 310,000 samples on a body)."""
+
+
+def mesh_samples(
+    vertices_m: np.ndarray, triangles: np.ndarray, *, seed: int, area_per_sample_m2: float = MESH_SAMPLE_AREA_M2
+) -> np.ndarray:
+    """Points (N, 3) standing for a mesh's surface when it is scored as a reconstruction: one per
+    ``area_per_sample_m2`` of its area, uniformly (seeded), plus every triangle's centroid.
+
+    Uniform samples alone miss small triangles (anny's face and fingers have triangles of
+    0.05 mm^2): at one per 5 mm^2 a body's own mesh covers only 83 % of itself; with the
+    centroids, 100 %. Chamfer distances between two meshes so sampled carry a floor of about
+    0.5 sqrt(5 mm^2) = 1.1 mm (the mean distance to the nearest sample of a perfect surface).
+    """
+    a = vertices_m[triangles[:, 0]]
+    area = 0.5 * np.linalg.norm(np.cross(vertices_m[triangles[:, 1]] - a, vertices_m[triangles[:, 2]] - a), axis=1).sum()
+    uniform = surface_samples(vertices_m, triangles, max(int(np.ceil(area / area_per_sample_m2)), 1), seed=seed)
+    return np.concatenate([uniform, vertices_m[triangles].mean(axis=1)])
+
+
+def surface_distances_m(points_m: np.ndarray, vertices_m: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Each point's exact distance (N,) to the nearest point of a triangle mesh (open3d's BVH, in single precision)."""
+    from ppacap.geometry.o3d import open3d
+
+    o3d = open3d()
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices_m, dtype=np.float32)), o3d.core.Tensor(np.asarray(triangles, dtype=np.uint32)))
+    return scene.compute_distance(o3d.core.Tensor(np.asarray(points_m, dtype=np.float32).reshape(-1, 3))).numpy().astype(np.float64)
+
+
+def mesh_chamfer_parts_mm(
+    vertices_m: np.ndarray, triangles: np.ndarray, reference_vertices_m: np.ndarray, reference_triangles: np.ndarray, *, seed: int
+) -> tuple[float, float]:
+    """Forward (mesh to reference) and backward (reference to mesh) mean distances, in mm, of two
+    meshes: from uniform samples of one (one per 2 ``MESH_SAMPLE_AREA_M2``) to the other's surface
+    itself, so that, unlike point sets, a perfect mesh scores 0."""
+
+    def samples(vertices: np.ndarray, faces: np.ndarray, offset: int) -> np.ndarray:
+        a = vertices[faces[:, 0]]
+        area = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - a, vertices[faces[:, 2]] - a), axis=1).sum()
+        return surface_samples(vertices, faces, max(int(np.ceil(area / (2 * MESH_SAMPLE_AREA_M2))), 1), seed=seed + offset)
+
+    forward = surface_distances_m(samples(vertices_m, triangles, 0), reference_vertices_m, reference_triangles)
+    backward = surface_distances_m(samples(reference_vertices_m, reference_triangles, 1), vertices_m, triangles)
+    return float(1000.0 * forward.mean()), float(1000.0 * backward.mean())

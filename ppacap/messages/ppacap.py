@@ -209,6 +209,32 @@ class ReconWindow(Message):
     mixed_pixels: int = Field(0, ge=0, description="Of them, those the mixed-pixel filter dropped before back-projection")
 
 
+class BodyPose(Struct):
+    """The fitted body at one frame."""
+
+    stamp_ns: int = Field(description="Time of the frame, ns")
+    world_from_actor: Pose = Field(description="Where the body stands: yaw about z and the ground point below the pelvis")
+    pose_params: list[float] = Field(default_factory=list, description="Model-specific joint parameters, flattened (as ActorTruth's)")
+    fitted: bool = Field(True, description="Fitted to the frame (else interpolated between fitted frames)")
+
+
+class BodyModel(Message):
+    """The whole-body model of a flight: one fitted shape, a pose per frame and the fused surface detail."""
+
+    schema_name = "ppacap.BodyModel"
+    stamp_ns: int = Field(description="Time of the flight's first fitted frame, ns")
+    model: str = Field(description="Body model name, e.g. anny")
+    model_version: str = Field("", description="Body model package version")
+    shape: list[NamedValue] = Field(default_factory=list, description="Fitted body-shape parameters")
+    poses: list[BodyPose] = Field(default_factory=list, description="The body's pose at every usable frame, in time order")
+    vertex_offsets_m: list[float] = Field(
+        default_factory=list, description="Per model vertex: the fused surface's offset along the posed vertex normal (0: never seen)"
+    )
+    vertex_weights: list[float] = Field(default_factory=list, description="Per model vertex: the observation weight fused (0: never seen)")
+    vertex_colors: list[int] = Field(default_factory=list, description="Per model vertex: red, green, blue in 0-255, flattened")
+    terms: list[NamedValue] = Field(default_factory=list, description="The fit's loss terms at its end (m^2, weighted)")
+
+
 class LoopStep(Message):
     """One turn of the live loop: what the safety module let through, and how long it took."""
 

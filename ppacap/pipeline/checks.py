@@ -31,7 +31,17 @@ from ppacap.messages.foxglove import (
     RawImage,
     SceneUpdate,
 )
-from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, Detection, DroneState, LoopStep, ReconWindow, ViewPlan
+from ppacap.messages.ppacap import (
+    ActorObservation,
+    ActorTrack,
+    ActorTruth,
+    BodyModel,
+    Detection,
+    DroneState,
+    LoopStep,
+    ReconWindow,
+    ViewPlan,
+)
 from ppacap.pipeline.stage import Params, Stage
 
 FLIGHT = "a flight recording (`ppacap fly`)"
@@ -71,6 +81,9 @@ TOPICS: dict[str, TopicSpec] = {
     topics.RECON_CLOUD: TopicSpec((PointCloud.schema_name,), RECONSTRUCTION),
     topics.RECON_POSES: TopicSpec((PosesInFrame.schema_name,), RECONSTRUCTION),
     topics.RECON_WINDOW: TopicSpec((ReconWindow.schema_name,), RECONSTRUCTION),
+    topics.RECON_BODY: TopicSpec((SceneUpdate.schema_name,), RECONSTRUCTION),
+    topics.RECON_BODY_MODEL: TopicSpec((BodyModel.schema_name,), RECONSTRUCTION),
+    topics.RECON_BODY_MESH: TopicSpec((SceneUpdate.schema_name,), RECONSTRUCTION),
     topics.LOOP_STEP: TopicSpec((LoopStep.schema_name,), FLIGHT),
     topics.LOG: TopicSpec((Log.schema_name,), FLIGHT),
 }

@@ -18,7 +18,7 @@ from ppacap.messages.foxglove import FrameTransforms
 from ppacap.messages.images import DepthImage
 from ppacap.messages.ppacap import DroneState
 from ppacap.pipeline.stage import Envelope, P, Stage, StageWarning
-from ppacap.progress import Progress
+from ppacap.progress import Progress, ProgressCallback
 
 M = TypeVar("M")
 
@@ -137,6 +137,16 @@ class FrameStream:
     def process(self, envelope: Envelope) -> list[Envelope]:
         frame = self._grouper.add(envelope)
         return self._on_frame(frame) if frame is not None else []
+
+    @property
+    def finish_progress(self) -> ProgressCallback | None:
+        """Where the wrapped processor reports work it does in ``finish_frames`` (None: nowhere)."""
+        return getattr(self.frames, "finish_progress", None)
+
+    @finish_progress.setter
+    def finish_progress(self, callback: ProgressCallback | None) -> None:
+        if hasattr(self.frames, "finish_progress"):
+            self.frames.finish_progress = callback
 
     def finish(self) -> list[Envelope]:
         frame = self._grouper.flush()

@@ -154,6 +154,8 @@ def run_stage(
                 if on_progress is not None and (now := _progress(processor, count, expected)) != last:
                     on_progress(now)
                     last = now
+            if hasattr(processor, "finish_progress"):  # work at the end of the input (a fit over every frame) reports too
+                processor.finish_progress = on_progress
             emit(processor.finish())
             if stage.output_topics is None:  # a stage that passes its input through (trim) keeps the files' other records
                 for reader in readers:

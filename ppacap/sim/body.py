@@ -291,8 +291,7 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     a, b, c = (meshes[:, triangles[:, i]] for i in range(3))
     face = np.cross(b - a, c - a)  # (B, F, 3), twice the area along the normal
     corner = (np.arange(count)[:, None, None] * size + triangles[None]).reshape(-1)  # each face's three corners
-    normals = np.stack(
+    summed = np.stack(
         [np.bincount(corner, np.repeat(face[..., k], 3, axis=1).reshape(-1), minlength=count * size) for k in range(3)], axis=-1
     ).reshape(meshes.shape)
-    normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-15)
-    return normals.reshape(np.shape(vertices))
+    return (summed / np.maximum(np.linalg.norm(summed, axis=-1, keepdims=True), 1e-15)).reshape(np.shape(vertices))

@@ -9,18 +9,20 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from pydantic import Field
 
 from ppacap import topics
+from ppacap.bodyfit.wholebody import BodyOutput, WholeBodyBuilder, WholeBodyParams
 from ppacap.errors import PpacapError
 from ppacap.geometry.camera import intrinsics
 from ppacap.geometry.transforms import pose_from_transform
-from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCloud, PosesInFrame, Time
+from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCloud, PosesInFrame, SceneUpdate, Time
 from ppacap.messages.images import decode_color, decode_depth
 from ppacap.messages.pointcloud import cloud_message
-from ppacap.messages.ppacap import ReconWindow
+from ppacap.messages.ppacap import BodyModel, ReconWindow
 from ppacap.pipeline.frames import Frame, FrameProcessor, Framewise, world_from_camera
 from ppacap.pipeline.stage import Envelope, Stage, StageWarning
-from ppacap.progress import Progress
+from ppacap.progress import Progress, ProgressCallback
 from ppacap.reconstruction.actor_pixels import actor_mask
 from ppacap.reconstruction.fusion import (
     FrameCloud,
@@ -35,9 +37,20 @@ from ppacap.reconstruction.fusion import (
 )
 
 
+class ReconstructStageParams(ReconstructParams):
+    """Parameters of the reconstruct stage: the windows' and the whole-body model's."""
+
+    body: WholeBodyParams = Field(default_factory=WholeBodyParams, description="The whole-body model of the flight")
+
+
 class ReconstructProcessor(FrameProcessor):
-    def __init__(self, params: ReconstructParams) -> None:
+    def __init__(self, params: ReconstructParams, *, body: WholeBodyParams | None = None) -> None:
+        """Windows by ``params``; also the whole-body model when ``body`` asks for it."""
         self.params = params
+        self._body = WholeBodyBuilder(body, params) if body is not None and body.model is BodyOutput.FUSED else None
+        self._window_stamps_ns: list[int] = []
+        self.finish_progress: ProgressCallback | None = None
+        """Where the whole-body model's fit reports its iterations (the runner sets it)."""
         self.warnings: list[StageWarning] = []
         self._noise = params.depth_noise.model()
         self._path = PathSmoother(
@@ -66,7 +79,8 @@ class ReconstructProcessor(FrameProcessor):
         return Progress(self._windows, max(expected, self._windows), "windows")
 
     def finish_frames(self) -> list[Envelope]:
-        """Flush the path smoother's last frames into windows; refuse a flight without actor pixels."""
+        """Flush the path smoother's last frames into windows, then build the whole-body model; refuse a
+        flight without actor pixels."""
         out: list[Envelope] = []
         for cloud in self._path.flush():
             out += self._collect(cloud)
@@ -75,6 +89,24 @@ class ReconstructProcessor(FrameProcessor):
                 f"no frame has an actor mask ({topics.MASK}) or detection ({topics.DETECTION}): "
                 "cannot tell the actor's pixels (run `ppacap detect` first)"
             )
+        return out + self._whole_body()
+
+    def _whole_body(self) -> list[Envelope]:
+        """The whole-body model's messages (none, and a warning, when the flight cannot give one)."""
+        if self._body is None:
+            return []
+        whole, warnings = self._body.build(on_progress=self.finish_progress)
+        self.warnings += [StageWarning(text) for text in warnings]
+        if whole is None:
+            return []
+        out = [
+            Envelope.of(topics.RECON_BODY_MODEL, whole.message()),
+            Envelope.of(topics.RECON_BODY_MESH, whole.mesh_scene(), stamp_ns=whole.fit.poses[0].stamp_ns),
+        ]
+        stamps = self._window_stamps_ns or [whole.fit.poses[0].stamp_ns]
+        out += [
+            Envelope.of(topics.RECON_BODY, scene, stamp_ns=stamp) for stamp, scene in zip(stamps, whole.posed_scenes(stamps), strict=True)
+        ]
         return out
 
     def _cloud(self, frame: Frame) -> FrameCloud | None:
@@ -114,11 +146,14 @@ class ReconstructProcessor(FrameProcessor):
             correction = ground_correction(depth_m, mask, k, camera_pose)
             if correction is not None:
                 camera_pose = correction @ camera_pose
-        return frame_cloud(
+        cloud = frame_cloud(
             frame.stamp_ns, depth_m, rgb, mask, k, camera_pose,
             max_depth_m=self.params.max_depth_m, depth_filter_px=self.params.depth_filter_px,
             mixed_pixel_sigmas=self.params.mixed_pixel_sigmas, noise=self._noise,
         )  # fmt: skip
+        if self._body is not None:
+            self._body.add(frame, cloud, mask, k)
+        return cloud
 
     def on_frame(self, frame: Frame) -> list[Envelope]:
         cloud = self._cloud(frame)
@@ -159,6 +194,7 @@ class ReconstructProcessor(FrameProcessor):
             skipped = ReconWindow(stamp_ns=stamp, frame_stamps_ns=[c.stamp_ns for c in present], skipped=True, reason=reason)
             return [Envelope.of(topics.RECON_WINDOW, skipped)]
         fused = fuse_window(present, params)
+        self._window_stamps_ns.append(fused.stamp_ns)
         rejections = [a.rejection for a in fused.alignments if a.rejection is not None]
         reasons = [f"frame at {a.stamp_ns / 1e9:.3f} s: {a.reason}" for a in fused.alignments if not a.accepted]
         if rejections:
@@ -188,17 +224,33 @@ class ReconstructProcessor(FrameProcessor):
         ]
 
 
+def _processor(params: ReconstructStageParams) -> ReconstructProcessor:
+    return ReconstructProcessor(params, body=params.body)
+
+
 RECONSTRUCT = Stage(
     name="reconstruct",
-    version=4,  # 3: the depth filter leaves of correlated stereo noise what StereoDepthNoise.box_average_factor says; 4: the mixed-pixel filter
-    summary="Reconstruct the moving actor: fuse short windows of RGB-D frames with multi-scale colored ICP.",
-    params_model=ReconstructParams,
-    factory=Framewise(ReconstructProcessor),
-    input_topics=(topics.COLOR, topics.DEPTH, topics.MASK, topics.CALIBRATION, topics.TF, topics.DRONE_STATE, topics.DETECTION),
+    version=5,  # 3: the depth filter leaves of correlated stereo noise what StereoDepthNoise.box_average_factor says; 4: the mixed-pixel filter; 5: the whole-body model
+    summary="Reconstruct the moving actor: fuse short windows of RGB-D frames with multi-scale colored ICP, and fit and fuse one whole-body model.",
+    params_model=ReconstructStageParams,
+    factory=Framewise(_processor),
+    input_topics=(
+        topics.COLOR,
+        topics.DEPTH,
+        topics.MASK,
+        topics.CALIBRATION,
+        topics.TF,
+        topics.DRONE_STATE,
+        topics.DETECTION,
+        topics.ACTOR_TRACK,
+    ),
     required_topics=(topics.DEPTH, topics.CALIBRATION, topics.COLOR),
     output_topics={
         topics.RECON_CLOUD: PointCloud.schema_name,
         topics.RECON_POSES: PosesInFrame.schema_name,
         topics.RECON_WINDOW: ReconWindow.schema_name,
+        topics.RECON_BODY: SceneUpdate.schema_name,
+        topics.RECON_BODY_MODEL: BodyModel.schema_name,
+        topics.RECON_BODY_MESH: SceneUpdate.schema_name,
     },
 )
