@@ -329,7 +329,7 @@ def failing_camera(params, *, after_frames: int):
 
     sim = params.camera
     return Failing(params.camera_preset.spec(), scenario=sim.scenario, duration_s=sim.duration_s, speed_mps=sim.speed_mps,
-                   shape=sim.body.shape(), seed=params.seed, mesh_rate_hz=0.0)  # fmt: skip
+                   shape=sim.body.shape(), detail=sim.body.detail(seed=params.seed), seed=params.seed, mesh_rate_hz=0.0)  # fmt: skip
 
 
 def short_params():

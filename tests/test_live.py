@@ -101,7 +101,7 @@ def test_a_camera_that_stops_delivering_makes_the_loop_hold(tmp_path, body):
     )
     sim = params.camera
     camera = Stalling(params.camera_preset.spec(), scenario=sim.scenario, duration_s=sim.duration_s, speed_mps=sim.speed_mps,
-                      shape=sim.body.shape(), seed=params.seed, mesh_rate_hz=0.0)  # fmt: skip
+                      shape=sim.body.shape(), detail=sim.body.detail(seed=params.seed), seed=params.seed, mesh_rate_hz=0.0)  # fmt: skip
     summary = run_flight(params, tmp_path / "stalled.mcap", camera=camera)
     assert summary.frames == camera.frame_count
     steps = [raw.decode() for raw in ArtifactReader(tmp_path / "stalled.mcap").messages([topics.LOOP_STEP])]

@@ -34,7 +34,7 @@ def angle_deg(a: float, b: float) -> float:
 
 def test_the_mesh_regenerated_from_actor_truth_is_the_rendered_one(body):
     for frame in walk(body, Scenario.CIRCLE, seconds=1.0)[::7]:
-        truth = ActorTruth.from_json_bytes(frame.truth(body.shape).to_json_bytes())
+        truth = ActorTruth.from_json_bytes(frame.truth(body).to_json_bytes())
         vertices, triangles = regenerate(truth)
         assert np.array_equal(vertices, frame.vertices_m), "bit for bit"
         assert np.array_equal(triangles, body.triangles)
@@ -53,7 +53,7 @@ def test_frames_carry_outward_normals(body):
 def test_regeneration_builds_the_body_shape_it_is_told(body):
     tall = BodyModel(BodyShape(height=0.9))
     frame = Actor(ActorPath.build(Scenario.LINE, duration_s=1.0, leg_length_m=tall.leg_length_m), tall).frames([0])[0]
-    vertices, _ = regenerate(frame.truth(tall.shape))
+    vertices, _ = regenerate(frame.truth(tall))
     assert np.array_equal(vertices, frame.vertices_m)
     assert tall.height_m > body.height_m + 0.05
 

@@ -407,6 +407,7 @@ _FLY_ALIASES = {
     "camera.duration_s": "--duration", "camera.scenario": "--scenario", "camera.speed_mps": "--speed-mps",
     "camera.mesh_rate_hz": "--mesh-rate-hz", "camera.bag": "--realsense-bag", "camera.serial": "--realsense-serial",
     **{f"camera.body.{name}": f"--body-{name}" for name in ("gender", "age", "muscle", "weight", "height", "proportions")},
+    "camera.body.surface_detail_m": "--surface-detail-m",
     "drone.localization_noise_m": "--localization-noise-m", "drone.connect": "--connect", "drone.signing_key": "--signing-key",
     "drone.engage": "--engage", "drone.link_timeout_s": "--link-timeout-s", "drone.heartbeat_timeout_s": "--heartbeat-timeout-s",
     "drone.vehicle_sysid": "--vehicle-sysid",
@@ -418,7 +419,8 @@ _FLY_ALIASES = {
     "follow.distance_m": "--follow-distance-m", "follow.height_m": "--follow-height-m", "follow.orbit_rate_radps": "--orbit-rate-radps",
     "acquire.mode": "--acquire",
 }  # fmt: skip
-"""Flat names for grouped settings: the options ``ppacap fly`` had before they were grouped (each still works), and ``--acquire``."""
+"""Flat names for grouped settings: the options ``ppacap fly`` had before they were grouped (each still works), ``--acquire``
+and ``--surface-detail-m``."""
 
 
 def fly(**values: Any) -> None:

@@ -28,7 +28,7 @@ from ppacap.messages.images import DepthCodec
 from ppacap.pipeline.stage import Params
 from ppacap.planning.follow import FollowParams
 from ppacap.planning.ppa import DEFAULT_OBJECTIVE, Objective
-from ppacap.sim.body import BodyShape
+from ppacap.sim.body import PHENOTYPES, BodyShape, SurfaceDetail, surface_detail
 from ppacap.sim.path import Scenario
 from ppacap.stages.perception import DetectBackend, DetectParams
 
@@ -75,7 +75,7 @@ class LivePlanParams(Params):
 
 
 class BodyParams(Params):
-    """The simulated actor's anny phenotype, each in [0, 1] (0.5 is the model's average)."""
+    """The simulated actor's body: its anny phenotype, each in [0, 1] (0.5 is the model's average), and its clothing and hair."""
 
     gender: float = Field(0.5, ge=0.0, le=1.0, description="anny phenotype: 0 female, 1 male")
     age: float = Field(0.5, ge=0.0, le=1.0, description="anny phenotype: age")
@@ -83,13 +83,22 @@ class BodyParams(Params):
     weight: float = Field(0.5, ge=0.0, le=1.0, description="anny phenotype: weight")
     height: float = Field(0.5, ge=0.0, le=1.0, description="anny phenotype: height")
     proportions: float = Field(0.5, ge=0.0, le=1.0, description="anny phenotype: proportions")
+    surface_detail_m: float = Field(
+        0.03, ge=0.0, le=0.1,
+        description="Loose clothing and hair, up to this far off the anny surface (m; seeded by the flight's seed); 0: the bare anny body",
+    )  # fmt: skip
 
     def shape(self) -> BodyShape:
-        return BodyShape(**self.model_dump())
+        return BodyShape(**self.model_dump(include=set(PHENOTYPES)))
+
+    def detail(self, *, seed: int) -> SurfaceDetail | None:
+        """The clothing and hair of a flight with this seed (None: the bare body)."""
+        return surface_detail(self.surface_detail_m, seed=seed)
 
     @classmethod
     def of(cls, shape: BodyShape) -> BodyParams:
-        return cls(**{name: getattr(shape, name) for name in cls.model_fields})
+        """The body of a shape, with the default clothing and hair."""
+        return cls(**{name: getattr(shape, name) for name in PHENOTYPES})
 
 
 class SimCameraConfig(Params):
@@ -103,14 +112,15 @@ class SimCameraConfig(Params):
     scenario: Scenario = Field(Scenario.LINE, description="Actor path: line, circle, waypoints or stop-and-turn")
     speed_mps: float = Field(1.0, ge=0.0, le=1.5, description="Actor walking speed")
     mesh_rate_hz: float = Field(1.0, ge=0.0, description="Rate of the actor mesh preview (foxglove.SceneUpdate); 0: none")
-    body: BodyParams = Field(BodyParams(), description="The actor's body shape")
+    body: BodyParams = Field(BodyParams(), description="The actor's body shape, clothing and hair")
 
     def open(self, flight: FlightParams, *, realtime: bool) -> CameraBackend:
         from ppacap.sim.world import SimCamera
 
         return SimCamera(
             flight.camera_preset.spec(), scenario=self.scenario, duration_s=self.duration_s, speed_mps=self.speed_mps,
-            shape=self.body.shape(), seed=flight.seed, mesh_rate_hz=self.mesh_rate_hz, realtime=realtime,
+            shape=self.body.shape(), detail=self.body.detail(seed=flight.seed), seed=flight.seed, mesh_rate_hz=self.mesh_rate_hz,
+            realtime=realtime,
         )  # fmt: skip
 
 

@@ -187,6 +187,10 @@ class ActorTruth(Message):
     speed_mps: float = Field(0.0, ge=0.0, description="Walking speed")
     gait_phase: float = Field(0.0, ge=0.0, lt=1.0, description="Gait cycle phase in [0, 1)")
     pose_params: list[float] = Field(default_factory=list, description="Model-specific joint parameters, flattened")
+    surface_detail_m: float = Field(
+        0.0, ge=0.0, description="Largest offset of the simulated clothing and hair along the model's vertex normals, m; 0: the bare model"
+    )
+    surface_detail_seed: int = Field(0, description="Seed of the simulated clothing and hair")
 
 
 class ReconWindow(Message):

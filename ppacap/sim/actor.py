@@ -1,7 +1,7 @@
 """The walking actor: path + gait + body, posed in batches, with its exact ground truth.
 
-``ActorTruth`` carries the body shape, the root pose (including the gait's vertical bob) and the
-rotation vectors of the driven bones, so ``regenerate`` rebuilds the rendered mesh exactly.
+``ActorTruth`` carries the body shape and surface detail, the root pose (including the gait's vertical
+bob) and the rotation vectors of the driven bones, so ``regenerate`` rebuilds the rendered mesh exactly.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from ppacap.errors import PpacapError
 from ppacap.geometry.transforms import make_transform, matrix_from_quat, pose_from_transform, quat_from_yaw, transform_from_pose
 from ppacap.messages.foxglove import Pose
 from ppacap.messages.ppacap import ActorTruth
-from ppacap.sim.body import DRIVEN_BONES, BodyModel, BodyShape, anny_version, body_model, triangle_normals
+from ppacap.sim.body import DRIVEN_BONES, BodyModel, BodyShape, SurfaceDetail, anny_version, body_model, surface_detail, triangle_normals
 from ppacap.sim.gait import gait_pose
 from ppacap.sim.path import ActorPath, ActorState, SegmentKind
 
@@ -42,16 +42,19 @@ class ActorFrame:
         """Unit outward triangle normals (F, 3), world frame."""
         return triangle_normals(self.vertices_m, self.triangles)
 
-    def truth(self, shape: BodyShape) -> ActorTruth:
+    def truth(self, body: BodyModel) -> ActorTruth:
+        """The message that regenerates this frame: the body's shape and surface detail, the root and the pose."""
         return ActorTruth(
             stamp_ns=self.stamp_ns,
             model="anny",
             model_version=anny_version(),
-            shape=shape.as_named_values(),
+            shape=body.shape.as_named_values(),
             world_from_actor=self.root,
             speed_mps=self.state.speed_mps,
             gait_phase=self.state.gait_phase,
             pose_params=self.rotvecs.ravel().tolist(),
+            surface_detail_m=0.0 if body.detail is None else body.detail.amplitude_m,
+            surface_detail_seed=0 if body.detail is None else body.detail.seed,
         )
 
 
@@ -96,7 +99,7 @@ class Actor:
                 triangles=self.body.triangles,
                 keypoints_m=_to_world(world_from_actor, keypoints[i]),
             )
-            remember(posed.truth(self.body.shape), TruthFrame(posed.vertices_m, posed.triangles, posed.keypoints_m))
+            remember(posed.truth(self.body), TruthFrame(posed.vertices_m, posed.triangles, posed.keypoints_m))
             frames.append(posed)
         return frames
 
@@ -130,7 +133,7 @@ def regenerate_many(truths: list[ActorTruth]) -> list[TruthFrame]:
     with many instants should pass them together. Frames this process posed recently are reused.
     """
     found: dict[int, TruthFrame] = {}
-    by_shape: dict[BodyShape, list[int]] = {}
+    by_body: dict[tuple[BodyShape, SurfaceDetail | None], list[int]] = {}
     for index, truth in enumerate(truths):
         if len(truth.pose_params) != 3 * len(DRIVEN_BONES):
             raise PpacapError(
@@ -141,9 +144,10 @@ def regenerate_many(truths: list[ActorTruth]) -> list[TruthFrame]:
         if recent is not None:
             found[index] = recent
         else:
-            by_shape.setdefault(BodyShape.from_named_values(truth.shape), []).append(index)
-    for shape, indices in by_shape.items():
-        body = body_model(shape)
+            detail = surface_detail(truth.surface_detail_m, seed=truth.surface_detail_seed)
+            by_body.setdefault((BodyShape.from_named_values(truth.shape), detail), []).append(index)
+    for (shape, detail), indices in by_body.items():
+        body = body_model(shape, detail=detail)
         rotvecs = np.stack([np.asarray(truths[i].pose_params).reshape(-1, 3) for i in indices])
         vertices, keypoints = body.pose(rotvecs)
         for k, i in enumerate(indices):

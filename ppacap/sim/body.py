@@ -17,11 +17,13 @@ import functools
 import hashlib
 import importlib.metadata
 import io
+import math
 import os
 import sys
 import warnings
 import zipfile
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -136,7 +138,7 @@ class BodyShape:
         return cls(**{v.name: v.value for v in values})
 
 
-# Garment of each bone's skin (by bone-name prefix), for vertex colors.
+# Garment of each bone's skin (by bone-name prefix), for vertex colors and the surface detail.
 _SKIN, _SHIRT, _TROUSERS, _SHOES, _HAIR = (225, 180, 150), (40, 90, 170), (55, 55, 65), (30, 25, 20), (60, 40, 25)
 _GARMENTS = (
     (("toe", "foot"), _SHOES),
@@ -146,12 +148,111 @@ _GARMENTS = (
 )
 
 
+def _garment(bone_label: str) -> tuple[int, int, int]:
+    """The garment colour of a bone's skin (skin when no prefix matches)."""
+    for prefixes, color in _GARMENTS:
+        if bone_label.startswith(prefixes):
+            return color
+    return _SKIN
+
+
+def _smoothstep(u: np.ndarray) -> np.ndarray:
+    """0 below 0, 1 above 1, a C1 ramp between."""
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def _mesh_graph(vertices: np.ndarray, triangles: np.ndarray):
+    """The mesh's edges as a sparse graph weighted by edge length (metres), for distances along the surface."""
+    from scipy.sparse import coo_matrix
+
+    edges = np.unique(np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    lengths = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    return coo_matrix((lengths, (edges[:, 0], edges[:, 1])), shape=(len(vertices),) * 2).tocsr()
+
+
+@dataclass(frozen=True)
+class SurfaceDetail:
+    """Loose clothing and hair on the simulated actor: smooth, seeded offsets along the vertex normals.
+
+    No anny shape expresses them (they vary at 5-15 cm scales and in sign), so a body-model fit
+    scored against the detailed surface cannot look perfect for the wrong reason."""
+
+    amplitude_m: float = 0.03
+    """The largest |offset|."""
+    seed: int = 0
+
+    COVER_RAMP_M: ClassVar[float] = 0.12
+    """Clothing fades in over this distance along the surface from bare skin and shoes."""
+    BUMPS: ClassVar[int] = 80
+    BUMP_RADIUS_M: ClassVar[tuple[float, float]] = (0.05, 0.15)
+    """A bump's radius (twice its Gaussian's standard deviation), uniform in this range."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.amplitude_m) and self.amplitude_m > 0.0):
+            raise ValueError(f"surface detail amplitude {self.amplitude_m} m is not positive (no detail: None)")
+
+    def offsets(self, rest_vertices: np.ndarray, *, triangles: np.ndarray, dominant_bones: list[str]) -> np.ndarray:
+        """Signed offsets (V,) in metres along the vertex normals of the anny rest mesh (anny frame, z up, y back).
+
+        Clothing where the shirt and trousers are (by each vertex's dominant bone), looser lower down
+        and tight at a waistband; hair on the top and back of the head; signed Gaussian bumps (folds)
+        on both, by distance along the surface so that a bump on a thigh stays off the hand beside it.
+        Bare skin and shoes stay at 0 (the soles on the ground, the hands and face bare).
+        """
+        from scipy.sparse.csgraph import dijkstra
+
+        y, z = rest_vertices[:, 1], rest_vertices[:, 2]
+        garments = np.array([_garment(label) for label in dominant_bones])
+        bare = np.all((garments == _SKIN) | (garments == _SHOES), axis=1)
+        graph = _mesh_graph(rest_vertices, triangles)
+        to_bare = dijkstra(graph, directed=False, indices=np.flatnonzero(bare), min_only=True, limit=self.COVER_RAMP_M)
+        cover = np.where(bare, 0.0, _smoothstep(to_bare / self.COVER_RAMP_M))
+        bottom, top = z.min(), z.max()
+        height = top - bottom
+        shoulder, waist = bottom + 0.84 * height, bottom + 0.515 * height
+        lower = np.clip((shoulder - z) / (shoulder - bottom), 0.0, 1.0)
+        cloth = cover * (0.3 + 0.3 * lower - 0.2 * np.exp(-0.5 * ((z - waist) / 0.04) ** 2))
+        head = np.array([label.startswith(("head", "eye")) for label in dominant_bones])
+        head_bottom = z[head].min()
+        centre = np.array([0.0, y[head].mean(), head_bottom + 0.6 * (top - head_bottom)])
+        up_back = np.array([0.0, 0.55, 1.0]) / math.hypot(0.55, 1.0)
+        direction = rest_vertices - centre
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        eyes = np.array([label.startswith("eye") for label in dominant_bones])
+        hair_cover = _smoothstep((direction @ up_back + 0.3) / 1.3) * _smoothstep((z - centre[2] + 0.1) / 0.1) * (1.0 - cover) * ~eyes
+        hair = hair_cover * (0.7 + 0.3 * _smoothstep((z - top + 0.08) / 0.08))
+        covered = np.clip(cover + hair_cover, 0.0, 1.0)
+        corners = rest_vertices[triangles]
+        face_area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+        weight = np.bincount(triangles.ravel(), np.repeat(face_area / 3.0, 3), minlength=len(rest_vertices)) * covered
+        rng = np.random.default_rng(self.seed)
+        centres = rng.choice(len(rest_vertices), self.BUMPS, p=weight / weight.sum())
+        radius = rng.uniform(*self.BUMP_RADIUS_M, self.BUMPS)[:, None]
+        sigma = radius / 2.0
+        heights = rng.uniform(-0.5, 0.5, self.BUMPS)[:, None] * np.sqrt(radius / self.BUMP_RADIUS_M[1])  # small bumps lower: no steep folds
+        along = dijkstra(graph, directed=False, indices=centres, limit=4.0 * sigma.max())
+        bumps = covered * (heights * np.exp(-0.5 * (np.minimum(along, 1.0) / sigma) ** 2)).sum(0)
+        offsets = cloth + hair + bumps
+        return offsets * (self.amplitude_m / np.abs(offsets).max())
+
+
+def surface_detail(amplitude_m: float, *, seed: int) -> SurfaceDetail | None:
+    """The surface detail of a setting: None (the bare anny body) at 0."""
+    return SurfaceDetail(amplitude_m, seed) if amplitude_m > 0.0 else None
+
+
 @dataclass
 class BodyModel:
-    """anny for one body shape: posed meshes, keypoints and vertex colors in the actor frame."""
+    """anny for one body shape: posed meshes, keypoints and vertex colors in the actor frame.
+
+    With ``detail``, every posed vertex is displaced along its posed vertex normal by its offset
+    (``SurfaceDetail.offsets``, computed once on the rest mesh): the simulated actor's clothing and hair.
+    """
 
     shape: BodyShape = field(default_factory=BodyShape)
     color_seed: int = 0
+    detail: SurfaceDetail | None = None
 
     def __post_init__(self) -> None:
         import torch
@@ -165,14 +266,23 @@ class BodyModel:
         self._keypoints = _anny().KeypointsRegressor.coco(model, labels=list(COCO_KEYPOINTS))
         rest = model(phenotype_kwargs=self._phenotypes)
         rest_vertices = rest["vertices"][0].numpy()
+        self.rest_vertices = rest_vertices
+        """The bare body's rest mesh (V, 3), anny frame: what the surface detail is computed on."""
         heads = rest["bone_poses"][0, :, :3, 3].numpy()
         labels = model.bone_labels
         self.ground_offset_m = float(-rest_vertices[:, 2].min())
-        """Height of anny's origin (the pelvis) above the ground when standing."""
+        """Height of anny's origin (the pelvis) above the ground when standing (the soles carry no detail)."""
         hip, ankle = heads[labels.index("upperleg01.L")], heads[labels.index("foot.L")]
         self.leg_length_m = float(np.hypot(hip[1] - ankle[1], hip[2] - ankle[2]))
         """Hip-to-ankle distance in the sagittal plane, the gait's pendulum length."""
-        self.height_m = float(rest_vertices[:, 2].max() + self.ground_offset_m)
+        self.dominant_bones = [labels[i] for i in self._dominant_bone_indices()]
+        """The label of the bone that dominates each vertex's skinning (V,)."""
+        detail = self.detail
+        self.vertex_offsets_m = (
+            None if detail is None else detail.offsets(rest_vertices, triangles=self.triangles, dominant_bones=self.dominant_bones)
+        )
+        """The surface detail's offset of each vertex along its normal (V,), or None for the bare body."""
+        self.height_m = float(self._detailed(rest_vertices[None])[0, :, 2].max() + self.ground_offset_m)
         self.vertex_colors = self._colors(rest_vertices)
         self.preview_vertex_index, self.preview_triangles = self._preview(rest_vertices)
 
@@ -209,18 +319,14 @@ class BodyModel:
         nearest = np.array([tree.search_knn_vector_3d(point, 1)[1][0] for point in np.asarray(small.vertices)])
         return nearest.astype(np.int64), np.asarray(small.triangles).astype(np.int64)
 
+    def _dominant_bone_indices(self) -> np.ndarray:
+        """(V,) the index of the bone with the largest skinning weight of each vertex."""
+        model = self._model
+        return model.vertex_bone_indices.numpy()[np.arange(model.vertex_bone_indices.shape[0]), model.vertex_bone_weights.numpy().argmax(1)]
+
     def _colors(self, rest_vertices: np.ndarray) -> np.ndarray:
         """(V, 3) uint8: garment by dominant bone, with stripes and seeded noise as texture."""
-        model = self._model
-        dominant = model.vertex_bone_indices.numpy()[np.arange(len(rest_vertices)), model.vertex_bone_weights.numpy().argmax(1)]
-        labels = model.bone_labels
-        palette = np.array([_SKIN] * len(labels), dtype=np.float64)
-        for index, label in enumerate(labels):
-            for prefixes, color in _GARMENTS:
-                if label.startswith(prefixes):
-                    palette[index] = color
-                    break
-        colors = palette[dominant]
+        colors = np.array([_garment(label) for label in self.dominant_bones], dtype=np.float64)
         z = rest_vertices[:, 2]
         shirt = np.all(colors == _SHIRT, axis=1)
         colors[shirt] = np.where((np.floor(z[shirt] / 0.05) % 2)[:, None] > 0, colors[shirt], [220, 220, 225])
@@ -256,11 +362,17 @@ class BodyModel:
             batch = rotvecs[start : start + POSE_BATCH]
             padded = np.concatenate([batch, np.repeat(batch[-1:], POSE_BATCH - len(batch), axis=0)])
             vertices, keypoints = self._anny_vertices(padded)
-            parts.append((vertices[: len(batch)], keypoints[: len(batch)]))
+            parts.append((self._detailed(vertices)[: len(batch)], keypoints[: len(batch)]))
         vertices = np.concatenate([p[0] for p in parts])
         keypoints = np.concatenate([p[1] for p in parts])
         offset = np.array([0.0, 0.0, self.ground_offset_m])
         return vertices @ ACTOR_FROM_ANNY_ROTATION.T + offset, keypoints @ ACTOR_FROM_ANNY_ROTATION.T + offset
+
+    def _detailed(self, vertices: np.ndarray) -> np.ndarray:
+        """Meshes (B, V, 3) with the surface detail: each vertex moved along its vertex normal by its offset."""
+        if self.vertex_offsets_m is None:
+            return vertices
+        return vertices + self.vertex_offsets_m[:, None] * vertex_normals(vertices, self.triangles)
 
 
 NAMED_SHAPES: dict[str, BodyShape] = {
@@ -272,9 +384,9 @@ NAMED_SHAPES: dict[str, BodyShape] = {
 
 
 @functools.lru_cache(maxsize=8)
-def body_model(shape: BodyShape = BodyShape(), color_seed: int = 0) -> BodyModel:
-    """A shared BodyModel per (shape, color seed): building one takes about a second."""
-    return BodyModel(shape, color_seed=color_seed)
+def body_model(shape: BodyShape = BodyShape(), color_seed: int = 0, detail: SurfaceDetail | None = None) -> BodyModel:
+    """A shared BodyModel per (shape, color seed, surface detail): building one takes about a second."""
+    return BodyModel(shape, color_seed=color_seed, detail=detail)
 
 
 def triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:

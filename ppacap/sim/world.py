@@ -22,7 +22,7 @@ from ppacap.geometry.transforms import ns_from_seconds
 from ppacap.messages.foxglove import CompressedImage, RawImage, SceneEntity, SceneUpdate, Time, TriangleListPrimitive
 from ppacap.messages.images import DepthCodec, color_message, depth_message, stored_depth
 from ppacap.sim.actor import Actor, ActorFrame
-from ppacap.sim.body import POSE_BATCH, BodyModel, BodyShape, body_model
+from ppacap.sim.body import POSE_BATCH, BodyModel, BodyShape, SurfaceDetail, body_model
 from ppacap.sim.path import ActorPath, Scenario
 from ppacap.sim.render import NoiseSampler, RenderOutput, compose, render_actor
 
@@ -64,14 +64,14 @@ class SimCamera:
         duration_s: float,
         speed_mps: float,
         shape: BodyShape,
+        detail: SurfaceDetail | None,
         seed: int,
         mesh_rate_hz: float = 1.0,
         realtime: bool = False,
     ) -> None:
         self.spec = spec
         self.rate_hz = spec.rate_hz
-        self.shape = shape
-        self.body = body_model(shape, color_seed=seed)
+        self.body = body_model(shape, color_seed=seed, detail=detail)
         path = ActorPath.build(scenario, duration_s=duration_s, speed_mps=speed_mps, seed=seed, leg_length_m=self.body.leg_length_m)
         self._actor = Actor(path, self.body)
         self.frame_count = math.floor(duration_s * spec.rate_hz) + 1
@@ -121,7 +121,7 @@ class SimCamera:
         messages = [
             (topics.CALIBRATION, spec.calibration(stamp_ns)),
             (topics.MASK, mask_message(mask, stamp_ns)),
-            (topics.ACTOR_TRUTH, frame.truth(self.shape)),
+            (topics.ACTOR_TRUTH, frame.truth(self.body)),
         ]
         if self._mesh_period and self.index % self._mesh_period == 0:
             messages.append((topics.ACTOR_MESH, _mesh_message(frame, self.body)))
