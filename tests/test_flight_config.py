@@ -124,3 +124,15 @@ def test_an_explicit_sub_model_seed_is_kept():
 def test_combinations_no_backend_can_fly_are_refused(params, fragment):
     with pytest.raises(PpacapError, match=fragment):
         params.check()
+
+
+def test_the_actor_wears_clothing_and_hair_unless_switched_off(monkeypatch):
+    from ppacap.sim.body import BodyShape, SurfaceDetail
+
+    _, _, dressed = parse(monkeypatch, "--seed", "5", "--body-height", "0.8")
+    assert dressed is not None and dressed.camera.body.detail(seed=dressed.seed) == SurfaceDetail(0.03, seed=5)
+    assert dressed.camera.body.shape() == BodyShape(height=0.8)
+    _, _, bare = parse(monkeypatch, "--surface-detail-m", "0")
+    assert bare is not None and bare.camera.body.detail(seed=bare.seed) is None
+    code, error, _ = parse(monkeypatch, "--surface-detail-m", "-0.01")
+    assert code == 2 and "surface-detail-m" in error
