@@ -49,13 +49,24 @@ MESH_SUFFIXES = (".ply", ".glb")
 class CanonicalParams(Params):
     """Parameters of the whole-body fusion: which points count for which vertex, and how samples combine."""
 
-    max_match_m: float = Field(0.05, gt=0.0, le=0.5, description="A point farther than this from every posed model vertex is not fused")
-    max_offset_m: float = Field(0.06, gt=0.0, le=0.3, description="Samples farther than this along the vertex normal are dropped")
+    max_match_m: float = Field(
+        0.15, gt=0.0, le=1.0, description="A point farther than this along its camera ray from the posed body is not fused"
+    )
+    max_offset_m: float = Field(
+        0.1, gt=0.0, le=0.3, description="Samples farther than this along the vertex normal are dropped (a few depth-noise sigmas)"
+    )
     min_cos: float = Field(
         0.2, ge=0.0, lt=1.0, description="A vertex seen at a cosine below this (normal against the direction to the camera) takes no sample"
     )
     bin_m: float = Field(0.005, gt=0.0, le=0.05, description="Width of each vertex's histogram of offset samples")
-    trim_m: float = Field(0.02, gt=0.0, le=0.3, description="Average the samples within this much of each vertex's weighted median")
+    fit_error_m: float = Field(0.01, gt=0.0, le=0.3, description="The fitted pose's error per frame, added to each cloud's depth noise")
+    prior_offset_m: float = Field(
+        0.02,
+        gt=0.0,
+        le=0.3,
+        description="The offsets expected (clothing, hair): a vertex's offset shrinks towards the fit by its samples' precision against this",
+    )
+    trim_m: float = Field(0.03, gt=0.0, le=0.3, description="Average the samples within this much of each vertex's weighted median")
     min_weight: float = Field(
         2.0, gt=0.0, description="A vertex with less viewing weight than this (cos^2 per sample) counts as never seen"
     )
@@ -107,54 +118,62 @@ class CanonicalModel:
 
 
 class _Samples:
-    """Each vertex's weighted histogram of offset samples, with the bins' weighted offset and colour sums."""
+    """Each vertex's histogram of offset samples (precision-weighted), with the bins' weighted offset and colour sums."""
 
     def __init__(self, vertex_count: int, params: CanonicalParams) -> None:
         self.params = params
         self.bins = max(1, math.ceil(2 * params.max_offset_m / params.bin_m))
         size = vertex_count * self.bins
-        self.weight = np.zeros(size)
+        self.viewing = np.zeros(vertex_count)
+        self.precision = np.zeros(size)
         self.offset = np.zeros(size)
         self.color = np.zeros((size, 3))
 
-    def add(self, cloud: FrameCloud, vertices: np.ndarray, normals: np.ndarray) -> None:
-        """Match one cloud's points (world frame) to the posed vertices and normals (world frame) and add their samples."""
-        from scipy.spatial import cKDTree
-
+    def add(self, cloud: FrameCloud, vertices: np.ndarray, normals: np.ndarray, triangles: np.ndarray) -> None:
+        """Cast each of one cloud's points' camera rays onto the posed body (world frame) and add its samples to the hit triangle's corners."""
         p = self.params
         if len(cloud.points_m) == 0:
             return
-        distance, nearest = cKDTree(vertices).query(cloud.points_m, distance_upper_bound=p.max_match_m)
-        matched = np.isfinite(distance)
-        index = nearest[matched]
-        normal = normals[index]
-        offset = np.einsum("ij,ij->i", cloud.points_m[matched] - vertices[index], normal)
-        toward = cloud.world_from_camera[:3, 3] - vertices[index]
-        cos = np.einsum("ij,ij->i", toward, normal) / np.maximum(np.linalg.norm(toward, axis=1), 1e-9)
-        keep = (cos >= p.min_cos) & (np.abs(offset) <= p.max_offset_m)
-        index, offset, weight = index[keep], offset[keep], cos[keep] ** 2
-        colors = cloud.colors[matched][keep]
-        bin_index = np.clip(((offset + p.max_offset_m) / p.bin_m).astype(np.int64), 0, self.bins - 1)
-        flat = index * self.bins + bin_index
-        size = len(self.weight)
-        self.weight += np.bincount(flat, weight, minlength=size)
-        self.offset += np.bincount(flat, weight * offset, minlength=size)
-        for channel in range(3):
-            self.color[:, channel] += np.bincount(flat, weight * colors[:, channel], minlength=size)
+        eye = cloud.world_from_camera[:3, 3]
+        ray = cloud.points_m - eye
+        range_m = np.linalg.norm(ray, axis=1)
+        direction = ray / np.maximum(range_m, 1e-9)[:, None]
+        hit_m, triangle, barycentric = _cast(vertices, triangles, eye, direction)
+        along = hit_m - range_m  # > 0: the point is nearer the camera than the body
+        hit = np.isfinite(hit_m) & (np.abs(along) <= p.max_match_m)
+        corners = triangles[triangle[hit]]
+        weights = barycentric[hit]
+        normal = np.einsum("nk,nkj->nj", weights, normals[corners])
+        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+        cos = -np.einsum("ij,ij->i", direction[hit], normal)
+        offset = along[hit] * cos
+        keep = (cos >= p.min_cos) & (np.abs(offset) < p.max_offset_m)
+        corners, weights, offset, viewing = corners[keep], weights[keep], offset[keep], cos[keep] ** 2
+        colors = cloud.colors[hit][keep]
+        precision = viewing / (cloud.noise_m**2 + p.fit_error_m**2)
+        bins = np.clip(((offset + p.max_offset_m) / p.bin_m).astype(np.int64), 0, self.bins - 1)
+        for k in range(3):
+            flat = corners[:, k] * self.bins + bins
+            share = weights[:, k] * precision
+            np.add.at(self.viewing, corners[:, k], weights[:, k] * viewing)
+            np.add.at(self.precision, flat, share)
+            np.add.at(self.offset, flat, share * offset)
+            np.add.at(self.color, flat, share[:, None] * colors)
 
-    def trimmed_means(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per vertex: the total weight, and the weighted mean offset and colour of the samples within ``trim_m`` of the weighted median."""
-        weight = self.weight.reshape(-1, self.bins)
-        total = weight.sum(axis=1)
-        cumulative = np.cumsum(weight, axis=1)
-        median_bin = np.argmax(cumulative >= 0.5 * total[:, None], axis=1)
-        reach = round(self.params.trim_m / self.params.bin_m)
-        near = np.abs(np.arange(self.bins)[None, :] - median_bin[:, None]) <= reach
-        kept = np.where(near, weight, 0.0).sum(axis=1)
-        safe = np.maximum(kept, 1e-12)
-        offset = np.where(near, self.offset.reshape(-1, self.bins), 0.0).sum(axis=1) / safe
+    def estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per vertex: the offset (the trimmed mean within ``trim_m`` of the weighted median, shrunk
+        towards 0 by its precision against ``prior_offset_m``), the colour (the same trimmed mean) and the viewing weight."""
+        p = self.params
+        precision = self.precision.reshape(-1, self.bins)
+        cumulative = np.cumsum(precision, axis=1)
+        median_bin = np.argmax(cumulative >= 0.5 * cumulative[:, -1:], axis=1)
+        near = np.abs(np.arange(self.bins)[None, :] - median_bin[:, None]) <= round(p.trim_m / p.bin_m)
+        kept = np.where(near, precision, 0.0).sum(axis=1)
+        safe = np.maximum(kept, 1e-300)
+        mean = np.where(near, self.offset.reshape(-1, self.bins), 0.0).sum(axis=1) / safe
         color = np.where(near[..., None], self.color.reshape(-1, self.bins, 3), 0.0).sum(axis=1) / safe[:, None]
-        return total, offset, color
+        offset = mean * kept / (kept + p.prior_offset_m**-2)
+        return offset, color, self.viewing
 
 
 def fuse_canonical(
@@ -174,7 +193,7 @@ def fuse_canonical(
         normals = vertex_normals(vertices, body.triangles)
         for (cloud, pose), actor_vertices, actor_normals in zip(pending, vertices, normals, strict=True):
             rotation, translation = pose.world_from_actor[:3, :3], pose.world_from_actor[:3, 3]
-            samples.add(cloud, actor_vertices @ rotation.T + translation, actor_normals @ rotation.T)
+            samples.add(cloud, actor_vertices @ rotation.T + translation, actor_normals @ rotation.T, body.triangles)
             fused += 1
             report_progress(on_progress, fused + skipped, None, "frames", phase="fusing")
         pending.clear()
@@ -189,12 +208,30 @@ def fuse_canonical(
             flush()
     if pending:
         flush()
-    total, offset, color = samples.trimmed_means()
+    offset, color, total = samples.estimates()
     seen = total >= params.min_weight
     neighbours = _adjacency(body.triangles, len(total))
     offsets = _smoothed(np.where(seen, offset, 0.0), seen, neighbours, params.smoothing_iterations)
     colors = _filled_colors(color, seen, neighbours, params.fill_rings)
     return CanonicalModel(fit.shape, offsets, colors, np.where(seen, total, 0.0), frames=fused, skipped=skipped)
+
+
+def _cast(
+    vertices: np.ndarray, triangles: np.ndarray, eye: np.ndarray, directions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each ray's first hit on the mesh (open3d's RaycastingScene): its distance (inf: a miss), triangle and barycentric weights (N, 3)."""
+    from ppacap.geometry.o3d import open3d
+
+    o3d = open3d()
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)), o3d.core.Tensor(triangles.astype(np.uint32)))
+    rays = np.empty((len(directions), 6), dtype=np.float32)
+    rays[:, :3], rays[:, 3:] = eye, directions
+    hits = scene.cast_rays(o3d.core.Tensor(rays))
+    hit_m = hits["t_hit"].numpy().astype(np.float64)
+    triangle = np.where(np.isfinite(hit_m), hits["primitive_ids"].numpy().astype(np.int64), 0)
+    uv = hits["primitive_uvs"].numpy().astype(np.float64)
+    return hit_m, triangle, np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
 
 
 def _adjacency(triangles: np.ndarray, vertex_count: int):
