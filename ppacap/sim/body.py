@@ -406,5 +406,5 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     normals = np.stack(
         [np.bincount(corner, np.repeat(face[..., k], 3, axis=1).reshape(-1), minlength=count * size) for k in range(3)], axis=-1
     ).reshape(meshes.shape)
-    normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-15)
+    normals = normals / np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-15)
     return normals.reshape(np.shape(vertices))
