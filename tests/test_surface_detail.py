@@ -47,8 +47,11 @@ def test_the_detail_is_seeded_and_as_large_as_asked(body, dressed):
     assert np.abs(small).max() == pytest.approx(0.01, rel=1e-12)
     assert (offsets < -1e-3).any() and (offsets > 1e-3).any(), "signed"
     assert surface_detail(0.0, seed=3) is None and surface_detail(0.02, seed=3) == SurfaceDetail(0.02, 3)
+    for amplitude_m in (0.0, -0.01, float("nan")):
+        with pytest.raises(ValueError, match="not positive"):
+            SurfaceDetail(amplitude_m)
     with pytest.raises(ValueError, match="not positive"):
-        SurfaceDetail(0.0)
+        surface_detail(-0.01, seed=3)
 
 
 def test_the_detail_is_smooth_clothing_and_hair(dressed):

@@ -239,7 +239,7 @@ class SurfaceDetail:
 
 def surface_detail(amplitude_m: float, *, seed: int) -> SurfaceDetail | None:
     """The surface detail of a setting: None (the bare anny body) at 0."""
-    return SurfaceDetail(amplitude_m, seed) if amplitude_m > 0.0 else None
+    return None if amplitude_m == 0.0 else SurfaceDetail(amplitude_m, seed)
 
 
 @dataclass
