@@ -185,6 +185,7 @@ class SurfaceDetail:
     COVER_RAMP_M: ClassVar[float] = 0.12
     """Clothing fades in over this distance along the surface from bare skin and shoes."""
     BUMPS: ClassVar[int] = 80
+    """Signed Gaussian bumps (folds, hair volume) per body, centred on the clothes and hair."""
     BUMP_RADIUS_M: ClassVar[tuple[float, float]] = (0.05, 0.15)
     """A bump's radius (twice its Gaussian's standard deviation), uniform in this range."""
 
