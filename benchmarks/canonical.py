@@ -10,7 +10,8 @@ filter) and streamed into ``fuse_canonical``. Then the plain fit and the fused m
 every --every-th frame and scored against the true mesh at that frame as ``ppacap eval flight``
 scores points (TruthScorer): Chamfer distance (mm, mean of both directions) and prism coverage
 (%) of --samples points sampled on each surface, and the mean per-vertex distance to the truth
-(mm; model and truth share anny's topology), over all vertices and over those the fusion saw.
+(mm; model and truth share anny's topology), over all vertices and over those the fusion saw,
+and the mean distance of the seen vertices to the true surface (mm; its samples' nearest).
 Baseline in the same run: the true mesh sampled alike (the coverage a perfect surface reaches
 with that many samples). Time per recorded frame: the fit, making the clouds (decoding,
 back-projection) and the fusion itself. --figures DIR writes the four-view PNG of the fused
@@ -81,10 +82,14 @@ class TimedClouds:
 
 
 def score(scorer: TruthScorer, stamp: int, vertices: np.ndarray, triangles: np.ndarray, seen: np.ndarray, samples: int) -> dict:
+    from scipy.spatial import cKDTree
+
     scored = scorer.score("model", stamp, surface_samples(vertices, triangles, samples, seed=0))
-    true_vertices, _ = regenerate(scorer._truths[stamp])
+    true_vertices, true_triangles = regenerate(scorer._truths[stamp])
     error = np.linalg.norm(vertices - true_vertices, axis=1)
+    surface, _ = cKDTree(surface_samples(true_vertices, true_triangles, samples, seed=2)).query(vertices[seen])
     return {
+        "surface-seen": 1000 * float(surface.mean()),
         "chamfer": scored.chamfer_mm,
         "coverage": 100 * scored.coverage,
         "vertex": 1000 * float(error.mean()),
@@ -114,7 +119,7 @@ def bench(label: str, flight: Path, params: BodyFitParams, every: int, samples: 
         covered = PrismIndex(true_vertices, true_triangles).counts(surface_samples(true_vertices, true_triangles, samples, seed=1)) > 0
         rows["truth"].append({"coverage": 100 * float(covered.mean())})
     for kind in ("fit", "fused"):
-        for key in ("chamfer", "coverage", "vertex", "vertex-seen"):
+        for key in ("chamfer", "coverage", "vertex", "vertex-seen", "surface-seen"):
             unit = "%" if key == "coverage" else "mm"
             emit(f"canonical-{label}-{kind}-{key}", statistics.mean(r[key] for r in rows[kind]), unit)
     emit(f"canonical-{label}-true-mesh-coverage", statistics.mean(r["coverage"] for r in rows["truth"]), "%")

@@ -168,6 +168,8 @@ def test_clouds_without_a_pose_are_skipped(fused):
     stray = FrameCloud(7, clouds[0].points_m, clouds[0].colors, clouds[0].world_from_camera)
     model = fuse_canonical([stray, *clouds[:6]], fit)
     assert model.skipped == 1 and model.frames == 6
+    empty = fuse_canonical([], fit)
+    assert not empty.seen.any() and np.all(empty.offsets_m == 0.0) and np.all(empty.colors == 128)
 
 
 def test_fusion_is_deterministic(fused):

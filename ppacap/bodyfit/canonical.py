@@ -400,7 +400,7 @@ def four_view_figure(
         shade = 0.45 + 0.55 * np.clip(normals[order] @ light, 0.0, 1.0)
         face_colors = np.clip(base[order] * shade[:, None], 0.0, 1.0)
         polygons = np.stack([corners[order] @ right_v, corners[order] @ up], axis=-1)
-        axis.add_collection(PolyCollection(polygons, facecolors=face_colors, edgecolors=face_colors, linewidths=0.2))
+        axis.add_collection(PolyCollection(list(polygons), facecolors=face_colors, edgecolors=face_colors, linewidths=0.2))
         centre = float(vertices_m.mean(axis=0) @ right_v)
         axis.set_xlim(centre - half_width, centre + half_width)
         axis.set_ylim(vertices_m[:, 2].min() - 0.02 * height, vertices_m[:, 2].max() + 0.02 * height)
