@@ -1,18 +1,21 @@
 """The whole-body model: every frame's coloured actor points carried onto the fitted body and
 fused there, as one offset (along the posed vertex normal) and one colour per anny vertex.
 
-Per frame, the fitted body is posed at the frame's time; each actor point is matched to its
-nearest posed vertex (within ``max_match_m``) and its signed distance along that vertex's normal
-is one sample of the vertex's offset, weighted by the viewing angle (cos^2 of the angle between
-the normal and the direction to the camera; nothing below ``min_cos``, so back faces, the
-silhouette's grazing rim and points of one limb matched to the far side of another add nothing).
-Samples accumulate per vertex in a weighted histogram of offsets (``bin_m`` wide), with each
-bin's weighted offset and colour sums, so the clouds stream through once; at the end each
-vertex's offset and colour are the weighted means of the samples within ``trim_m`` of its
-weighted median (a trimmed mean: a few mixed pixels or a frame whose pose fit is off move it
-little). The offsets are then smoothed over the seen vertices (``smoothing_iterations`` of a
-Laplacian), never-seen vertices keep offset 0 (the fitted body's surface) and take their colour
-from seen neighbours up to ``fill_rings`` edges away (grey beyond).
+Per frame, the fitted body is posed at the frame's time and each actor point's camera ray is cast
+onto it: the point's distance along the ray to the hit (within ``max_match_m``), times the cosine
+between ray and surface normal, is one sample of the offset of the hit triangle's corners (split
+by barycentric weight). A sample weighs cos^2 (nothing below ``min_cos``: the silhouette's grazing
+rim) over the frame's depth noise plus ``fit_error_m`` squared. Along the ray, depth noise stays
+on the ray and averages out; matching each point to its nearest vertex instead biases the
+offsets outwards (a noisy point behind a limb's surface lands on the limb's sides, where the
+viewing test drops it; docs/reconstruction.md has the figures). Samples accumulate per vertex in
+a histogram of offsets (``bin_m`` wide) with each bin's weighted offset and colour sums, so the
+clouds stream through once; at the end each vertex's offset and colour are the weighted means
+of the samples within ``trim_m`` of its weighted median (a few mixed pixels or a frame whose pose
+fit is off move it little), the offset shrunk towards 0 by its precision against
+``prior_offset_m``. The offsets are then smoothed over the seen vertices (``smoothing_iterations``
+of a Laplacian); never-seen vertices keep offset 0 (the fitted body's surface) and take their
+colour from seen neighbours up to ``fill_rings`` edges away (grey beyond).
 
 Offsets lie along the posed vertex normal, so the same offsets dress the body in every pose
 (``CanonicalModel.posed_vertices``) and in the standing rest pose (``rest_vertices``). What no
@@ -47,7 +50,7 @@ MESH_SUFFIXES = (".ply", ".glb")
 
 
 class CanonicalParams(Params):
-    """Parameters of the whole-body fusion: which points count for which vertex, and how samples combine."""
+    """Parameters of the whole-body fusion: which points count where on the body, and how their samples combine."""
 
     max_match_m: float = Field(
         0.15, gt=0.0, le=1.0, description="A point farther than this along its camera ray from the posed body is not fused"
@@ -56,7 +59,7 @@ class CanonicalParams(Params):
         0.1, gt=0.0, le=0.3, description="Samples farther than this along the vertex normal are dropped (a few depth-noise sigmas)"
     )
     min_cos: float = Field(
-        0.2, ge=0.0, lt=1.0, description="A vertex seen at a cosine below this (normal against the direction to the camera) takes no sample"
+        0.2, ge=0.0, lt=1.0, description="A surface seen at a cosine below this (its normal against the camera ray) takes no sample"
     )
     bin_m: float = Field(0.005, gt=0.0, le=0.05, description="Width of each vertex's histogram of offset samples")
     fit_error_m: float = Field(0.01, gt=0.0, le=0.3, description="The fitted pose's error per frame, added to each cloud's depth noise")
