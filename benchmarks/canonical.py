@@ -142,8 +142,8 @@ def bench(label: str, flight: Path, params: BodyFitParams, every: int, samples: 
         distance_mm = 1000 * np.linalg.norm(fused - true_vertices, axis=1)
         standing = model.rest_vertices()
         four_view_figure(
-            standing, triangles, figures / f"{label}-distance.png", values=distance_mm, value_label="distance to the truth (mm)",
-            title=f"whole-body model, {label}: per-vertex distance to the true surface at {middle / 1e9:.1f} s",
+            standing, triangles, figures / f"{label}-distance.png", values=distance_mm, value_label="distance to its true position (mm)",
+            title=f"whole-body model, {label}: each vertex's distance to its true position at {middle / 1e9:.1f} s",
         )  # fmt: skip
 
 
