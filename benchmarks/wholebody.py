@@ -23,7 +23,7 @@ import statistics
 import time
 from pathlib import Path
 
-from ppacap.bodyfit.wholebody import BodyOutput, WholeBodyParams
+from ppacap.bodyfit.wholebody import BodyOutput, WholeBodyParams, read_whole_body
 from ppacap.evaluation.scoring import TruthScorer, score_whole_body, score_windows
 from ppacap.geometry.camera import CameraPreset
 from ppacap.live.config import BodyParams, FlightParams, SimCameraConfig
@@ -54,6 +54,7 @@ def main() -> None:
     parser.add_argument("--noise-deg", type=float, default=2.0, help="camera orientation perturbation per frame (perturbed case)")
     parser.add_argument("--instants", type=int, default=15, help="instants the whole-body model is scored at")
     parser.add_argument("--work", type=Path, default=Path("/tmp/ppacap-wholebody"), help="where flights and reconstructions are kept")
+    parser.add_argument("--window-every", type=int, default=1, help="score every n-th window (scoring each regenerates the truth)")
     parser.add_argument("--baseline", action="store_true", help="also time reconstruct without the whole-body model")
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -74,9 +75,9 @@ def main() -> None:
             for poses, noise in (("exact", {}), ("perturbed", {"pose_noise_m": args.noise_m, "pose_noise_deg": args.noise_deg})):
                 recon = flight.with_name(f"{flight.stem}-{poses}-recon.mcap")
                 emit(f"wholebody-{label}-{poses}-reconstruct", reconstruct(flight, recon, ReconstructStageParams(**noise), cache), "s")
-                scores = score_windows(recon, scorer)
-                body_scores = score_whole_body(recon, scorer, instants=args.instants)
-                scores += [] if body_scores is None else body_scores.scores
+                scores = score_windows(recon, scorer, every_n=args.window_every)
+                whole = read_whole_body(recon)
+                scores += [] if whole is None else score_whole_body(whole, scorer, instants=args.instants).scores
                 for source in ("window", "body-fit", "body", "body-seen"):
                     chosen = [s for s in scores if s.source == source]
                     if chosen:

@@ -390,3 +390,7 @@ def test_fly_with_a_realsense_recording_on_the_emulated_vehicle(rs, tmp_path):
     assert {state.source.name for state in per_topic[topics.DRONE_STATE]} == {"MAVLINK"}
     assert per_topic[topics.CALIBRATION][0].K == [COLOR_K[0], 0.0, COLOR_K[2], 0.0, COLOR_K[1], COLOR_K[3], 0.0, 0.0, 1.0]
     assert topics.ACTOR_TRUTH not in per_topic and topics.ACTOR_OBSERVATION in per_topic
+    # The recorded flight (no truth) reconstructs without error: windows, and a whole-body model or a warning why not.
+    recon = invoke("reconstruct", str(tmp_path / "flight.mcap"), "-o", str(tmp_path / "recon.mcap"), "--body.fit.pose-iterations", "10",
+                   "--body.fit.shape-iterations", "10")  # fmt: skip
+    assert recon.exit_code == 0 and "Traceback" not in recon.output, recon.output

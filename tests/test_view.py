@@ -117,6 +117,7 @@ def test_the_rrd_holds_every_panel_of_the_flight_and_its_reconstruction(tmp_path
         "/world/drone/camera/color/overlay", "/world/actor_mesh/actor/mesh", "/world/plan_scene/actor-cuboid/cubes",
         "/world/plan_scene/planned-view/arrows", "/world/recon/cloud", "/world/drone_trail", "/world/actor_track",
         "/plots/actor_x_y/track", "/plots/actor_x_y/truth", "/plots/loop_latency_ms", "/plots/recon_fitness",
+        "/world/recon_body/body/mesh", "/world/recon_body_mesh/body-standing/models", "/world/recon_body_mesh/body-standing/models/asset",
     ):  # fmt: skip
         assert entity in found, f"{entity} missing from {sorted(found)}"
     assert "Pinhole:image_from_camera" in found["/world/drone/camera"]

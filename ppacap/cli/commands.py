@@ -566,8 +566,12 @@ def eval_flight(**values: Any) -> None:
     flight: Path = values["flight"]
     out = check_output(values["out"], dirs=_dirs(values), kind=OutputKind.DIRECTORY)
     check_input(flight, FLIGHT_INPUT)
+    whole = None
     if values["recon"] is not None:
+        from ppacap.bodyfit.wholebody import read_whole_body
+
         check_input(values["recon"], RECON_INPUT)
+        whole = read_whole_body(values["recon"])
     scorer = scoring.TruthScorer.from_flight(flight, samples=params.samples, seed=params.seed)
     with _progress("scoring views") as on_progress:
         scores = scoring.score_frames(flight, scorer, every_n=params.every_n, on_progress=on_progress)
@@ -575,9 +579,10 @@ def eval_flight(**values: Any) -> None:
     if values["recon"] is not None:
         with _progress("scoring windows") as on_progress:
             scores += scoring.score_windows(values["recon"], scorer, on_progress=on_progress)
+    if whole is not None:
         with _progress("scoring the whole-body model") as on_progress:
-            body = scoring.score_whole_body(values["recon"], scorer, instants=params.body_instants, on_progress=on_progress)
-        scores += [] if body is None else body.scores
+            body = scoring.score_whole_body(whole, scorer, instants=params.body_instants, on_progress=on_progress)
+        scores += body.scores
     if not scores:
         raise PpacapError(f"{flight}: no frame with depth, mask, calibration and camera pose to score")
     path = scoring.write_csv(out / "flight_scores.csv", [score.as_row() for score in scores])

@@ -152,6 +152,7 @@ def study_cells(params: FlightsParams) -> list[FlightCell]:
 
 def flight_cell(cell: FlightCell) -> dict:
     """Fly the cell, reconstruct it and score it against the truth (a pure function of the cell)."""
+    from ppacap.bodyfit.wholebody import read_whole_body
     from ppacap.live.flight import run_flight
     from ppacap.pipeline.cache import CacheStore
     from ppacap.pipeline.runner import run_stage
@@ -166,8 +167,9 @@ def flight_cell(cell: FlightCell) -> dict:
         run_stage(RECONSTRUCT, ReconstructStageParams(), [flight], recon, cache=CacheStore(work / "cache"))
         has_windows = any(True for _ in ArtifactReader(recon).messages([topics.RECON_CLOUD]))
         windows = score_windows(recon, scorer) if has_windows else []
-        body = score_whole_body(recon, scorer, instants=FlightEvalParams().body_instants)
-        fused, plain = ([s for s in (body.scores if body else []) if s.source == source] for source in ("body", "body-fit"))
+        whole = read_whole_body(recon)
+        body = [] if whole is None else score_whole_body(whole, scorer, instants=FlightEvalParams().body_instants).scores
+        fused, plain = ([s for s in body if s.source == source] for source in ("body", "body-fit"))
         holds = sum(raw.decode_as(LoopStep).action == "hold" for raw in ArtifactReader(flight).messages([topics.LOOP_STEP]))
     return {
         **asdict(cell),

@@ -12,6 +12,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pydantic import Field
@@ -34,6 +35,9 @@ from ppacap.progress import ProgressCallback, report_progress
 from ppacap.sim.body import NAMED_SHAPES
 from ppacap.sim.path import Scenario
 from ppacap.stages.perception import DetectBackend
+
+if TYPE_CHECKING:
+    from ppacap.bodyfit.wholebody import WholeBody
 
 FLIGHT_INPUT = InputSpec(
     "flight", required=(topics.ACTOR_TRUTH, topics.DEPTH, topics.MASK, topics.CALIBRATION, topics.TF), read=(topics.DRONE_STATE,)
@@ -224,13 +228,17 @@ def score_frames(
     return scores
 
 
-def score_windows(recon: str | os.PathLike[str], scorer: TruthScorer, *, on_progress: ProgressCallback | None = None) -> list[ViewScore]:
-    """Scores of every fused window cloud of a reconstruction; progress counts the windows scored."""
+def score_windows(
+    recon: str | os.PathLike[str], scorer: TruthScorer, *, every_n: int = 1, on_progress: ProgressCallback | None = None
+) -> list[ViewScore]:
+    """Scores of every ``every_n``-th fused window cloud of a reconstruction; progress counts the windows scored."""
     reader = ArtifactReader(recon)
     declared = reader.declared_counts()
-    windows = None if declared is None else declared.get(topics.RECON_CLOUD, 0)
+    windows = None if declared is None else -(-declared.get(topics.RECON_CLOUD, 0) // every_n)
     scores = []
-    for raw in reader.messages([topics.RECON_CLOUD]):
+    for index, raw in enumerate(reader.messages([topics.RECON_CLOUD])):
+        if index % every_n:
+            continue
         points, _ = decode_cloud(raw.decode_as(PointCloud))
         scores.append(scorer.score("window", raw.log_time_ns, points))
         report_progress(on_progress, len(scores), None if windows is None else max(windows, len(scores)), "windows")
@@ -252,20 +260,14 @@ class BodyScores:
     triangles: np.ndarray
 
 
-def score_whole_body(
-    recon: str | os.PathLike[str], scorer: TruthScorer, *, instants: int, on_progress: ProgressCallback | None = None
-) -> BodyScores | None:
-    """Scores of a reconstruction's whole-body model posed at ``instants`` frames spread over the flight
-    (None when it has none); progress counts the instants."""
-    from ppacap.bodyfit.wholebody import read_whole_body
+def score_whole_body(whole: WholeBody, scorer: TruthScorer, *, instants: int, on_progress: ProgressCallback | None = None) -> BodyScores:
+    """Scores of a whole-body model (``read_whole_body``) posed at ``instants`` of its frames spread
+    over the flight; progress counts the instants."""
     from ppacap.sim.actor import regenerate
 
-    whole = read_whole_body(recon)
-    if whole is None:
-        return None
     poses = [p for p in whole.fit.poses if p.stamp_ns in scorer._truths]
     if not poses:
-        raise PpacapError(f"{recon}: no pose of its whole-body model is at a time of the flight's {topics.ACTOR_TRUTH}")
+        raise PpacapError(f"no pose of the whole-body model is at a time of the flight's {topics.ACTOR_TRUTH}")
     poses = [poses[i] for i in np.unique(np.linspace(0, len(poses) - 1, min(instants, len(poses))).round().astype(int))]
     model, plain = whole.model, whole.plain().model
     triangles = model.triangles

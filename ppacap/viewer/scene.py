@@ -338,8 +338,9 @@ class SceneLogger:
             self._scalars(RECON_PLOTS, [float(np.mean(message.fitness))], ["mean ICP fitness"])
 
 
-UNDRAWN_TOPICS = frozenset((topics.MASK, topics.DETECTION))
-"""Known topics left out on purpose: the simulation's actor mask, and the detection that its overlay draws."""
+UNDRAWN_TOPICS = frozenset((topics.MASK, topics.DETECTION, topics.RECON_BODY_MODEL))
+"""Known topics left out on purpose: the simulation's actor mask, the detection that its overlay draws, and
+the whole-body model's parameters, which its scenes (/recon/body, /recon/body/mesh) draw."""
 SHOWN_SCHEMAS = frozenset(
     (
         FrameTransforms.schema_name, CameraCalibration.schema_name, CompressedImage.schema_name, RawImage.schema_name,
@@ -402,6 +403,11 @@ def _primitives(rr: Any, entity: SceneEntity) -> dict[str, Any]:
         parts["mesh"] = rr.Mesh3D(
             vertex_positions=np.vstack(positions), triangle_indices=np.vstack(indices), vertex_colors=np.vstack(vertex_colors),
         )  # fmt: skip
+    if entity.models:  # a glTF binary (the whole-body model's mesh): its pose, then the asset under it
+        model = entity.models[0]
+        q = model.pose.orientation
+        parts["models"] = rr.Transform3D(translation=_xyz([model.pose.position])[0], quaternion=rr.Quaternion(xyzw=[q.x, q.y, q.z, q.w]))
+        parts["models/asset"] = rr.Asset3D(contents=bytes(model.data), media_type=model.media_type or None)
     if entity.texts:
         parts["texts"] = rr.Points3D(
             _xyz(t.pose.position for t in entity.texts), labels=[t.text for t in entity.texts],
