@@ -188,13 +188,15 @@ def test_planning_page_commands_run(monkeypatch, tmp_path):
 def test_reconstruction_page_commands_run(monkeypatch, tmp_path):
     """The commands of docs/reconstruction.md run as written, in order (from a copy of examples/)."""
     commands = page_commands("reconstruction.md")
-    assert [shlex.split(c)[1] for c in commands] == ["reconstruct", "eval"]
+    assert [shlex.split(c)[1] for c in commands] == ["reconstruct", "eval", "fly", "reconstruct", "eval"]
     in_example_copy(monkeypatch, tmp_path)
     for command in commands:
         result = CliRunner().invoke(app, shlex.split(command)[1:])
         assert result.exit_code == 0, (command, result.output)
     assert (tmp_path / "recon.mcap").exists() and list((tmp_path / "ply").glob("*.ply"))
     assert (tmp_path / "eval-flight" / "flight_scores.csv").exists()
+    assert (tmp_path / "body.glb").exists() and (tmp_path / "body.png").exists()
+    assert (tmp_path / "eval-walk" / "flight_body_distance.png").exists()
 
 
 def test_perception_page_commands_run(monkeypatch, tmp_path):

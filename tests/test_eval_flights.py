@@ -39,7 +39,9 @@ def test_a_tiny_study_runs_end_to_end_and_its_cache_flies_only_new_cells(tmp_pat
         assert 0.0 <= float(row["actor_in_view_pct"]) <= 100.0 and float(row["closest_approach_m"]) > 0.0
     assert "| greedy | line | 1 |" in (tmp_path / "a" / "flights.md").read_text()
     figures = list((tmp_path / "a").glob("flights_*.png"))
-    assert len(figures) == 6 and all(png_title(f).startswith("ppacap eval flights --preset quick\n") for f in figures)
+    body = {r["label"]: float(r["body_cd_mm"]) for r in rows}
+    assert body["greedy"] > 0.0 and math.isnan(body["follow"]), "the follow planner records no track to fit the body from"
+    assert len(figures) == 8 and all(png_title(f).startswith("ppacap eval flights --preset quick\n") for f in figures)
 
     again = run("eval", "flights", "--planner", "greedy", "--planner", "follow", *TINY, "--cache-dir", cache, "-o", str(tmp_path / "b"))
     assert "2 flights (2 reused from the cache, 0 flown)" in again.stdout, again.stdout

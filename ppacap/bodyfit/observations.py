@@ -7,7 +7,6 @@ import math
 import os
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from ppacap import topics
@@ -146,6 +145,8 @@ def outside_distance(mask: np.ndarray, scale: int) -> np.ndarray:
     bilinearly gives 0 on the edge itself; a plain distance to the mask (0 inside) would read half
     a pixel at the edge and pull a fitted silhouette inwards by that much on every side.
     """
+    import cv2  # here, not at the top: `ppacap --help` loads this module's parameters, not OpenCV
+
     small = cv2.resize(mask.astype(np.uint8), (mask.shape[1] // scale, mask.shape[0] // scale), interpolation=cv2.INTER_AREA) >= 1
     outside = cv2.distanceTransform((~small).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     inside = cv2.distanceTransform(small.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
