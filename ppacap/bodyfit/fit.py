@@ -55,6 +55,11 @@ PHENOTYPE_STEP = 2.0
 from the average, at the edge of reach of steps of 0.02 that decay."""
 CORRESPONDENCE_EVERY = 5
 """Iterations between searches for each point's nearest model vertex."""
+RAY_DEPTH_WEIGHT = 0.1
+"""How much a model vertex's offset along a point's camera ray counts, against its offset across
+the ray, in choosing the point's vertex: stereo noise moves points along their rays by several
+centimetres at 4 m, and a plain nearest vertex then lies on a limb's side for a point behind its
+front, which pulls the fitted body thin."""
 
 
 class BodyFitParams(Params):
@@ -249,7 +254,8 @@ class _Problem:
         self._nearest.clear()
 
     def _nearest_vertices(self, batch: _Batch, world, world_normals: Callable[[], Tensor]):
-        """Per observed point, its nearest camera-facing model vertex (F, N); refreshed every
+        """Per observed point, its nearest camera-facing model vertex (F, N), offsets along the point's
+        camera ray counting ``RAY_DEPTH_WEIGHT`` as much as across it; refreshed every
         ``CORRESPONDENCE_EVERY`` evaluations of the same batch, as ICP does."""
         torch = self.torch
         key = id(batch)
@@ -260,11 +266,15 @@ class _Problem:
         with torch.no_grad():
             facing = ((batch.camera_position[:, None] - world) * world_normals()).sum(-1) > 0
             points, vertices = batch.points, world
+            rays = points - batch.camera_position[:, None]
+            rays = rays / rays.norm(dim=-1, keepdim=True).clamp_min(1e-9)
             chunks = []
             for start in range(0, len(points), 16):
                 part = slice(start, start + 16)
                 squared = (vertices[part] ** 2).sum(-1)[:, None, :] - 2 * points[part] @ vertices[part].transpose(1, 2)
-                chunks.append(squared.masked_fill(~facing[part, None, :], float("inf")).argmin(-1))
+                along = (points[part] * rays[part]).sum(-1)[..., None] - rays[part] @ vertices[part].transpose(1, 2)
+                cost = squared - (1.0 - RAY_DEPTH_WEIGHT) * along**2
+                chunks.append(cost.masked_fill(~facing[part, None, :], float("inf")).argmin(-1))
             nearest = torch.cat(chunks)
         self._nearest[key] = (nearest, 1)
         return nearest
