@@ -9,6 +9,7 @@ SDK's own web server listens on every interface).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
 import shutil
@@ -17,7 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -285,15 +286,18 @@ def open_view(
 ) -> ViewOutcome:
     """Log ``inputs`` into one Rerun recording and send it to ``target``: the native viewer, the
     .rrd ``rrd``, or the web viewer served on 127.0.0.1 (ports free at run time unless given)."""
-    import rerun as rr
+    with _sdk_log_off():
+        import rerun as rr
 
     start_s = time.perf_counter()
     stream = rr.RecordingStream(APPLICATION_ID)
     look = first_look([ArtifactReader(file.path) for file in inputs.recordings])
     layout = blueprint(inputs, look)
     workdir = None
+    viewer: _Viewer | None = None
     if target is ViewTarget.NATIVE:
-        stream.connect_grpc(_spawn_native(), default_blueprint=layout)
+        viewer = _spawn_native()
+        stream.connect_grpc(viewer.address, default_blueprint=layout)
     else:
         if rrd is None:
             workdir = Path(tempfile.mkdtemp(prefix="ppacap-view-"))
@@ -304,8 +308,12 @@ def open_view(
         try:
             stream.flush()
         except RuntimeError as exc:  # the native viewer went away before it had everything
+            if viewer is not None:
+                viewer.check_alive()  # it listened, then could not open its window
             raise PpacapError(f"the Rerun viewer stopped taking data: {str(exc).splitlines()[0]}") from None
         stream.disconnect()
+        if viewer is not None:
+            viewer.check_alive()
         outcome = ViewOutcome(
             messages=messages, scores=sum(len(s) for _, s in inputs.scores), ready_s=0.0, skipped=logger.skipped,
             rrd=rrd if target is ViewTarget.RRD else None, workdir=workdir,
@@ -320,18 +328,55 @@ def open_view(
     return outcome
 
 
-def _spawn_native() -> str:
+@contextlib.contextmanager
+def _sdk_log_off() -> Iterator[None]:
+    """While the Rerun SDK loads, RUST_LOG=off (unless the user set it): its own log lines (a
+    viewer that went away, at shutdown) would follow ppacap's one error line. The viewer
+    processes started later inherit the user's setting, not this one."""
+    if "RUST_LOG" in os.environ:
+        yield
+        return
+    os.environ["RUST_LOG"] = "off"
+    try:
+        yield
+    finally:
+        del os.environ["RUST_LOG"]
+
+
+@dataclass
+class _Viewer:
+    """The native viewer ppacap started: its address, its process and its log."""
+
+    address: str
+    process: subprocess.Popen[bytes]
+    log: Path
+
+    def check_alive(self, *, grace_s: float = 1.0) -> None:
+        """An error with its last log line if it has ended or ends within ``grace_s`` (it may listen
+        before it finds that it cannot open a window); the log is removed either way."""
+        try:
+            self.process.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            return
+        finally:
+            detail = self.log.read_text(errors="replace").strip().splitlines() if self.log.exists() else []
+            self.log.unlink(missing_ok=True)
+        raise PpacapError(f"the Rerun viewer did not start: {detail[-1] if detail else f'exit code {self.process.returncode}'}")
+
+
+def _spawn_native() -> _Viewer:
     """Start the native viewer on a free port on 127.0.0.1, detached (it stays open after ppacap
-    ends), and return its address once it listens; one error if it cannot open its window."""
+    ends), and return it once it listens; one error if it cannot open its window."""
     port = free_port()
     command = [str(_rerun_binary()), "--bind", HOST, "--port", str(port), "--expect-data-soon", "--memory-limit", "75%"]
     with tempfile.NamedTemporaryFile(prefix="ppacap-viewer-", suffix=".log", delete=False) as log:
         viewer = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         _wait_listening(viewer, Path(log.name), [port], what="the Rerun viewer")
-    finally:
-        Path(log.name).unlink(missing_ok=True)  # the viewer keeps its open file; nothing is left behind
-    return f"rerun+http://{HOST}:{port}/proxy"
+    except BaseException:
+        Path(log.name).unlink(missing_ok=True)
+        raise
+    return _Viewer(f"rerun+http://{HOST}:{port}/proxy", viewer, Path(log.name))
 
 
 def _wait_listening(process: subprocess.Popen[bytes], log: Path, ports: Sequence[int], *, what: str) -> None:
