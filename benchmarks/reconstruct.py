@@ -62,7 +62,7 @@ def _progress(progress: Progress) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--flight", type=Path, help="a recorded simulated flight (default: simulate 30 s at d435)")
-    parser.add_argument("--quality-windows", type=int, default=30, help="windows scored per quality case")
+    parser.add_argument("--quality-windows", type=int, default=30, help="windows scored per quality case (0: speed only)")
     parser.add_argument("--noise-m", type=float, default=0.03)
     parser.add_argument("--noise-deg", type=float, default=2.0)
     args = parser.parse_args()
@@ -96,6 +96,8 @@ def main() -> None:
             "s",
         )
 
+        if args.quality_windows == 0:
+            return
         # Quality on the first windows only: scoring regenerates the true mesh of every window.
         end_s = args.quality_windows * 3 / 15.0
         short = work / "short.mcap"

@@ -10,7 +10,8 @@ reconstruct stage's wall time (s) with and without the whole-body model in the s
 
 Each flight is --duration s at d435 with the ppa-cuboid planner, seed 0, the simulator's default
 surface detail on the actor, and the body fit always starts from the average shape.
-Flights and reconstructions are kept in --work, so a rerun scores again without flying.
+Flights and reconstructions are kept in --work, so a rerun scores again without flying (and,
+with --reuse, without reconstructing).
 
     python benchmarks/wholebody.py [--scenarios line circle] [--bodies average] [--duration 30] [--work DIR]
 """
@@ -55,6 +56,10 @@ def main() -> None:
     parser.add_argument("--instants", type=int, default=15, help="instants the whole-body model is scored at")
     parser.add_argument("--work", type=Path, default=Path("/tmp/ppacap-wholebody"), help="where flights and reconstructions are kept")
     parser.add_argument("--window-every", type=int, default=1, help="score every n-th window (scoring each regenerates the truth)")
+    parser.add_argument(
+        "--perturbed-bodies", nargs="*", default=list(NAMED_SHAPES), choices=list(NAMED_SHAPES), help="bodies also flown perturbed"
+    )
+    parser.add_argument("--reuse", action="store_true", help="score reconstructions already in --work instead of reconstructing")
     parser.add_argument("--baseline", action="store_true", help="also time reconstruct without the whole-body model")
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -72,9 +77,13 @@ def main() -> None:
                     f"wholebody-{label}-reconstruct-windows-only", reconstruct(flight, args.work / "windows.mcap", windows_only, cache), "s"
                 )
             scorer = TruthScorer.from_flight(flight)
-            for poses, noise in (("exact", {}), ("perturbed", {"pose_noise_m": args.noise_m, "pose_noise_deg": args.noise_deg})):
+            cases = [("exact", {})]
+            if body in args.perturbed_bodies:
+                cases.append(("perturbed", {"pose_noise_m": args.noise_m, "pose_noise_deg": args.noise_deg}))
+            for poses, noise in cases:
                 recon = flight.with_name(f"{flight.stem}-{poses}-recon.mcap")
-                emit(f"wholebody-{label}-{poses}-reconstruct", reconstruct(flight, recon, ReconstructStageParams(**noise), cache), "s")
+                if not (args.reuse and recon.exists()):
+                    emit(f"wholebody-{label}-{poses}-reconstruct", reconstruct(flight, recon, ReconstructStageParams(**noise), cache), "s")
                 scores = score_windows(recon, scorer, every_n=args.window_every)
                 whole = read_whole_body(recon)
                 scores += [] if whole is None else score_whole_body(whole, scorer, instants=args.instants).scores
