@@ -77,7 +77,7 @@ def main() -> None:
                     f"wholebody-{label}-reconstruct-windows-only", reconstruct(flight, args.work / "windows.mcap", windows_only, cache), "s"
                 )
             scorer = TruthScorer.from_flight(flight)
-            cases = [("exact", {})]
+            cases: list[tuple[str, dict[str, float]]] = [("exact", {})]
             if body in args.perturbed_bodies:
                 cases.append(("perturbed", {"pose_noise_m": args.noise_m, "pose_noise_deg": args.noise_deg}))
             for poses, noise in cases:
