@@ -180,9 +180,15 @@ class _Samples:
 
 
 def fuse_canonical(
-    clouds: Iterable[FrameCloud], fit: BodyFit, params: CanonicalParams | None = None, *, on_progress: ProgressCallback | None = None
+    clouds: Iterable[FrameCloud],
+    fit: BodyFit,
+    params: CanonicalParams | None = None,
+    *,
+    frames: int | None = None,
+    on_progress: ProgressCallback | None = None,
 ) -> CanonicalModel:
-    """Fuse a flight's actor clouds (in time order, streamed) onto the fitted body: per-vertex offsets and colours (progress: frames)."""
+    """Fuse a flight's actor clouds (in time order, streamed) onto the fitted body: per-vertex offsets
+    and colours (progress: frames, of ``frames`` where the caller knows how many come)."""
     params = params or CanonicalParams()
     body = body_model(fit.shape)
     poses = {p.stamp_ns: p for p in fit.poses}
@@ -198,7 +204,7 @@ def fuse_canonical(
             rotation, translation = pose.world_from_actor[:3, :3], pose.world_from_actor[:3, 3]
             samples.add(cloud, actor_vertices @ rotation.T + translation, actor_normals @ rotation.T, body.triangles)
             fused += 1
-            report_progress(on_progress, fused + skipped, None, "frames", phase="fusing")
+            report_progress(on_progress, fused + skipped, frames, "frames", phase="fusing")
         pending.clear()
 
     for cloud in clouds:

@@ -185,7 +185,11 @@ class WholeBodyBuilder:
         warnings = self._observer.warnings + [f"the body fit used {len(self._frames)} frames; {line}" for line in skipped]
         poses = {pose.stamp_ns: pose for pose in fit.poses}
         model = fuse_canonical(
-            (_onto_body(c, poses.get(c.stamp_ns)) for c in self._clouds), fit, self.params.canonical, on_progress=on_progress
+            (_onto_body(c, poses.get(c.stamp_ns)) for c in self._clouds),
+            fit,
+            self.params.canonical,
+            frames=len(self._clouds),
+            on_progress=on_progress,
         )
         return WholeBody(fit, model), warnings + fit.warnings
 
