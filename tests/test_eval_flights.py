@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 
 import numpy as np
@@ -39,8 +40,7 @@ def test_a_tiny_study_runs_end_to_end_and_its_cache_flies_only_new_cells(tmp_pat
         assert 0.0 <= float(row["actor_in_view_pct"]) <= 100.0 and float(row["closest_approach_m"]) > 0.0
     assert "| greedy | line | 1 |" in (tmp_path / "a" / "flights.md").read_text()
     figures = list((tmp_path / "a").glob("flights_*.png"))
-    body = {r["label"]: float(r["body_cd_mm"]) for r in rows}
-    assert body["greedy"] > 0.0 and math.isnan(body["follow"]), "the follow planner records no track to fit the body from"
+    assert all(math.isnan(float(r["body_cd_mm"])) for r in rows), "the quick preset builds no whole-body model"
     assert len(figures) == 8 and all(png_title(f).startswith("ppacap eval flights --preset quick\n") for f in figures)
 
     again = run("eval", "flights", "--planner", "greedy", "--planner", "follow", *TINY, "--cache-dir", cache, "-o", str(tmp_path / "b"))
@@ -145,3 +145,15 @@ def test_cumulative_coverage_is_the_union_of_the_frames_and_ignores_windows():
     truth_points = np.zeros((0, 3))
     scorer.score("window", last.stamp_ns, truth_points)
     assert np.array_equal(scorer.seen, seen), "a window's points are not what the camera saw"
+
+
+def test_a_full_study_cell_builds_and_scores_the_whole_body_model(tmp_path, body):
+    """The full preset's cells reconstruct the whole-body model and score it (nan only for follow, which records no track)."""
+    from ppacap.evaluation.flights import flight_cell
+
+    cells = study_cells(FlightsParams(preset=FlightsPreset.FULL, planners=[FlyPlanner.GREEDY], scenarios=[Scenario.LINE], bodies=["average"],
+                                      seeds=[0], duration_s=2.0))  # fmt: skip
+    assert [c.whole_body for c in cells] == ["fused"]
+    cell = dataclasses.replace(cells[0], camera=CameraPreset.D435_424.value)
+    row = flight_cell(cell)
+    assert 0.0 < row["body_coverage_pct"] <= 100.0 and 0.0 < row["body_cd_mm"] < 200.0 and 0.0 < row["body_fit_cd_mm"] < 200.0, row

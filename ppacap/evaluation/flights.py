@@ -26,6 +26,7 @@ from pydantic import Field, NonNegativeInt, field_validator
 
 from ppacap import topics
 from ppacap.artifacts.container import ArtifactReader
+from ppacap.bodyfit.wholebody import BodyOutput
 from ppacap.evaluation.cells import map_cells
 from ppacap.evaluation.experiments import check_scheduler_address
 from ppacap.evaluation.scoring import FlightEvalParams, TruthScorer, check_body_names, score_frames, score_whole_body, score_windows
@@ -49,7 +50,7 @@ class FlightsPreset(str, Enum):
     FULL = "full"
     """The issue's study: 30 s flights with the D435 at 640x480, 4 scenarios x 3 bodies x 3 seeds."""
     QUICK = "quick"
-    """A few minutes: 3 s flights at 424x240, 2 scenarios x 1 body x 2 seeds."""
+    """A few minutes: 3 s flights at 424x240, 2 scenarios x 1 body x 2 seeds, no whole-body model."""
 
 
 @dataclass(frozen=True)
@@ -59,11 +60,15 @@ class FlightsPresetSpec:
     scenarios: tuple[Scenario, ...]
     bodies: tuple[str, ...]
     seeds: tuple[int, ...]
+    whole_body: BodyOutput
+    """Whether each flight's reconstruction builds (and the study scores) the whole-body model."""
 
 
 FLIGHTS_PRESETS = {
-    FlightsPreset.FULL: FlightsPresetSpec(30.0, CameraPreset.D435, tuple(Scenario), tuple(NAMED_SHAPES), (0, 1, 2)),
-    FlightsPreset.QUICK: FlightsPresetSpec(3.0, CameraPreset.D435_424, (Scenario.LINE, Scenario.CIRCLE), ("average",), (0, 1)),
+    FlightsPreset.FULL: FlightsPresetSpec(30.0, CameraPreset.D435, tuple(Scenario), tuple(NAMED_SHAPES), (0, 1, 2), BodyOutput.FUSED),
+    FlightsPreset.QUICK: FlightsPresetSpec(
+        3.0, CameraPreset.D435_424, (Scenario.LINE, Scenario.CIRCLE), ("average",), (0, 1), BodyOutput.NONE
+    ),  # no whole-body model: its fit and scoring would take the preset past its 10 minutes
 }
 
 
@@ -112,6 +117,8 @@ class FlightCell:
     seed: int
     duration_s: float
     camera: str
+    whole_body: str
+    """``BodyOutput``: whether the reconstruction builds the whole-body model."""
 
     @property
     def label(self) -> str:
@@ -142,7 +149,7 @@ def study_cells(params: FlightsParams) -> list[FlightCell]:
     labels = [(p.value, objective) for p in planners for objective in (objectives if uses_objective(p) else [""])]
     duration_s = params.duration_s if params.duration_s is not None else spec.duration_s
     return [
-        FlightCell(planner, objective, scenario.value, body, seed, duration_s, spec.camera.value)
+        FlightCell(planner, objective, scenario.value, body, seed, duration_s, spec.camera.value, spec.whole_body.value)
         for scenario in params.scenarios or spec.scenarios
         for body in check_body_names(params.bodies or spec.bodies)
         for seed in params.seeds or spec.seeds
@@ -164,7 +171,8 @@ def flight_cell(cell: FlightCell) -> dict:
         summary = run_flight(cell.flight_params(), flight)
         scorer = TruthScorer.from_flight(flight)
         views = score_frames(flight, scorer)
-        run_stage(RECONSTRUCT, ReconstructStageParams(), [flight], recon, cache=CacheStore(work / "cache"))
+        params = ReconstructStageParams(body={"model": cell.whole_body})
+        run_stage(RECONSTRUCT, params, [flight], recon, cache=CacheStore(work / "cache"))
         has_windows = any(True for _ in ArtifactReader(recon).messages([topics.RECON_CLOUD]))
         windows = score_windows(recon, scorer) if has_windows else []
         whole = read_whole_body(recon)
