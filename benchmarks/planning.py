@@ -11,8 +11,9 @@ step to that gained by the fixed schedule (1: the same improvement).
 ``ppa-observed-step-p50`` / ``-p99`` time the live planner as the plan stage runs it on a frame:
 the actor's pixels from its box cut at its depth, the patches of the noisy 640x480 (d435) depth
 view, and the plan, from --views random views 4-8 m from the standing actor (the live loop's
-R_safe = 4 m); ``ppa-cuboid-live-step-*`` is the cuboid planner from the same views in the
-same run. ``observed-patches-1920x1080-stride1`` is the patches alone of one exact paper-camera
+R_safe = 4 m); ``ppa-complete-step-*`` is ppa-complete's memory update from the frame (the
+box's view of its patches) and its plan, the memory carried from view to view as in a flight;
+``ppa-cuboid-live-step-*`` is the cuboid planner from the same views in the same run. ``observed-patches-1920x1080-stride1`` is the patches alone of one exact paper-camera
 view, median of 10.
 
     python benchmarks/planning.py [--starts 300] [--views 300] [--objective front-cos]
@@ -31,6 +32,7 @@ import numpy as np
 
 from ppacap.geometry.camera import CameraPreset
 from ppacap.geometry.transforms import camera_pose
+from ppacap.planning.coverage import CoverageMemory
 from ppacap.planning.models import ActorPose, Patches, cuboid_patches, mesh_patches, observed_patches
 from ppacap.planning.planners import ActorModel, Planner, PlanParams, plan_view, warm_up
 from ppacap.planning.ppa import Objective, local_vp_step, ppa_value_and_gradient
@@ -127,10 +129,13 @@ def measure_live(views: int, objective: Objective, seed: int) -> None:
     assert spec.noise is not None, "the d435 preset models stereo depth noise"
     noise = NoiseSampler(spec.noise, (spec.height_px, spec.width_px), seed)
     live = PlanParams(safe_radius_m=LIVE_RADIUS_M, max_step_m=STEP_M, objective=objective)
-    observed_params, cuboid_params = (live.model_copy(update={"planner": p}) for p in (Planner.PPA_OBSERVED, Planner.PPA_CUBOID))
+    observed_params, cuboid_params, complete_params = (
+        live.model_copy(update={"planner": p}) for p in (Planner.PPA_OBSERVED, Planner.PPA_CUBOID, Planner.PPA_COMPLETE)
+    )
     warm_up(observed_params)
-    observed, cuboid = [], []
-    for start in starts(views, seed, radius_m=LIVE_RADIUS_M):
+    memory = CoverageMemory(complete_params.coverage, height_m=pose.height_m, reference_m=LIVE_RADIUS_M)
+    observed, cuboid, complete = [], [], []
+    for index, start in enumerate(starts(views, seed, radius_m=LIVE_RADIUS_M)):
         world_from_camera = camera_pose(start, pose.look_at_m)
         view = render(spec, world_from_camera, vertices, body.triangles, body.vertex_colors)
         depth_m = noise.apply(view.depth_m, spec.focal_px)
@@ -143,9 +148,13 @@ def measure_live(views: int, objective: Objective, seed: int) -> None:
         t1 = time.perf_counter()
         plan_view(start, ActorModel(pose), cuboid_params, camera=spec)
         t2 = time.perf_counter()
+        memory.observe(index * 66_666_667, pose, world_from_camera, spec.intrinsics, box)
+        plan_view(start, ActorModel(pose, lacking=memory.weighted_patches(pose)), complete_params, camera=spec)
+        t3 = time.perf_counter()
         observed.append((t1 - t0) * 1e3)
         cuboid.append((t2 - t1) * 1e3)
-    for name, times in (("ppa-observed-step", observed), ("ppa-cuboid-live-step", cuboid)):
+        complete.append((t3 - t2) * 1e3)
+    for name, times in (("ppa-observed-step", observed), ("ppa-cuboid-live-step", cuboid), ("ppa-complete-step", complete)):
         p50, p99 = np.percentile(times, [50, 99])
         emit(f"{name}-p50", float(p50), "ms")
         emit(f"{name}-p99", float(p99), "ms")

@@ -23,6 +23,7 @@ from ppacap.messages.ppacap import (
     BodyPose,
     BoundingBox,
     Constraint,
+    CoverageState,
     Detection,
     DroneState,
     Keypoint2D,
@@ -122,6 +123,9 @@ def populated_examples() -> dict[str, fg.Message]:
             vertex_weights=[3.0, 0.0],
             vertex_colors=[10, 20, 30, 40, 50, 60],
             terms=[NamedValue(name="points", value=1e-4)],
+        ),
+        CoverageState(
+            stamp_ns=5, sectors=2, bands=1, observed_s=[0.5, 0.0, 1.0], lack=[0.78, 1.0, 0.61], saturation_s=2.0, completeness=0.9
         ),
     ]
     return {type(m).schema_name: m for m in messages}

@@ -15,6 +15,7 @@ from ppacap.geometry.camera import CameraPreset, CameraSpec
 from ppacap.geometry.pointcloud import backproject_grid
 from ppacap.geometry.transforms import camera_pose
 from ppacap.messages.ppacap import Constraint, PlanStatus
+from ppacap.planning.coverage import CoverageMemory, CoverageParams
 from ppacap.planning.models import ActorPose, Patches, cuboid_patches, mesh_patches, observed_patches
 from ppacap.planning.planners import PLANNERS, SHARED_PARAMS, ActorModel, Planner, PlanParams, TruthMesh, plan_view
 from ppacap.planning.ppa import Objective, ppa_values
@@ -41,8 +42,13 @@ def box_mesh(pose: ActorPose) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _model(pose: ActorPose) -> ActorModel:
+    """Every actor model a planner may need: the box as observed patches and truth, and a memory that saw some of it (seeded)."""
     vertices, triangles = box_mesh(pose)
-    return ActorModel(pose, observed=mesh_patches(vertices, triangles), truth=TruthMesh(vertices, triangles))
+    memory = CoverageMemory(CoverageParams(), height_m=pose.height_m, reference_m=4.0)
+    memory.observed_s[:] = np.random.default_rng(0).uniform(0.0, 6.0, len(memory.observed_s))
+    return ActorModel(
+        pose, observed=mesh_patches(vertices, triangles), truth=TruthMesh(vertices, triangles), lacking=memory.weighted_patches(pose)
+    )
 
 
 def test_box_mesh_is_outward():
@@ -103,9 +109,10 @@ def test_degenerate_input_holds_with_a_reason(planner):
         result = plan_view(start, model, params, camera=SMALL_CAMERA)
         assert result.status is PlanStatus.HOLD and result.reason
         assert np.all(np.isfinite(result.position_m))
-    if planner in (Planner.PPA_MESH, Planner.PPA_OBSERVED):
-        for observed in (None, Patches.empty(), Patches(np.full((3, 3), np.nan), np.ones((3, 3)), np.ones(3))):
-            result = plan_view(np.array([6.0, 0.0, 2.0]), ActorModel(pose, observed=observed), params)
+    if planner in (Planner.PPA_MESH, Planner.PPA_OBSERVED, Planner.PPA_COMPLETE):
+        for patches in (None, Patches.empty(), Patches(np.full((3, 3), np.nan), np.ones((3, 3)), np.ones(3))):
+            model = ActorModel(pose, observed=patches, lacking=patches)
+            result = plan_view(np.array([6.0, 0.0, 2.0]), model, params)
             assert result.status is PlanStatus.HOLD and "patches" in result.reason
     if planner in (Planner.ENUM_COVERAGE, Planner.ENUM_CD):
         result = plan_view(np.array([6.0, 0.0, 2.0]), ActorModel(pose), params)

@@ -159,7 +159,7 @@ STAGE_KEYS = {
     "localize": "c8fa476d5ec3a5d9587a58ca8961a9d711b425aa5d55fc6d047e6fe8466e42e5",
     "heading": "f0077ea487d03f8ee3043f8a7fe128e28dcb27fa42088c690a28dfa4734d5267",  # version 2: flags mean "inside the image" (issue 16)
     "track": "39d5199b635a0a72311930f43dfe3cea18f5cb3f596e9fb7c5436ceabe913258",
-    "plan": "3d8fed892a4fb0a455735ef15094a57caa39304942ac1f80bc3d02c51ee6220b",  # version 2: the enumeration bounds; box_depth_tolerance_m (ppa-observed, issue 15)
+    "plan": "b04dfb2ef71b5e3791ae549f632783c0aa8f34a750137c80a0dd017f71bc2bbf",  # version 3: ppa-complete's coverage memory (issue 20)
     "reconstruct": "d075baf33c6b00536da7533823cb8fafa69102a7572531284d9d6cfec7f8156b",  # version 5: the whole-body model (issue 14)
 }
 """Every stage's key with its default parameters: a refactoring that changes one (a renamed or

@@ -450,6 +450,7 @@ _FLY_ALIASES = {
     "drone.engage": "--engage", "drone.link_timeout_s": "--link-timeout-s", "drone.heartbeat_timeout_s": "--heartbeat-timeout-s",
     "drone.vehicle_sysid": "--vehicle-sysid",
     "plan.planner": "--planner", "plan.objective": "--objective", "plan.actor_height_m": "--actor-height-m",
+    "plan.coverage.completeness": "--completeness",
     "safety.safe_radius_m": "--safe-radius-m", "safety.max_step_m": "--max-step-m", "safety.geofence_m": "--geofence-m",
     "safety.min_altitude_m": "--min-altitude-m", "safety.max_altitude_m": "--max-altitude-m",
     "safety.max_speed_mps": "--max-speed-mps", "safety.frame_timeout_s": "--frame-timeout-s",
@@ -776,8 +777,9 @@ def eval_flights(**values: Any) -> None:
     loop, reconstructs the flight and scores it: mean per-view and cumulative coverage, window
     coverage and Chamfer distance, actor in view, closest approach, holds. Cells are cached by
     their parameters, so a rerun flies only new ones. Writes flights.csv (one row per flight),
-    flights_summary.csv and flights.md (paired differences to greedy and to follow, bootstrap
-    95 % intervals) and a box plot PNG per metric.
+    flights_summary.csv and flights.md (paired differences to greedy, follow and the paper's
+    ppa-cuboid/front-cos where flown, bootstrap 95 % intervals; the whole-body model's in a second
+    table) and a box plot PNG per metric.
     """
     from ppacap.evaluation.flights import METRICS, markdown_table, run_study, summary_rows
     from ppacap.evaluation.plots import flights_box_figure

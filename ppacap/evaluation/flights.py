@@ -37,7 +37,7 @@ from ppacap.messages.ppacap import LoopStep
 from ppacap.pipeline.cache import default_cache_dir
 from ppacap.pipeline.stage import Params
 from ppacap.planning.planners import PLANNERS, Planner
-from ppacap.planning.ppa import Objective
+from ppacap.planning.ppa import PAPER_OBJECTIVE, Objective
 from ppacap.progress import ProgressCallback, report_progress
 from ppacap.sim.body import NAMED_SHAPES
 from ppacap.sim.path import Scenario
@@ -90,6 +90,10 @@ class FlightsParams(Params):
     bodies: list[str] = Field([], description="Body shapes: average, tall-male, short-female (repeat; default: the preset's).")
     seeds: list[NonNegativeInt] = Field([], description="Flight seeds (repeat; default: the preset's).")
     duration_s: float | None = Field(None, gt=0.0, le=600.0, description="Seconds per flight (default: the preset's).")
+    whole_body: BodyOutput | None = Field(
+        None,
+        description="Build and score the whole-body model of each flight: fused or none (default: the preset's, full fused, quick none).",
+    )
     bootstrap_seed: int = Field(0, ge=0, description="Seed of the bootstrap confidence intervals.")
     workers: int = Field(2, ge=1, description="Local worker processes.")
     scheduler: str | None = Field(
@@ -148,8 +152,9 @@ def study_cells(params: FlightsParams) -> list[FlightCell]:
     objectives = [objective.value for objective in params.objectives]
     labels = [(p.value, objective) for p in planners for objective in (objectives if uses_objective(p) else [""])]
     duration_s = params.duration_s if params.duration_s is not None else spec.duration_s
+    whole_body = params.whole_body if params.whole_body is not None else spec.whole_body
     return [
-        FlightCell(planner, objective, scenario.value, body, seed, duration_s, spec.camera.value, spec.whole_body.value)
+        FlightCell(planner, objective, scenario.value, body, seed, duration_s, spec.camera.value, whole_body.value)
         for scenario in params.scenarios or spec.scenarios
         for body in check_body_names(params.bodies or spec.bodies)
         for seed in params.seeds or spec.seeds
@@ -288,14 +293,17 @@ METRICS = {
 }
 """The per-flight metrics the figures show, with their axis labels."""
 TABLE_METRICS = ("cumulative_coverage_pct", "window_cd_mm")
-BASELINES = ("greedy", "follow")
+BODY_METRICS = ("body_coverage_pct", "body_cd_mm")
+"""The whole-body model's, in a table of their own when a cell built it."""
+BASELINES = ("greedy", "follow", f"ppa-cuboid/{PAPER_OBJECTIVE.value}")
+"""What every planner is compared with, where the study flew it: the simple baselines and the paper's method."""
 ALL_SCENARIOS = "all"
 
 
 def paired_difference(rows: list[dict], label: str, baseline: str, metric: str, *, seed: int) -> tuple[float, float, float, int]:
     """Mean of ``label`` minus ``baseline`` over the cells both flew (same scenario, body, seed) where both
     have a finite value, its bootstrap 95 % interval, and the number of pairs (nan and 0 pairs when none)."""
-    by_cell = {(r["scenario"], r["body"], r["seed"], r["label"]): r[metric] for r in rows}
+    by_cell = {(r["scenario"], r["body"], r["seed"], r["label"]): r.get(metric, math.nan) for r in rows}
     pairs = [
         value - by_cell[(s, b, seed_, baseline)]
         for (s, b, seed_, name), value in by_cell.items()
@@ -317,8 +325,8 @@ def summary_rows(rows: list[dict], *, seed: int) -> list[dict]:
         for label in labels:
             mine = [r for r in chosen if r["label"] == label]
             summary: dict = {"label": label, "scenario": scenario, "flights": len(mine)}
-            for metric in TABLE_METRICS:
-                summary[metric] = _mean([r[metric] for r in mine if math.isfinite(r[metric])])
+            for metric in (*TABLE_METRICS, *BODY_METRICS):
+                summary[metric] = _mean([r[metric] for r in mine if math.isfinite(r.get(metric, math.nan))])
                 for baseline in BASELINES:
                     mean, low, high, pairs = paired_difference(chosen, label, baseline, metric, seed=seed)
                     summary |= {f"{metric}_vs_{baseline}": mean, f"{metric}_vs_{baseline}_low": low, f"{metric}_vs_{baseline}_high": high}
@@ -335,13 +343,30 @@ def _difference_text(summary: dict, metric: str, baseline: str) -> str:
     return f"{summary[key]:+.2f} [{summary[key + '_low']:+.2f}, {summary[key + '_high']:+.2f}]"
 
 
+_TABLE_NAMES = {
+    "cumulative_coverage_pct": ("cum. coverage [%]", "Δ cum. coverage [pp]"),
+    "window_cd_mm": ("window CD [mm]", "Δ window CD [mm]"),
+    "body_coverage_pct": ("body coverage [%]", "Δ body coverage [pp]"),
+    "body_cd_mm": ("body CD [mm]", "Δ body CD [mm]"),
+}
+
+
 def markdown_table(summaries: list[dict]) -> str:
-    """Planner x scenario: cumulative coverage and window CD, with the paired differences to greedy and to follow."""
-    header = ["planner", "scenario", "flights", "cum. coverage [%]", "window CD [mm]"]
-    header += [f"{name} vs {baseline}" for baseline in BASELINES for name in ("Δ cum. coverage [pp]", "Δ window CD [mm]")]
+    """Planner x scenario: cumulative coverage and window CD, with the paired differences to each baseline the
+    study flew; then the same for the whole-body model's coverage and Chamfer distance, where cells built it."""
+    tables = [_metric_table(summaries, TABLE_METRICS)]
+    if any(math.isfinite(s[metric]) for s in summaries for metric in BODY_METRICS):
+        tables.append(_metric_table([s for s in summaries if math.isfinite(s[BODY_METRICS[0]])], BODY_METRICS))
+    return "\n".join(tables)
+
+
+def _metric_table(summaries: list[dict], metrics: tuple[str, ...]) -> str:
+    baselines = [b for b in BASELINES if any(s[f"{metrics[0]}_vs_{b}_pairs"] for s in summaries)]
+    header = ["planner", "scenario", "flights", *(_TABLE_NAMES[m][0] for m in metrics)]
+    header += [f"{_TABLE_NAMES[m][1]} vs {baseline}" for baseline in baselines for m in metrics]
     lines = ["| " + " | ".join(header) + " |", "| --- | --- |" + " ---: |" * (len(header) - 2)]
     for s in summaries:
-        cells = [s["label"], s["scenario"], str(s["flights"]), f"{s['cumulative_coverage_pct']:.2f}", f"{s['window_cd_mm']:.2f}"]
-        cells += [_difference_text(s, metric, baseline) for baseline in BASELINES for metric in TABLE_METRICS]
+        cells = [s["label"], s["scenario"], str(s["flights"]), *(f"{s[m]:.2f}" for m in metrics)]
+        cells += [_difference_text(s, metric, baseline) for baseline in baselines for metric in metrics]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -26,6 +26,7 @@ from ppacap.live.acquire import Acquire, AcquireParams
 from ppacap.live.safety import SafetyParams
 from ppacap.messages.images import DepthCodec
 from ppacap.pipeline.stage import Params
+from ppacap.planning.coverage import CoverageParams
 from ppacap.planning.follow import FollowParams
 from ppacap.planning.ppa import DEFAULT_OBJECTIVE, Objective
 from ppacap.sim.body import PHENOTYPES, BodyShape, SurfaceDetail, surface_detail
@@ -44,6 +45,7 @@ class FlyPlanner(str, Enum):
 
     PPA_CUBOID = "ppa-cuboid"
     PPA_OBSERVED = "ppa-observed"
+    PPA_COMPLETE = "ppa-complete"
     GREEDY = "greedy"
     NONE = "none"
     FOLLOW = "follow"
@@ -54,13 +56,14 @@ class LivePlanParams(Params):
 
     planner: FlyPlanner = Field(
         FlyPlanner.PPA_CUBOID,
-        description="The live loop's planner (ppa-cuboid, ppa-observed, greedy, none) or follow (scripted, sim camera only)",
+        description="The live loop's planner (ppa-cuboid, ppa-observed, ppa-complete, greedy, none) or follow (scripted, sim camera only)",
     )
     objective: Objective = Field(DEFAULT_OBJECTIVE, description="ppa-*: the PPA term (front-cos, abs-cos or pixel-density)")
     actor_height_m: float = Field(1.7, gt=0.3, le=2.5, description="Actor height for the planner's cuboid")
     margin_m: float = Field(
         0.5, ge=0.0, description="The planner keeps this much more than the safety radius, so tracking error stays outside it"
     )
+    coverage: CoverageParams = Field(CoverageParams(), description="ppa-complete: what it remembers of the actor and how much that counts")
 
     def stage_params(self, safety: SafetyParams, *, camera_preset: CameraPreset) -> PlanStageParams:
         """The plan stage's parameters for this planner under the safety module's limits (T is its step limit)."""
@@ -71,6 +74,7 @@ class LivePlanParams(Params):
             planner=Planner(self.planner.value), objective=self.objective, actor=ActorSource.TRACK,
             safe_radius_m=safety.safe_radius_m + self.margin_m, max_step_m=safety.max_step_m,
             min_altitude_m=safety.min_altitude_m, actor_height_m=self.actor_height_m, camera_preset=camera_preset,
+            coverage=self.coverage,
         )  # fmt: skip
 
 

@@ -148,6 +148,22 @@ class ViewPlan(Message):
     objective: str = Field("", description="What ppa_before and ppa_after measure (a PPA variant or a metric)")
 
 
+class CoverageState(Message):
+    """The ppa-complete planner's memory after one frame: how much view each patch of the actor has had so far."""
+
+    schema_name = "ppacap.CoverageState"
+    stamp_ns: int = Field(description="Time of the last frame observed, ns")
+    frame_id: str = Field("actor", description="The patches' frame: x along the actor's heading, z up, origin on the ground")
+    sectors: int = Field(ge=1, description="Patches around the actor's elliptic cylinder (sector 0 faces the heading, counter-clockwise)")
+    bands: int = Field(ge=1, description="Patches up the cylinder; patch k * bands + m is sector k, band m, and the last is the top")
+    observed_s: list[float] = Field(
+        default_factory=list, description="Per patch: seconds' worth of frontal view from the safety radius so far"
+    )
+    lack: list[float] = Field(default_factory=list, description="Per patch: exp(-observed_s / saturation_s), 1 for never seen")
+    saturation_s: float = Field(0.0, ge=0.0, description="The saturation time of lack")
+    completeness: float = Field(0.0, ge=0.0, le=1.0, description="The planner's weight of lack against plain PPA")
+
+
 class DroneSource(IntEnum):
     SIM = 0
     MAVLINK = 1

@@ -11,6 +11,7 @@ constraint gets a recovery move instead (outward and up, within T), never a plan
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -25,8 +26,9 @@ from ppacap.geometry.metrics import PrismIndex, chamfer_mm, surface_samples
 from ppacap.geometry.transforms import camera_pose
 from ppacap.messages.ppacap import Constraint, PlanStatus
 from ppacap.pipeline.stage import Params
+from ppacap.planning.coverage import CoverageParams
 from ppacap.planning.models import ActorPose, Patches, cuboid_patches
-from ppacap.planning.ppa import ACTIVE_ALTITUDE, ACTIVE_SAFETY, DEFAULT_OBJECTIVE, Objective, StopReason, local_vp_step
+from ppacap.planning.ppa import ACTIVE_ALTITUDE, ACTIVE_SAFETY, DEFAULT_OBJECTIVE, Objective, StopReason, local_vp_step, ppa_values
 from ppacap.sim.render import actor_points
 
 _TOLERANCE = 1e-9
@@ -44,6 +46,8 @@ class Planner(str, Enum):
     """Local_VP on the patches triangulated from the current depth view of the actor, its pixels from the simulator's mask."""
     PPA_OBSERVED = "ppa-observed"
     """ppa-mesh as a real flight can fly it: the actor's pixels are the detector's box cut to the actor's depth, not the mask."""
+    PPA_COMPLETE = "ppa-complete"
+    """Local_VP on patches of the actor, each weighted by what the flight has not yet observed of it (ppacap.planning.coverage)."""
     ENUM_COVERAGE = "enum-coverage"
     """Upper bound on the other planners: the view in reach with the best coverage of the true mesh
     among shell candidates projected onto the feasible set and every other planner's end point, refined locally."""
@@ -54,7 +58,9 @@ class Planner(str, Enum):
 class PlanParams(Params):
     """Parameters of the planners; the ``plan`` stage's options and cache key."""
 
-    planner: Planner = Field(Planner.PPA_CUBOID, description="none, greedy, ppa-cuboid, ppa-mesh, ppa-observed, enum-coverage or enum-cd")
+    planner: Planner = Field(
+        Planner.PPA_CUBOID, description="none, greedy, ppa-cuboid, ppa-mesh, ppa-observed, ppa-complete, enum-coverage or enum-cd"
+    )
     objective: Objective = Field(
         DEFAULT_OBJECTIVE,
         description="PPA term: front-cos (back faces count 0), abs-cos (the paper's released code) or pixel-density (f^2 cos/d^2)",
@@ -76,6 +82,7 @@ class PlanParams(Params):
     camera_preset: CameraPreset = Field(
         CameraPreset.D435, description="Camera for enum-* renders and the pixel-density focal length, when the input has none"
     )
+    coverage: CoverageParams = Field(CoverageParams(), description="ppa-complete: what it remembers of the actor and how much that counts")
 
 
 class ActorNeed(str, Enum):
@@ -85,6 +92,9 @@ class ActorNeed(str, Enum):
     """Patches triangulated from the current depth view of the actor."""
     TRUTH = "truth"
     """The simulation's true mesh."""
+    COVERAGE = "coverage"
+    """What the flight has observed of the actor so far: a CoverageMemory the plan stage keeps from every frame's
+    detection box (what a real flight has; the mask would credit views a detector missed)."""
 
 
 class ActorPixels(str, Enum):
@@ -118,6 +128,8 @@ class ActorModel:
     pose: ActorPose
     observed: Patches | None = None
     truth: TruthMesh | None = None
+    lacking: Patches | None = None
+    """ActorNeed.COVERAGE: the memory's patches at the actor's pose, weighted by what each still lacks."""
 
 
 @dataclass(frozen=True)
@@ -228,10 +240,10 @@ def fibonacci_directions(count: int) -> np.ndarray:
 
 
 def warm_up(params: PlanParams) -> None:
-    """Plan once for a standing actor (its cuboid's faces standing in for observed patches), so numba loads
-    (or compiles) the kernels now, not on the first live frame (about 0.6 s)."""
+    """Plan once for a standing actor (its cuboid's faces standing in for observed and coverage patches), so numba
+    loads (or compiles) the kernels now, not on the first live frame (about 0.6 s)."""
     pose = ActorPose(0.0, 0.0, 0.0)
-    plan_view(np.array([6.0, 0.0, 2.0]), ActorModel(pose, observed=cuboid_patches(pose)), params)
+    plan_view(np.array([6.0, 0.0, 2.0]), ActorModel(pose, observed=cuboid_patches(pose), lacking=cuboid_patches(pose)), params)
 
 
 def plan_view(drone_m: np.ndarray, actor: ActorModel, params: PlanParams, *, camera: CameraSpec | None = None) -> PlanResult:
@@ -280,10 +292,10 @@ def _local_vp(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: 
     if planner is Planner.PPA_CUBOID:
         patches = cuboid_patches(actor.pose)
     else:
-        observed = actor.observed
-        if observed is None or len(observed) == 0:
-            return _hold(planner, start, actor.pose.look_at_m, "no observed actor patches")
-        patches = observed
+        given, what = (actor.lacking, "coverage") if planner is Planner.PPA_COMPLETE else (actor.observed, "observed actor")
+        if given is None or len(given) == 0:
+            return _hold(planner, start, actor.pose.look_at_m, f"no {what} patches")
+        patches = given
     if not patches.is_finite():
         return _hold(planner, start, actor.pose.look_at_m, "non-finite actor patches")
     step = local_vp_step(
@@ -322,6 +334,71 @@ def _local_vp(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: 
     )
 
 
+GOAL_AZIMUTHS = 24
+"""ppa-complete: the directions around the actor it weighs as the next goal, at each of its elevations."""
+GOAL_ELEVATIONS_RAD = (math.radians(15.0), math.radians(30.0), math.radians(45.0))
+"""ppa-complete: the goals' elevations on the safety sphere, besides the camera's own height."""
+TRAVEL_SCALE_M = 10.0
+"""ppa-complete: a goal this far away over the sphere must be worth twice the objective of one here."""
+
+
+def _complete(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: _Bounds, camera: CameraSpec) -> PlanResult:
+    """Head over the safety sphere for the view with the most lack-weighted PPA, then Local_VP near it.
+
+    A back-facing patch gives no pixels, so the lack-weighted objective has no gradient towards the
+    patches beyond the horizon: a purely local ascent settles where the last visible lacking patch
+    saturates. The goal is chosen among GOAL_AZIMUTHS directions around the actor at the camera's
+    height and at GOAL_ELEVATIONS_RAD, each on the safety sphere (PPA grows as the camera nears, so
+    its optimum lies there), discounted by the way to it. The camera heads for the point 0.9 T of arc
+    along the way on the sphere (the move clamped to T: off the sphere it first closes in, as the
+    actor walks away); within T of the goal, or where that move is not feasible, the exact-gradient
+    step takes over.
+    """
+    patches = actor.lacking
+    look_at = actor.pose.look_at_m
+    if patches is None or len(patches) == 0:
+        return _hold(Planner.PPA_COMPLETE, start, look_at, "no coverage patches")
+    if not patches.is_finite():
+        return _hold(Planner.PPA_COMPLETE, start, look_at, "non-finite coverage patches")
+    e = start - bounds.anchor_m
+    range_m, radius = float(np.linalg.norm(e)), bounds.radius_m
+    if np.hypot(e[0], e[1]) < 1e-6:  # straight above the actor: every direction is the same way around
+        return _local_vp(start, actor, params, bounds, camera)
+    azimuth, elevation = math.atan2(e[1], e[0]), math.asin(e[2] / range_m)
+    own = math.asin(e[2] / radius) if abs(e[2]) < radius else elevation  # the camera's height, on the sphere
+    floor = math.asin(float(np.clip((bounds.min_z_m - bounds.anchor_m[2]) / radius, -1.0, 1.0)))
+    elevations = np.array([own, *(el for el in GOAL_ELEVATIONS_RAD if el >= floor)])
+    turns = np.arange(GOAL_AZIMUTHS) * (2 * math.pi / GOAL_AZIMUTHS)
+    turns = np.where(turns > math.pi, turns - 2 * math.pi, turns)  # signed, counter-clockwise positive
+    turn, rise = (grid.ravel() for grid in np.meshgrid(turns, elevations - elevation))
+    goals = _on_sphere(bounds.anchor_m, radius, azimuth + turn, elevation + rise)
+    arc = radius * np.hypot(np.cos(np.minimum(elevation, elevation + rise)) * turn, rise)  # a bound: the way's widest circle
+    travel = arc + abs(range_m - radius)
+    value = functools.partial(ppa_values, patches=patches, look_at_m=look_at, objective=params.objective, focal_px=camera.focal_px)
+    best = int(np.argmax(value(goals) / (1.0 + travel / TRAVEL_SCALE_M)))
+    if np.linalg.norm(goals[best] - start) <= bounds.max_step_m:
+        return _local_vp(start, actor, params, bounds, camera)
+    way = 0.9 * bounds.max_step_m
+    f = 1.0 if arc[best] <= way else way / arc[best]  # no arc (straight in to the sphere): all the way, clamped to T
+    q = bounds.clamp(_on_sphere(bounds.anchor_m, radius, azimuth + f * turn[best], elevation + f * rise[best]))
+    if bounds.violations(q):
+        return _local_vp(start, actor, params, bounds, camera)
+    before, after = value(np.stack([start, q]))
+    height = bounds.anchor_m[2] + radius * math.sin(elevation + rise[best])
+    reason = f"heading {math.degrees(turn[best]):+.0f} deg around the actor, to {height:.1f} m, for what it lacks"
+    return PlanResult(
+        Planner.PPA_COMPLETE, PlanStatus.PLANNED, reason, q, look_at, value_before=float(before), value_after=float(after),
+        objective=params.objective.value, iterations=len(goals), active=bounds.active(q),
+    )  # fmt: skip
+
+
+def _on_sphere(centre_m: np.ndarray, radius_m: float, azimuth_rad: np.ndarray | float, elevation_rad: np.ndarray | float) -> np.ndarray:
+    """Points (K, 3), or (3,) for scalars, at these azimuths and elevations on the sphere."""
+    ce = np.cos(elevation_rad)
+    offset = np.stack([ce * np.cos(azimuth_rad), ce * np.sin(azimuth_rad), np.sin(elevation_rad) * np.ones_like(ce)], axis=-1)
+    return centre_m + radius_m * offset
+
+
 def enumeration_candidates(start: np.ndarray, params: PlanParams) -> np.ndarray:
     """The current position, then ``enum_directions`` points on each shell of radius T, T/2, ..."""
     directions = fibonacci_directions(params.enum_directions)
@@ -339,7 +416,8 @@ def _realizable_end_points(
     """Where every planner that needs no truth would go from here (each PPA objective), so the bound includes them."""
     ends = []
     for planner, spec in PLANNERS.items():
-        if ActorNeed.TRUTH in spec.needs or not spec.moves or (ActorNeed.OBSERVED in spec.needs and actor.observed is None):
+        given = {ActorNeed.OBSERVED: actor.observed, ActorNeed.COVERAGE: actor.lacking}
+        if ActorNeed.TRUTH in spec.needs or not spec.moves or any(given[need] is None for need in spec.needs):
             continue
         for objective in Objective if "objective" in spec.params else (params.objective,):
             result = spec.plan(start, actor, params.model_copy(update={"planner": planner, "objective": objective}), bounds, camera)
@@ -439,6 +517,7 @@ PLANNERS: dict[Planner, PlannerSpec] = {
         live=True,
         pixels=ActorPixels.DETECTION,
     ),
+    Planner.PPA_COMPLETE: PlannerSpec(_complete, frozenset({ActorNeed.COVERAGE}), params=(*_PPA, "coverage", "camera_preset"), live=True),
     Planner.ENUM_COVERAGE: PlannerSpec(_enumerate, frozenset({ActorNeed.TRUTH, ActorNeed.OBSERVED}), params=(*_ENUM, *_PPA)),
     Planner.ENUM_CD: PlannerSpec(
         _enumerate, frozenset({ActorNeed.TRUTH, ActorNeed.OBSERVED}), params=(*_ENUM, *_PPA, "cd_samples", "seed")

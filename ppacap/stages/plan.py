@@ -4,7 +4,8 @@ Messages are grouped into frames by log time (everything stamped alike belongs t
 a frame with a drone state gets a plan from the latest actor estimate at or before it: an
 ActorTrack, or with ``--actor truth`` the simulation's ActorTruth. ppa-mesh triangulates the
 frame's depth inside its mask, ppa-observed inside its detection box near the actor's depth (what a
-real flight has); the enumeration planners regenerate the true mesh from ActorTruth.
+real flight has); ppa-complete keeps a CoverageMemory from every frame's detection box and records it
+on /plan/coverage; the enumeration planners regenerate the true mesh from ActorTruth.
 """
 
 from __future__ import annotations
@@ -30,12 +31,14 @@ from ppacap.messages.foxglove import (
     SceneEntity,
     SceneUpdate,
     Time,
+    TriangleListPrimitive,
     Vector3,
 )
 from ppacap.messages.images import decode_depth, decode_depth_and_mask
-from ppacap.messages.ppacap import ActorTrack, ActorTruth, BoundingBox, Detection, DroneState, ViewPlan
+from ppacap.messages.ppacap import ActorTrack, ActorTruth, BoundingBox, CoverageState, Detection, DroneState, ViewPlan
 from ppacap.pipeline.frames import Frame, FrameProcessor, Framewise, camera_position, world_from_camera
 from ppacap.pipeline.stage import Envelope, Stage, StageWarning
+from ppacap.planning.coverage import CoverageMemory
 from ppacap.planning.models import DEPTH_PER_HEIGHT, WIDTH_PER_HEIGHT, ActorPose, Patches, observed_patches
 from ppacap.planning.planners import PLANNERS, ActorModel, ActorNeed, ActorPixels, PlanParams, PlanResult, TruthMesh, plan_view
 from ppacap.reconstruction.fusion import segment_box
@@ -84,8 +87,28 @@ def _box_px(box: BoundingBox) -> tuple[int, int, int, int]:
     return max(math.floor(box.x_min_px), 0), max(math.floor(box.y_min_px), 0), math.ceil(box.x_max_px), math.ceil(box.y_max_px)
 
 
-def _scene(result: PlanResult, pose: ActorPose, camera_m: np.ndarray, stamp_ns: int) -> SceneUpdate:
-    """The cuboid, the planned view (an arrow along the optical axis) and the move to it."""
+def _coverage_entity(memory: CoverageMemory, pose: ActorPose, time: Time) -> SceneEntity:
+    """The memory's side patches as quads around the actor, red where the capture still lacks them, green where it has them."""
+    layout, lack = memory.layout, memory.lack
+    patches = layout.in_world(pose)
+    tangent = np.cross([0.0, 0.0, 1.0], patches.normals[:-1])  # along the rim, counter-clockwise
+    half_width = 0.5 * patches.areas_m2[:-1] * layout.bands / pose.height_m  # half each patch's arc length
+    half_height = 0.5 * pose.height_m / layout.bands
+    corners = []
+    for centre, along, half in zip(patches.centres_m[:-1], tangent, half_width, strict=True):
+        up = np.array([0.0, 0.0, half_height])
+        corners += [centre - half * along - up, centre + half * along - up, centre + half * along + up, centre - half * along + up]
+    quads = np.arange(len(corners)).reshape(-1, 4)
+    indices = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], axis=1).ravel()
+    colors = [Color(r=float(v), g=float(1 - v), b=0.2, a=0.6) for v in np.repeat(lack[:-1], 4)]
+    triangles = TriangleListPrimitive(
+        points=[Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in corners], colors=colors, indices=indices.tolist()
+    )
+    return SceneEntity(timestamp=time, frame_id="world", id="actor-coverage", triangles=[triangles])
+
+
+def _scene(result: PlanResult, pose: ActorPose, camera_m: np.ndarray, stamp_ns: int, memory: CoverageMemory | None) -> SceneUpdate:
+    """The cuboid (or the coverage memory's patches), the planned view (an arrow along the optical axis) and the move to it."""
     time = Time.from_ns(stamp_ns)
     h = pose.height_m
     cuboid_pose = pose_from_transform(
@@ -111,12 +134,12 @@ def _scene(result: PlanResult, pose: ActorPose, camera_m: np.ndarray, stamp_ns: 
         thickness=0.03,
         color=Color(r=1.0, g=0.5, b=0.0, a=1.0),
     )
-    return SceneUpdate(
-        entities=[
-            SceneEntity(timestamp=time, frame_id="world", id="actor-cuboid", cubes=[cube]),
-            SceneEntity(timestamp=time, frame_id="world", id="planned-view", arrows=[arrow], lines=[move]),
-        ]
+    actor = (
+        SceneEntity(timestamp=time, frame_id="world", id="actor-cuboid", cubes=[cube])
+        if memory is None
+        else _coverage_entity(memory, pose, time)
     )
+    return SceneUpdate(entities=[actor, SceneEntity(timestamp=time, frame_id="world", id="planned-view", arrows=[arrow], lines=[move])])
 
 
 class PlanProcessor(FrameProcessor):
@@ -128,6 +151,11 @@ class PlanProcessor(FrameProcessor):
         self._frames_with_state = 0
         self._actor_messages = 0
         self.warnings: list[StageWarning] = []
+        self._coverage = (
+            CoverageMemory(params.coverage, height_m=params.actor_height_m, reference_m=params.safe_radius_m)
+            if ActorNeed.COVERAGE in PLANNERS[params.planner].needs
+            else None
+        )
 
     def finish_frames(self) -> list[Envelope]:
         """Refuse an input without one actor message: there was nothing to plan on."""
@@ -175,7 +203,8 @@ class PlanProcessor(FrameProcessor):
                 vertices, triangles = regenerate(self._truth)
                 self._truth_mesh = (self._truth.stamp_ns, TruthMesh(vertices, triangles))
             truth = self._truth_mesh[1]
-        return ActorModel(pose, observed=observed, truth=truth)
+        lacking = self._coverage.weighted_patches(pose) if self._coverage is not None else None
+        return ActorModel(pose, observed=observed, truth=truth, lacking=lacking)
 
     def _observed(self, frame: Frame, camera_pose: np.ndarray, pixels: ActorPixels) -> Patches | None:
         """The patches of the frame's depth view of the actor; None when the frame lacks an image they take."""
@@ -203,10 +232,12 @@ class PlanProcessor(FrameProcessor):
         camera_m = camera_position(frame)
         if frame.get(topics.DRONE_STATE, DroneState) is None or camera_m is None or self._actor_pose is None:
             return []
+        calibration = frame.get(topics.CALIBRATION, CameraCalibration)
+        if self._coverage is not None:
+            self._observe(self._coverage, frame, calibration)
         self._frames_with_state += 1
         if (self._frames_with_state - 1) % self.params.every_n:
             return []
-        calibration = frame.get(topics.CALIBRATION, CameraCalibration)
         camera = _spec_from_calibration(calibration) if calibration is not None else None
         pose, stamp = self._actor_pose, frame.stamp_ns
         result = plan_view(camera_m, self._actor_model(pose, world_from_camera(frame), frame), self.params, camera=camera)
@@ -223,7 +254,24 @@ class PlanProcessor(FrameProcessor):
             reason=result.reason,
             objective=result.objective,
         )
-        return [Envelope.of(topics.VIEW_PLAN, plan), Envelope.of(topics.PLAN_SCENE, _scene(result, pose, camera_m, stamp), stamp_ns=stamp)]
+        scene = _scene(result, pose, camera_m, stamp, self._coverage)
+        out = [Envelope.of(topics.VIEW_PLAN, plan), Envelope.of(topics.PLAN_SCENE, scene, stamp_ns=stamp)]
+        if self._coverage is not None:
+            out.append(Envelope.of(topics.PLAN_COVERAGE, self._coverage.message(stamp)))
+        return out
+
+    def _observe(self, memory: CoverageMemory, frame: Frame, calibration: CameraCalibration | None) -> None:
+        """Add the frame's view of the actor to the coverage memory: the detection's box, seen from the frame's camera."""
+        pose, camera_pose = self._actor_pose, world_from_camera(frame)
+        if pose is None or camera_pose is None or calibration is None:
+            return
+        detection = frame.get(topics.DETECTION, Detection)
+        box = (
+            None
+            if detection is None
+            else (detection.bbox.x_min_px, detection.bbox.y_min_px, detection.bbox.x_max_px, detection.bbox.y_max_px)
+        )
+        memory.observe(frame.stamp_ns, pose, camera_pose, intrinsics(calibration), box)
 
 
 def _plan_needs(params: PlanStageParams) -> tuple[str, ...]:
@@ -234,12 +282,14 @@ def _plan_needs(params: PlanStageParams) -> tuple[str, ...]:
         needed.append(topics.ACTOR_TRUTH)
     if ActorNeed.OBSERVED in spec.needs:
         needed += [topics.DEPTH, topics.CALIBRATION, topics.MASK if spec.pixels is ActorPixels.MASK else topics.DETECTION]
+    if ActorNeed.COVERAGE in spec.needs:
+        needed += [topics.CALIBRATION, topics.DETECTION]
     return tuple(needed)
 
 
 PLAN = Stage(
     name="plan",
-    version=2,
+    version=3,
     summary="Plan the next camera view of every frame by maximizing PPA (or with a baseline planner).",
     params_model=PlanStageParams,
     factory=Framewise(PlanProcessor),
@@ -254,6 +304,10 @@ PLAN = Stage(
         topics.CALIBRATION,
     ),
     required_topics=(topics.DRONE_STATE,),
-    output_topics={topics.VIEW_PLAN: ViewPlan.schema_name, topics.PLAN_SCENE: SceneUpdate.schema_name},
+    output_topics={
+        topics.VIEW_PLAN: ViewPlan.schema_name,
+        topics.PLAN_SCENE: SceneUpdate.schema_name,
+        topics.PLAN_COVERAGE: CoverageState.schema_name,
+    },
     needs=_plan_needs,
 )
