@@ -221,3 +221,36 @@ def test_the_offline_plan_stage_rebuilds_the_recorded_memory(complete_flight):
     replayed += processor.finish()
     recorded = [r.decode() for r in ArtifactReader(path).messages([topics.PLAN_COVERAGE, topics.VIEW_PLAN])]
     assert [e.message for e in replayed if e.topic in (topics.PLAN_COVERAGE, topics.VIEW_PLAN)] == recorded
+
+
+def test_eval_flight_draws_the_memory_and_the_drone_around_the_actor(complete_flight, tmp_path):
+    from test_cli import run
+
+    from ppacap.evaluation.plots import png_title
+    from ppacap.evaluation.scoring import coverage_history
+
+    _params, summary, path = complete_flight
+    history = coverage_history(path)
+    assert history is not None and history.lack.shape == (summary.frames, 16)
+    assert np.all(np.diff(history.lack, axis=0) <= 0) and np.all(np.abs(history.camera_azimuth_rad) <= math.pi)
+    result = run("eval", "flight", str(path), "--every-n", "20", "-o", str(tmp_path / "eval"))
+    assert result.returncode == 0, result.stderr
+    assert "flight_memory.png" in result.stdout and "ppa-complete's memory" in png_title(tmp_path / "eval" / "flight_memory.png")
+
+
+def test_a_memory_that_does_not_fit_its_layout_is_refused_by_name(tmp_path):
+    from ppacap.artifacts.container import RecordingWriter
+    from ppacap.errors import PpacapError
+    from ppacap.evaluation.scoring import coverage_history
+    from ppacap.messages.foxglove import Pose
+    from ppacap.messages.ppacap import ActorTrack, DroneState, TrackStatus
+
+    flight = tmp_path / "flight.mcap"
+    names = ["x_m", "y_m", "vx_mps", "vy_mps", "yaw_rad"]
+    with RecordingWriter(flight) as writer:
+        writer.write(topics.DRONE_STATE, DroneState(stamp_ns=1, pose=Pose()))
+        writer.write(topics.ACTOR_TRACK, ActorTrack(stamp_ns=1, state_names=names, state=[4.0, 0, 0, 0, 0], covariance=[0.0] * 25,
+                                                    status=TrackStatus.TRACKING))  # fmt: skip
+        writer.write(topics.PLAN_COVERAGE, CoverageState(stamp_ns=1, sectors=16, bands=3, observed_s=[0.0] * 5, lack=[1.0] * 5))
+    with pytest.raises(PpacapError, match="holds 5 lack values for 16 sectors x 3 bands"):
+        coverage_history(flight)

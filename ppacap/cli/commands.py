@@ -587,7 +587,8 @@ def eval_flight(**values: Any) -> None:
     if not scores:
         raise PpacapError(f"{flight}: no frame with depth, mask, calibration and camera pose to score")
     path = scoring.write_csv(out / "flight_scores.csv", [score.as_row() for score in scores])
-    figures = eval_flight_figures(scores, scoring.trajectories(flight), out, flight=flight, recon=values["recon"], body=body)
+    paths, memory = scoring.trajectories(flight), scoring.coverage_history(flight)
+    figures = eval_flight_figures(scores, paths, out, flight=flight, recon=values["recon"], body=body, memory=memory)
     _print_table(
         ("source", "count", "points", "coverage %", "CD mm", "forward mm", "backward mm"),
         [
@@ -618,7 +619,10 @@ eval_app.command("flight")(
         eval_flight,
         [
             *_FLIGHT_ARGUMENTS,
-            _eval_out("eval-flight", "Directory for flight_scores.csv, flight_coverage.png and flight_trajectory.png."),
+            _eval_out(
+                "eval-flight",
+                "Directory for flight_scores.csv, flight_coverage.png, flight_trajectory.png (and flight_body_distance.png, flight_memory.png).",
+            ),
             MKDIR,
             *params_signature(FlightEvalParams),
         ],

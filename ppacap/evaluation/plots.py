@@ -18,7 +18,7 @@ from ppacap.evaluation.statistics import bootstrap_mean_ci
 from ppacap.planning.ppa import Objective
 
 if TYPE_CHECKING:
-    from ppacap.evaluation.scoring import BodyScores, FlightPaths, ViewScore
+    from ppacap.evaluation.scoring import BodyScores, CoverageHistory, FlightPaths, ViewScore
 
 DPI = 120
 """Pixels per inch of every figure: a figure of W x H inches is W * DPI x H * DPI pixels."""
@@ -130,12 +130,47 @@ def trajectory_figure(paths: FlightPaths, path: Path, *, command: str) -> Path:
     return _save(figure, path, title=f"{command}\ntop-down paths over {duration_s:.1f} s, world frame")
 
 
+def memory_figure(history: CoverageHistory, path: Path, *, command: str) -> Path:
+    """ppa-complete's memory over the flight: each side of the actor's lack against time (red: never seen, green:
+    well seen), and the drone's direction around the actor over it, so one sees it go round to what it lacked."""
+    plt = _pyplot()
+    figure, axis = plt.subplots(figsize=(9.0, 5.0), layout="constrained")
+    seconds = (history.stamp_ns - history.stamp_ns[0]) / 1e9
+    step = 360.0 / len(history.azimuth_rad)
+    degrees = np.degrees(np.remainder(history.azimuth_rad + np.pi, 2 * np.pi) - np.pi)  # sector centres in [-180, 180)
+    order = np.argsort(degrees)
+    order = np.append(order, order[0])  # the first sector again one turn up, so the strip wraps over the +-180 seam
+    centres = np.append(degrees[order[:-1]], degrees[order[0]] + 360.0)
+    edges_t = np.concatenate([seconds, [seconds[-1] + (seconds[-1] - seconds[-2] if len(seconds) > 1 else 0.1)]])
+    edges_a = np.append(centres - step / 2, centres[-1] + step / 2)
+    mesh = axis.pcolormesh(edges_t, edges_a, history.lack[:, order].T, cmap="RdYlGn_r", vmin=0.0, vmax=1.0, shading="flat")
+    camera = np.degrees(history.camera_azimuth_rad)
+    jumps = np.flatnonzero(np.abs(np.diff(camera)) > 180.0) + 1  # no line across the +-180 seam
+    for part_t, part_a in zip(np.split(seconds, jumps), np.split(camera, jumps), strict=True):
+        axis.plot(part_t, part_a, color="black", linewidth=1.8)
+    axis.plot([], [], color="black", linewidth=1.8, label="the drone's direction from the actor")
+    axis.set_xlabel("time since the first plan [s]")
+    axis.set_ylabel("direction from the actor's heading [deg]")
+    axis.set_yticks([-180, -90, 0, 90, 180], ["-180 back", "-90 right", "0 front", "90 left", "180 back"])
+    axis.set_ylim(-180, 180)
+    figure.colorbar(mesh, ax=axis, label="lack: exp(-observed / saturation), mean over the bands")
+    figure.legend(loc="outside lower center", fontsize=9)
+    return _save(figure, path, title=f"{command}\nppa-complete's memory: what each side of the actor still lacked, and where the drone was")
+
+
 def eval_flight_figures(
-    scores: Sequence[ViewScore], paths: FlightPaths, out: Path, *, flight: Path, recon: Path | None = None, body: BodyScores | None = None
+    scores: Sequence[ViewScore],
+    paths: FlightPaths,
+    out: Path,
+    *,
+    flight: Path,
+    recon: Path | None = None,
+    body: BodyScores | None = None,
+    memory: CoverageHistory | None = None,
 ) -> list[Path]:
     """``ppacap eval flight``'s figures in ``out``, titled with the files' names: flight_coverage.png,
-    flight_trajectory.png and, for a whole-body model, flight_body_distance.png (its four sides
-    coloured by each vertex's mean distance to the true surface)."""
+    flight_trajectory.png, for a whole-body model flight_body_distance.png (its four sides
+    coloured by each vertex's mean distance to the true surface), and for a ppa-complete flight flight_memory.png."""
     command = f"ppacap eval flight {flight.name}" + ("" if recon is None else f" {recon.name}")
     figures = [
         coverage_over_time_figure(scores, out / "flight_coverage.png", command=command),
@@ -155,6 +190,8 @@ def eval_flight_figures(
                 title=f"{command}\nthe whole-body model, by its distance to the true actor over {instants} instants",
             )
         )
+    if memory is not None:
+        figures.append(memory_figure(memory, out / "flight_memory.png", command=command))
     return figures
 
 

@@ -27,7 +27,7 @@ from ppacap.messages import Message
 from ppacap.messages.foxglove import CameraCalibration, CompressedImage, PointCloud
 from ppacap.messages.images import decode_depth_and_mask
 from ppacap.messages.pointcloud import decode_cloud
-from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, Detection, DroneState
+from ppacap.messages.ppacap import ActorObservation, ActorTrack, ActorTruth, CoverageState, Detection, DroneState
 from ppacap.pipeline.checks import InputSpec
 from ppacap.pipeline.frames import FrameGrouper, world_from_camera
 from ppacap.pipeline.stage import Envelope, Params
@@ -153,6 +153,53 @@ class FlightPaths:
     """(M,) times of /actor/truth."""
     actor_xy_m: np.ndarray
     """(M, 2) the actor's ground position."""
+
+
+@dataclass(frozen=True)
+class CoverageHistory:
+    """ppa-complete's recorded memory over a flight (/plan/coverage), and where the camera was around the actor meanwhile."""
+
+    stamp_ns: np.ndarray
+    """(T,) times of the memory's states."""
+    azimuth_rad: np.ndarray
+    """(S,) each sector's direction from the actor's heading, counter-clockwise (sector 0 faces the heading)."""
+    lack: np.ndarray
+    """(T, S) each sector's lack, the mean over its bands (1: never seen)."""
+    camera_azimuth_rad: np.ndarray
+    """(T,) the drone's direction from the tracked actor, from its heading, in (-pi, pi]."""
+
+
+def coverage_history(flight: str | os.PathLike[str]) -> CoverageHistory | None:
+    """The memory of a flight ppa-complete flew (None for another planner's), with the drone's direction around the track."""
+    from ppacap.geometry.transforms import transform_from_pose
+
+    states: list[tuple[CoverageState, float]] = []
+    drone_xy = track = None
+    for raw in ArtifactReader(flight).messages([topics.DRONE_STATE, topics.ACTOR_TRACK, topics.PLAN_COVERAGE]):
+        if raw.topic == topics.DRONE_STATE:
+            drone_xy = transform_from_pose(raw.decode_as(DroneState).pose)[:2, 3]
+        elif raw.topic == topics.ACTOR_TRACK:
+            message = raw.decode_as(ActorTrack)
+            track = dict(zip(message.state_names, message.state, strict=True))
+        elif drone_xy is not None and track is not None and {"x_m", "y_m", "yaw_rad"} <= set(track):
+            state = raw.decode_as(CoverageState)
+            if len(state.lack) != state.sectors * state.bands + 1:
+                raise PpacapError(
+                    f"{flight}: {topics.PLAN_COVERAGE} at {state.stamp_ns} ns holds {len(state.lack)} lack values "
+                    f"for {state.sectors} sectors x {state.bands} bands and the top"
+                )
+            azimuth = math.atan2(drone_xy[1] - track["y_m"], drone_xy[0] - track["x_m"]) - track["yaw_rad"]
+            states.append((state, math.remainder(azimuth, 2 * math.pi)))
+    if not states:
+        return None
+    sectors, bands = states[0][0].sectors, states[0][0].bands
+    lack = np.array([np.asarray(state.lack[: sectors * bands]).reshape(sectors, bands).mean(axis=1) for state, _ in states])
+    return CoverageHistory(
+        stamp_ns=np.array([state.stamp_ns for state, _ in states], dtype=np.int64),
+        azimuth_rad=np.arange(sectors) * (2 * math.pi / sectors),
+        lack=lack,
+        camera_azimuth_rad=np.array([azimuth for _, azimuth in states]),
+    )
 
 
 def trajectories(flight: str | os.PathLike[str]) -> FlightPaths:
