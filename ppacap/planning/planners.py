@@ -47,7 +47,8 @@ class Planner(str, Enum):
     PPA_OBSERVED = "ppa-observed"
     """ppa-mesh as a real flight can fly it: the actor's pixels are the detector's box cut to the actor's depth, not the mask."""
     PPA_COMPLETE = "ppa-complete"
-    """Local_VP on patches of the actor, each weighted by what the flight has not yet observed of it (ppacap.planning.coverage)."""
+    """PPA on patches of the actor, each weighted by what the flight has not yet observed of it (ppacap.planning.coverage):
+    a goal over the safety sphere, then Local_VP near it."""
     ENUM_COVERAGE = "enum-coverage"
     """Upper bound on the other planners: the view in reach with the best coverage of the true mesh
     among shell candidates projected onto the feasible set and every other planner's end point, refined locally."""
