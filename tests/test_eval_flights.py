@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from test_cli import assert_clean_error, run
 
+from ppacap.bodyfit.wholebody import BodyOutput
 from ppacap.evaluation.flights import FlightsParams, FlightsPreset, markdown_table, paired_difference, study_cells, summary_rows
 from ppacap.evaluation.plots import png_title
 from ppacap.evaluation.statistics import bootstrap_mean_ci
@@ -63,6 +64,9 @@ def test_every_live_planner_joins_the_study_and_each_ppa_objective_is_its_own_pl
     assert len(full) == 4 * 3 * 3 and {c.duration_s for c in full} == {30.0} and {c.camera for c in full} == {"d435"}
     assert len({c.key for c in full}) == len(full), "every cell has its own cache entry"
     assert full[0].key != study_cells(FlightsParams(preset=FlightsPreset.FULL, planners=[FlyPlanner.GREEDY], duration_s=29.0))[0].key
+    assert {c.whole_body for c in full} == {"fused"}
+    lean = study_cells(FlightsParams(preset=FlightsPreset.FULL, planners=[FlyPlanner.GREEDY], whole_body=BodyOutput.NONE))
+    assert {c.whole_body for c in lean} == {"none"} and lean[0].key != full[0].key, "--whole-body overrides the preset, in the key too"
 
 
 def test_a_cell_flies_its_planner_objective_scenario_body_and_seed():
@@ -118,6 +122,22 @@ def test_the_table_has_a_row_per_planner_and_scenario_and_all_scenarios_together
     )
     table = markdown_table(summaries)
     assert len(table.splitlines()) == 2 + 9 and "| ppa | all | 4 | 11.50 | 30.00 | +1.00 [+1.00, +1.00] |" in table
+
+
+def test_planners_are_compared_with_the_papers_and_the_whole_body_model_gets_its_own_table():
+    rows = [
+        {**_row(label, seed, 60.0 + 10 * (label == "ppa-complete/front-cos") + seed, 30.0),
+         "body_coverage_pct": 30.0 + 5 * (label == "ppa-complete/front-cos"), "body_cd_mm": 20.0}
+        for seed in (0, 1) for label in ("ppa-cuboid/front-cos", "ppa-complete/front-cos")
+    ]  # fmt: skip
+    summaries = summary_rows(rows, seed=0)
+    complete = next(s for s in summaries if s["label"] == "ppa-complete/front-cos")
+    assert math.isclose(complete["cumulative_coverage_pct_vs_ppa-cuboid/front-cos"], 10.0)
+    assert math.isclose(complete["body_coverage_pct_vs_ppa-cuboid/front-cos"], 5.0)
+    first, second = markdown_table(summaries).split("\n\n")
+    assert "vs ppa-cuboid/front-cos" in first and "vs greedy" not in first, "only the baselines the study flew get columns"
+    assert "body coverage [%]" in second and "| ppa-complete/front-cos | line | 2 | 35.00 | 20.00 | +5.00 [+5.00, +5.00] |" in second
+    assert "body coverage" not in markdown_table(summary_rows([_row("greedy", 0, 1.0, 2.0)], seed=0)), "no model: no second table"
 
 
 @pytest.mark.parametrize(
