@@ -280,15 +280,15 @@ def flights_box_figure(rows: list[dict], metric: str, label: str, path: Path, *,
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
     planners = list(dict.fromkeys(r["label"] for r in rows))
     figure, axes = plt.subplots(
-        1, len(scenarios), figsize=(max(6.5, 1.2 + 0.5 * len(planners) * len(scenarios)), 5.5), sharey=True, squeeze=False,
+        1, len(scenarios), figsize=(max(6.5, 1.2 + max(1.9, 0.5 * len(planners)) * len(scenarios)), 5.5), sharey=True, squeeze=False,
         layout="constrained",
     )  # fmt: skip
     for axis, scenario in zip(axes[0], scenarios, strict=True):
         values = [[r[metric] for r in rows if r["scenario"] == scenario and r["label"] == p and math.isfinite(r[metric])] for p in planners]
         axis.boxplot(values, showmeans=True)
         axis.set_xticks(range(1, len(planners) + 1), planners, rotation=60, ha="right", fontsize=8)
-        axis.set_title(f"scenario {scenario}", fontsize=10)
+        axis.set_title(scenario, fontsize=10)
         axis.grid(axis="y", alpha=0.3)
     axes[0][0].set_ylabel(label)
-    figure.supxlabel("planner; box: quartiles, line: median, triangle: mean, whiskers: 1.5 x IQR", fontsize=9)
+    figure.supxlabel("planner, a panel per scenario; box: quartiles, line: median, triangle: mean, whiskers: 1.5 x IQR", fontsize=9)
     return _save(figure, path, title=f"{command}\n{label}, {len(rows)} flights")
