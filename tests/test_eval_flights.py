@@ -11,7 +11,15 @@ import pytest
 from test_cli import assert_clean_error, run
 
 from ppacap.bodyfit.wholebody import BodyOutput
-from ppacap.evaluation.flights import FlightsParams, FlightsPreset, markdown_table, paired_difference, study_cells, summary_rows
+from ppacap.evaluation.flights import (
+    BODY_FIELDS,
+    FlightsParams,
+    FlightsPreset,
+    markdown_table,
+    paired_difference,
+    study_cells,
+    summary_rows,
+)
 from ppacap.evaluation.plots import png_title
 from ppacap.evaluation.statistics import bootstrap_mean_ci
 from ppacap.geometry.camera import CameraPreset
@@ -177,3 +185,31 @@ def test_a_full_study_cell_builds_and_scores_the_whole_body_model(tmp_path, body
     cell = dataclasses.replace(cells[0], camera=CameraPreset.D435_424.value)
     row = flight_cell(cell)
     assert 0.0 < row["body_coverage_pct"] <= 100.0 and 0.0 < row["body_cd_mm"] < 200.0 and 0.0 < row["body_fit_cd_mm"] < 200.0, row
+    lean = flight_cell(dataclasses.replace(cell, whole_body=BodyOutput.NONE.value))
+    flight_fields = set(row) - set(BODY_FIELDS) - {"whole_body"}
+    assert all(math.isnan(lean[f]) for f in BODY_FIELDS), lean
+    assert {f: lean[f] for f in flight_fields} == {f: row[f] for f in flight_fields}, (
+        "the cache's reuse of this cell without the model relies on it"
+    )
+
+
+def test_a_cell_without_the_whole_body_model_reuses_the_cached_cell_with_it(tmp_path):
+    """Cells cached with the whole-body model serve the same study without it; the other way round they do not."""
+    from ppacap.evaluation import flights
+
+    lean = FlightsParams(planners=[FlyPlanner.GREEDY], scenarios=[Scenario.LINE], bodies=["average"], seeds=[3], whole_body=BodyOutput.NONE,
+                         cache_dir=tmp_path)  # fmt: skip
+    fused = lean.model_copy(update={"whole_body": BodyOutput.FUSED})
+    [fused_cell] = study_cells(fused)
+    row = {**dataclasses.asdict(fused_cell), "cumulative_coverage_pct": 71.5, **dict.fromkeys(BODY_FIELDS, 30.0)}
+    flights._store(tmp_path, fused_cell, row, 12.0)
+
+    study = flights.run_study(lean)
+    [reused] = study.rows
+    assert study.reused == 1 and study.computed_s == 0.0
+    assert reused["whole_body"] == "none" and reused["cumulative_coverage_pct"] == 71.5
+    assert all(math.isnan(reused[f]) for f in BODY_FIELDS), reused
+    assert flights._cached(tmp_path, study_cells(lean)[0]) is not None
+    lean_cell = dataclasses.replace(study_cells(lean)[0], seed=4)
+    flights._store(tmp_path, lean_cell, {**dataclasses.asdict(lean_cell), **dict.fromkeys(BODY_FIELDS, math.nan)}, 9.0)
+    assert flights._cached(tmp_path, dataclasses.replace(lean_cell, whole_body=BodyOutput.FUSED.value)) is None

@@ -17,7 +17,7 @@ import os
 import tempfile
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from enum import Enum
 from pathlib import Path
 
@@ -218,8 +218,26 @@ def _cache_path(cache_dir: Path, cell: FlightCell) -> Path:
     return cache_dir / "flights" / f"{cell.key}.json"
 
 
+BODY_FIELDS = ("body_coverage_pct", "body_cd_mm", "body_fit_cd_mm")
+"""The row's fields that only a cell with the whole-body model fills."""
+
+
 def _cached(cache_dir: Path, cell: FlightCell) -> dict | None:
-    """The cached entry of a cell, or None when there is none (or an unreadable one, computed again)."""
+    """The cached entry of a cell, or None when there is none (or an unreadable one, computed again).
+
+    A cell without the whole-body model reuses the same cell with it, less its body fields: the flight,
+    its frames and its windows do not depend on whether the model is built.
+    """
+    entry = _read_entry(cache_dir, cell)
+    if entry is None and cell.whole_body == BodyOutput.NONE.value:
+        fused = _read_entry(cache_dir, replace(cell, whole_body=BodyOutput.FUSED.value))
+        if fused is not None:
+            entry = {**fused, "row": {**fused["row"], "whole_body": cell.whole_body, **dict.fromkeys(BODY_FIELDS, math.nan)}}
+    return entry
+
+
+def _read_entry(cache_dir: Path, cell: FlightCell) -> dict | None:
+    """The entry stored under the cell's own key, if it is readable and of this study version."""
     try:
         entry = json.loads(_cache_path(cache_dir, cell).read_text())
     except (OSError, ValueError):
