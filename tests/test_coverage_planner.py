@@ -173,6 +173,35 @@ def test_without_completeness_it_is_local_vp_on_its_patches():
     np.testing.assert_array_equal(result.position_m, step.position_m)
 
 
+def _elevation_deg(q: np.ndarray) -> float:
+    e = q - POSE.ground_m
+    return math.degrees(math.atan2(e[2], math.hypot(e[0], e[1])))
+
+
+def test_with_only_the_top_lacking_it_never_climbs_over_the_actor():
+    """A standing actor seen all round: the exact-gradient step alone climbs over it (where a
+    person is too small to detect); ppa-complete stops at MAX_ELEVATION_RAD within every limit."""
+    params = _params()
+    memory = CoverageMemory(params.coverage, height_m=1.7, reference_m=4.0)
+    memory.observed_s[:-1] = 20.0  # every side, long and well; the top never
+    model = ActorModel(POSE, lacking=memory.weighted_patches(POSE))
+    q = _camera(POSE, 2.0, range_m=3.6, height_m=2.0)[:3, 3]
+    free = q.copy()
+    for _ in range(20):
+        result = plan_view(q, model, params)
+        assert result.status is PlanStatus.PLANNED, result.reason
+        assert np.linalg.norm(result.position_m - q) <= 1.0 + 1e-9 and result.position_m[2] >= 1.0 - 1e-9
+        assert np.linalg.norm(result.position_m - POSE.ground_m) >= 4.0 * (1 - 1e-6)
+        q = result.position_m
+        free = local_vp_step(
+            free, model.lacking, look_at_m=POSE.look_at_m, anchor_m=POSE.ground_m, safe_radius_m=4.0, min_altitude_m=1.0,
+            max_step_m=1.0, min_sub_step_m=params.sub_step_m, objective=params.objective, focal_px=SPEC.focal_px,
+        ).position_m  # fmt: skip
+        assert _elevation_deg(q) <= 45.0 + 1e-6
+    assert _elevation_deg(free) > 60.0, "the uncapped step climbs over the actor"
+    assert _elevation_deg(q) > 40.0, "it rises to the cap for the top"
+
+
 def test_a_missing_memory_holds_with_a_reason():
     params = _params()
     start = np.array([6.0, 0.0, 2.0])

@@ -138,6 +138,28 @@ def test_tracker_gates_outliers_coasts_and_is_lost_then_restarts():
     assert restarted.status is TrackStatus.TRACKING and restarted.state[:2] == [10.0, 10.0]
 
 
+def test_the_track_keeps_an_actor_that_stops_turns_and_walks_off():
+    """The simulator's stop-and-turn walker stops dead and walks off at 1 m/s at right angles. The
+    gate must not shut it out: with the acceleration noise of 0.7 m/s^2 it rejected 15 of these
+    observations and lagged by 0.35 m (in a flight, 14 rejections in a row and 0.84 m)."""
+    from ppacap.sim.path import ActorPath, Scenario
+
+    rejected, errors = 0, []
+    for seed in range(3):
+        path = ActorPath.build(Scenario.STOP_AND_TURN, duration_s=30.0, seed=seed)
+        rng = np.random.default_rng(seed)
+        tracker = Tracker(TrackParams())
+        for i in range(450):
+            stamp_ns = i * 66_666_667
+            truth = path.state(stamp_ns / 1e9).xy_m
+            x, y = truth + rng.normal(0.0, 0.1, 2)
+            track = tracker.step(stamp_ns, _observation(stamp_ns, float(x), float(y)))
+            rejected += track.missed_updates > 0
+            errors.append(math.hypot(track.state[0] - truth[0], track.state[1] - truth[1]))
+    assert rejected <= 5, f"{rejected} of 1350 true observations rejected"
+    assert max(errors) < 0.3
+
+
 def test_shipped_heading_model_loads_and_a_wrong_file_is_refused(tmp_path):
     model = HeadingModel.load()
     assert model.report["held_out_mean_abs_error_deg"] < 10

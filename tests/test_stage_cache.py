@@ -158,8 +158,8 @@ STAGE_KEYS = {
     "detect": "4db6fe2b82cfe8563b426a70816fbd1c2fcb1a06944401bcbdfe1de758a40dc5",  # pose_detection_score, pose_presence (the pose backend, issue 16)
     "localize": "c8fa476d5ec3a5d9587a58ca8961a9d711b425aa5d55fc6d047e6fe8466e42e5",
     "heading": "f0077ea487d03f8ee3043f8a7fe128e28dcb27fa42088c690a28dfa4734d5267",  # version 2: flags mean "inside the image" (issue 16)
-    "track": "39d5199b635a0a72311930f43dfe3cea18f5cb3f596e9fb7c5436ceabe913258",
-    "plan": "b04dfb2ef71b5e3791ae549f632783c0aa8f34a750137c80a0dd017f71bc2bbf",  # version 3: ppa-complete's coverage memory (issue 20)
+    "track": "56b3a9c6ecf3abb15eec15fe155efcd3bc9002549e0f6a00597acc7cdaa792e7",  # accel_sigma_mps2 1.5: the gate let a turning actor go (issue 20)
+    "plan": "b7e2d67bd5dfa76c11bdddeefa3f341efbe4fc0360c06fe51fad443200f97062",  # version 4: ppa-complete's elevation cap (issue 20)
     "reconstruct": "d075baf33c6b00536da7533823cb8fafa69102a7572531284d9d6cfec7f8156b",  # version 5: the whole-body model (issue 14)
 }
 """Every stage's key with its default parameters: a refactoring that changes one (a renamed or

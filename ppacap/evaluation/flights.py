@@ -42,7 +42,7 @@ from ppacap.progress import ProgressCallback, report_progress
 from ppacap.sim.body import NAMED_SHAPES
 from ppacap.sim.path import Scenario
 
-STUDY_VERSION = 5
+STUDY_VERSION = 6
 """Part of every cell's cache key: bump it when what a cell computes changes, so old results are not reused."""
 
 

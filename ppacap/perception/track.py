@@ -29,7 +29,7 @@ _H_YAW = np.array([[0, 0, 1.0, 0, 0, 0]])
 class TrackParams(Params):
     """The tracker's motion model, gating and track management."""
 
-    accel_sigma_mps2: float = Field(0.7, gt=0.0, description="White acceleration noise of the position (walking starts, stops, turns)")
+    accel_sigma_mps2: float = Field(1.5, gt=0.0, description="White acceleration noise of the position (walking starts, stops, turns)")
     yaw_accel_sigma_radps2: float = Field(2.0, gt=0.0, description="White angular acceleration noise of the yaw")
     gate_probability: float = Field(0.999, gt=0.5, lt=1.0, description="Chi-square probability inside the Mahalanobis gate")
     lost_after: int = Field(15, ge=1, description="Frames without an accepted update before the track is LOST")

@@ -14,7 +14,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from functools import cached_property
 
@@ -341,6 +341,10 @@ GOAL_ELEVATIONS_RAD = (math.radians(15.0), math.radians(30.0), math.radians(45.0
 """ppa-complete: the goals' elevations on the safety sphere, besides the camera's own height."""
 TRAVEL_SCALE_M = 10.0
 """ppa-complete: a goal this far away over the sphere must be worth twice the objective of one here."""
+MAX_ELEVATION_RAD = GOAL_ELEVATIONS_RAD[-1]
+"""ppa-complete: the highest the camera climbs, as seen from the actor's ground point. Once every
+side is seen only the top lacks, and the exact-gradient step would take the camera over the actor,
+where a person shrinks to a head and shoulders too small to detect."""
 
 
 def _complete(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: _Bounds, camera: CameraSpec) -> PlanResult:
@@ -353,7 +357,7 @@ def _complete(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: 
     its optimum lies there), discounted by the way to it. The camera heads for the point 0.9 T of arc
     along the way on the sphere (the move clamped to T: off the sphere it first closes in, as the
     actor walks away); within T of the goal, or where that move is not feasible, the exact-gradient
-    step takes over.
+    step takes over, kept below MAX_ELEVATION_RAD.
     """
     patches = actor.lacking
     look_at = actor.pose.look_at_m
@@ -363,8 +367,9 @@ def _complete(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: 
         return _hold(Planner.PPA_COMPLETE, start, look_at, "non-finite coverage patches")
     e = start - bounds.anchor_m
     range_m, radius = float(np.linalg.norm(e)), bounds.radius_m
+    value = functools.partial(ppa_values, patches=patches, look_at_m=look_at, objective=params.objective, focal_px=camera.focal_px)
     if np.hypot(e[0], e[1]) < 1e-6:  # straight above the actor: every direction is the same way around
-        return _local_vp(start, actor, params, bounds, camera)
+        return _below_elevation_cap(_local_vp(start, actor, params, bounds, camera), bounds, value)
     azimuth, elevation = math.atan2(e[1], e[0]), math.asin(e[2] / range_m)
     own = math.asin(e[2] / radius) if abs(e[2]) < radius else elevation  # the camera's height, on the sphere
     floor = math.asin(float(np.clip((bounds.min_z_m - bounds.anchor_m[2]) / radius, -1.0, 1.0)))
@@ -375,15 +380,14 @@ def _complete(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: 
     goals = _on_sphere(bounds.anchor_m, radius, azimuth + turn, elevation + rise)
     arc = radius * np.hypot(np.cos(np.minimum(elevation, elevation + rise)) * turn, rise)  # a bound: the way's widest circle
     travel = arc + abs(range_m - radius)
-    value = functools.partial(ppa_values, patches=patches, look_at_m=look_at, objective=params.objective, focal_px=camera.focal_px)
     best = int(np.argmax(value(goals) / (1.0 + travel / TRAVEL_SCALE_M)))
     if np.linalg.norm(goals[best] - start) <= bounds.max_step_m:
-        return _local_vp(start, actor, params, bounds, camera)
+        return _below_elevation_cap(_local_vp(start, actor, params, bounds, camera), bounds, value)
     way = 0.9 * bounds.max_step_m
     f = 1.0 if arc[best] <= way else way / arc[best]  # no arc (straight in to the sphere): all the way, clamped to T
     q = bounds.clamp(_on_sphere(bounds.anchor_m, radius, azimuth + f * turn[best], elevation + f * rise[best]))
     if bounds.violations(q):
-        return _local_vp(start, actor, params, bounds, camera)
+        return _below_elevation_cap(_local_vp(start, actor, params, bounds, camera), bounds, value)
     before, after = value(np.stack([start, q]))
     height = bounds.anchor_m[2] + radius * math.sin(elevation + rise[best])
     reason = f"heading {math.degrees(turn[best]):+.0f} deg around the actor, to {height:.1f} m, for what it lacks"
@@ -391,6 +395,30 @@ def _complete(start: np.ndarray, actor: ActorModel, params: PlanParams, bounds: 
         Planner.PPA_COMPLETE, PlanStatus.PLANNED, reason, q, look_at, value_before=float(before), value_after=float(after),
         objective=params.objective.value, iterations=len(goals), active=bounds.active(q),
     )  # fmt: skip
+
+
+def _elevation_rad(q: np.ndarray, anchor_m: np.ndarray) -> float:
+    e = q - anchor_m
+    return math.atan2(e[2], math.hypot(e[0], e[1]))
+
+
+def _below_elevation_cap(result: PlanResult, bounds: _Bounds, value: Callable[[np.ndarray], np.ndarray]) -> PlanResult:
+    """A ppa-complete step that climbed above MAX_ELEVATION_RAD brought down to it: the planned
+    point at its range and azimuth on the cap's cone, pulled back into the step ball and out of
+    the sphere; where that still breaks a limit or climbs above both the cap and the camera, the camera stays."""
+    q = result.position_m
+    if result.status is not PlanStatus.PLANNED or _elevation_rad(q, bounds.anchor_m) <= MAX_ELEVATION_RAD + 1e-9:
+        return result
+    e = q - bounds.anchor_m
+    horizontal = math.hypot(e[0], e[1])
+    toward = bounds.start_m - bounds.anchor_m if horizontal < 1e-9 else e
+    azimuth = math.atan2(toward[1], toward[0])
+    capped = bounds.clamp(_on_sphere(bounds.anchor_m, float(np.linalg.norm(e)), azimuth, MAX_ELEVATION_RAD))
+    ceiling = max(MAX_ELEVATION_RAD, _elevation_rad(bounds.start_m, bounds.anchor_m)) + 1e-9
+    fits = _elevation_rad(capped, bounds.anchor_m) <= ceiling and not bounds.violations(capped)
+    q = capped if fits else bounds.start_m.copy()
+    reason = f"{result.reason}; kept below {math.degrees(MAX_ELEVATION_RAD):.0f} deg elevation"
+    return replace(result, reason=reason, position_m=q, value_after=float(value(q[None])[0]), active=bounds.active(q))
 
 
 def _on_sphere(centre_m: np.ndarray, radius_m: float, azimuth_rad: np.ndarray | float, elevation_rad: np.ndarray | float) -> np.ndarray:

@@ -263,6 +263,7 @@ class BodyModel:
         self._torch = torch
         self._bone_index = [model.bone_labels.index(name) for name in DRIVEN_BONES]
         self._phenotypes = {name: torch.tensor([getattr(self.shape, name)], dtype=model.dtype) for name in PHENOTYPES}
+        self._rest_batches: dict[int, dict] = {}
         self.triangles = model.get_triangular_faces().numpy().astype(np.int64)
         self._keypoints = _anny().KeypointsRegressor.coco(model, labels=list(COCO_KEYPOINTS))
         rest = model(phenotype_kwargs=self._phenotypes)
@@ -346,9 +347,20 @@ class BodyModel:
 
         transforms = torch.eye(4, dtype=model.dtype).repeat(batch, model.bone_count, 1, 1)
         transforms[:, self._bone_index, :3, :3] = roma.rotvec_to_rotmat(torch.from_numpy(rotvecs))
-        phenotypes = {k: v.expand(batch) for k, v in self._phenotypes.items()}
-        output = model(pose_parameters=transforms, phenotype_kwargs=phenotypes)
-        return output["vertices"].numpy(), self._keypoints(output).numpy()
+        rest = self._rest_batch(batch)
+        bone_transforms, bone_poses = model.get_bone_transforms(transforms, rest["rest_bone_poses"])
+        vertices = model.get_skinned_vertices(bone_transforms=bone_transforms, rest_vertices=rest["rest_vertices"])
+        output = {**rest, "vertices": vertices, "bone_poses": bone_poses}
+        return vertices.numpy(), self._keypoints(output).numpy()
+
+    def _rest_batch(self, batch: int) -> dict:
+        """anny's rest model (vertices, bone heads and poses) of this shape for a batch: what every
+        forward pass recomputes from the fixed shape, half of its cost, kept to pose the same bits faster."""
+        if batch not in self._rest_batches:
+            phenotypes = {k: v.expand(batch) for k, v in self._phenotypes.items()}
+            rest = self._model(phenotype_kwargs=phenotypes)
+            self._rest_batches[batch] = {key: rest[key] for key in ("rest_vertices", "rest_bone_heads", "rest_bone_poses")}
+        return self._rest_batches[batch]
 
     def pose(self, rotvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Actor-frame vertices (B, V, 3) and COCO keypoints (B, 17, 3) for rotation vectors (B, J, 3).

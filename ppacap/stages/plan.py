@@ -289,7 +289,7 @@ def _plan_needs(params: PlanStageParams) -> tuple[str, ...]:
 
 PLAN = Stage(
     name="plan",
-    version=3,
+    version=4,
     summary="Plan the next camera view of every frame by maximizing PPA (or with a baseline planner).",
     params_model=PlanStageParams,
     factory=Framewise(PlanProcessor),
