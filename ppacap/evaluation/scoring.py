@@ -7,6 +7,7 @@ points sampled on the true surface, at the instant the points show the actor.
 
 from __future__ import annotations
 
+import bisect
 import math
 import os
 from collections.abc import Sequence
@@ -81,10 +82,34 @@ class TruthScorer:
 
     def __init__(self, truths: dict[int, ActorTruth], *, samples: int = 20000, seed: int = 0) -> None:
         self._truths = truths
+        self._stamps = sorted(truths)
         self._samples = samples
         self._seed = seed
+        self._posed: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.seen: np.ndarray | None = None
         """(F,) bool: the true triangles that any scored frame covered (cumulative coverage; windows not counted)."""
+
+    def true_mesh(self, stamp_ns: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+        """World-frame vertices (V, 3) and triangles (F, 3) of the true actor at ``stamp_ns``.
+
+        Scoring asks for instants in time order, and posing eight costs about as much as posing
+        one (``BodyModel.pose``, with the same bits), so a miss poses this instant and the next
+        recorded ones together, POSE_BATCH in all, and keeps them until the next miss."""
+        from ppacap.sim.body import POSE_BATCH
+
+        if stamp_ns not in self._truths:
+            raise PpacapError(f"no {topics.ACTOR_TRUTH} at {stamp_ns} ns to score the {what} against")
+        if stamp_ns not in self._posed:
+            start = bisect.bisect_left(self._stamps, stamp_ns)
+            self.pose_together(self._stamps[start : start + POSE_BATCH])
+        return self._posed[stamp_ns]
+
+    def pose_together(self, stamps: Sequence[int]) -> None:
+        """Pose the true actor at these recorded instants in one go, for the ``true_mesh`` calls that follow."""
+        from ppacap.sim.actor import regenerate_many
+
+        frames = regenerate_many([self._truths[s] for s in stamps])
+        self._posed = {s: (frame.vertices_m, frame.triangles) for s, frame in zip(stamps, frames, strict=True)}
 
     @classmethod
     def from_flight(cls, flight: str | os.PathLike[str], **kwargs) -> TruthScorer:
@@ -94,12 +119,7 @@ class TruthScorer:
         return cls(truths, **kwargs)
 
     def score(self, source: str, stamp_ns: int, points_m: np.ndarray) -> ViewScore:
-        from ppacap.sim.actor import regenerate
-
-        truth = self._truths.get(stamp_ns)
-        if truth is None:
-            raise PpacapError(f"no {topics.ACTOR_TRUTH} at {stamp_ns} ns to score the {source} against")
-        vertices, triangles = regenerate(truth)
+        vertices, triangles = self.true_mesh(stamp_ns, source)
         covered = PrismIndex(vertices, triangles).counts(points_m) > 0
         if source == "frame":
             self.seen = covered if self.seen is None else self.seen | covered
@@ -113,12 +133,7 @@ class TruthScorer:
         coverage of the true triangles by dense samples of the model (``mesh_samples``), and the
         Chamfer distance between the two surfaces (``mesh_chamfer_parts_mm``); a region (triangle
         mask) scores only those triangles of both the model and the truth."""
-        from ppacap.sim.actor import regenerate
-
-        truth = self._truths.get(stamp_ns)
-        if truth is None:
-            raise PpacapError(f"no {topics.ACTOR_TRUTH} at {stamp_ns} ns to score the whole-body model against")
-        true_vertices, true_triangles = regenerate(truth)
+        true_vertices, true_triangles = self.true_mesh(stamp_ns, "whole-body model")
         if true_triangles.shape != triangles.shape:
             raise PpacapError(
                 f"the whole-body model has {len(triangles)} triangles, the true mesh {len(true_triangles)}: not the same body model"
@@ -310,8 +325,6 @@ class BodyScores:
 def score_whole_body(whole: WholeBody, scorer: TruthScorer, *, instants: int, on_progress: ProgressCallback | None = None) -> BodyScores:
     """Scores of a whole-body model (``read_whole_body``) posed at ``instants`` of its frames spread
     over the flight; progress counts the instants."""
-    from ppacap.sim.actor import regenerate
-
     poses = [p for p in whole.fit.poses if p.stamp_ns in scorer._truths]
     if not poses:
         raise PpacapError(f"no pose of the whole-body model is at a time of the flight's {topics.ACTOR_TRUTH}")
@@ -321,10 +334,11 @@ def score_whole_body(whole: WholeBody, scorer: TruthScorer, *, instants: int, on
     seen = (model.weights[triangles] > 0).all(axis=1)
     scores: list[ViewScore] = []
     distance = np.zeros(len(model.offsets_m))
+    scorer.pose_together([pose.stamp_ns for pose in poses])
     for done, (pose, fused, bare) in enumerate(zip(poses, model.posed_vertices(poses), plain.posed_vertices(poses), strict=True), start=1):
         models = {"body-fit": (bare, None), "body": (fused, None)} | ({"body-seen": (fused, seen)} if seen.any() else {})
         scores += scorer.score_meshes(pose.stamp_ns, models, triangles)
-        distance += surface_distances_m(fused, *regenerate(scorer._truths[pose.stamp_ns]))
+        distance += surface_distances_m(fused, *scorer.true_mesh(pose.stamp_ns, "whole-body model"))
         report_progress(on_progress, done, len(poses), "instants")
     return BodyScores(scores, 1000.0 * distance / len(poses), model.rest_vertices(), triangles)
 
