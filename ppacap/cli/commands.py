@@ -783,7 +783,7 @@ def eval_flights(**values: Any) -> None:
     their parameters, so a rerun flies only new ones. Writes flights.csv (one row per flight),
     flights_summary.csv and flights.md (paired differences to greedy, follow and the paper's
     ppa-cuboid/front-cos where flown, bootstrap 95 % intervals; the whole-body model's in a second
-    table) and a box plot PNG per metric.
+    table) and a box plot PNG per metric that has values.
     """
     from ppacap.evaluation.flights import METRICS, markdown_table, run_study, summary_rows
     from ppacap.evaluation.plots import flights_box_figure
@@ -800,7 +800,9 @@ def eval_flights(**values: Any) -> None:
     write_csv(out / "flights_summary.csv", summaries)
     command = f"ppacap eval flights --preset {params.preset.value}"
     figures = [
-        flights_box_figure(study.rows, metric, label, out / f"flights_{metric}.png", command=command) for metric, label in METRICS.items()
+        flights_box_figure(study.rows, metric, label, out / f"flights_{metric}.png", command=command)
+        for metric, label in METRICS.items()
+        if any(math.isfinite(row[metric]) for row in study.rows)  # no empty plots of a model the cells did not build
     ]
     table = markdown_table(summaries)
     computed = len(study.rows) - study.reused
