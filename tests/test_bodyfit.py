@@ -127,6 +127,20 @@ def test_fit_recovers_a_body_anny_generated(body):
     assert all(p.fitted for p in fit.poses)
 
 
+def test_further_pose_rounds_bring_the_poses_closer(body):
+    """Each further pose round restarts from the last one's poses on its smoothed path: a short
+    first round is left far from the truth, and the rounds after it close much of the gap."""
+    from ppacap.bodyfit.fit import BodyFitParams, fit_body
+
+    frames, truth = synthetic_frames(BodyShape())
+    short = {**FAST, "shape_iterations": 0, "pose_iterations": 10}
+    once = fit_body(frames, BodyFitParams(**short, pose_rounds=0))
+    rounds = fit_body(frames, BodyFitParams(**short, pose_rounds=3))
+    assert once.shape == rounds.shape, "the rounds refit the poses, not the shape"
+    once_mm, rounds_mm = _vertex_error_mm(once, frames, truth), _vertex_error_mm(rounds, frames, truth)
+    assert rounds_mm < 0.8 * once_mm, (rounds_mm, once_mm)
+
+
 def test_fit_is_deterministic_and_interpolates_the_frames_between(body):
     from ppacap.bodyfit.fit import BodyFitParams, fit_body
 

@@ -214,3 +214,19 @@ def test_a_cell_without_the_whole_body_model_reuses_the_cached_cell_with_it(tmp_
     lean_cell = dataclasses.replace(study_cells(lean)[0], seed=4)
     flights._store(tmp_path, lean_cell, {**dataclasses.asdict(lean_cell), **dict.fromkeys(BODY_FIELDS, math.nan)}, 9.0)
     assert flights._cached(tmp_path, dataclasses.replace(lean_cell, whole_body=BodyOutput.FUSED.value)) is None
+
+
+def test_a_body_model_change_flies_again_only_the_cells_that_build_the_model(tmp_path, monkeypatch):
+    """BODY_VERSION is in the key of the cells with the whole-body model only: bumping it keeps a study without the model."""
+    from ppacap.evaluation import flights
+
+    lean = flights.FlightCell("greedy", "", "line", "average", 0, 30.0, "d435", "none")
+    assert lean.key == "f6b02fd0e479020e59225557fd76a0a1", "a lean cell's key changed: every cached study cell would be flown again"
+    fused = dataclasses.replace(lean, whole_body=BodyOutput.FUSED.value)
+    for cell in (lean, fused):
+        flights._store(tmp_path, cell, {**dataclasses.asdict(cell), **dict.fromkeys(BODY_FIELDS, 1.0)}, 5.0)
+    before = fused.key
+    monkeypatch.setattr(flights, "BODY_VERSION", flights.BODY_VERSION + 1)
+    assert fused.key != before and lean.key == "f6b02fd0e479020e59225557fd76a0a1"
+    assert flights._cached(tmp_path, fused) is None, "a cell with the model is flown again after the model changed"
+    assert flights._cached(tmp_path, lean) is not None

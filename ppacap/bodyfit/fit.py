@@ -15,8 +15,10 @@ scale ``robust_scale_m``) residuals, all in metres:
 
 First the shape and the poses of a few frames spread over the flight are fitted together
 (``shape_iterations``); then, with the shape fixed, the poses of every fitted frame
-(``pose_iterations``, Adam). Every frame starts from the tracker's position and heading and a
-standing pose, with the average shape. Frames between fitted ones get interpolated poses.
+(``pose_iterations``, Adam), ``pose_rounds`` more times, each round starting from the last one's
+poses with the body's ground path smoothed (``root_smoothing_s``) and Adam's step and the robust
+scale restarted. Every frame starts from the tracker's position and heading and a standing pose,
+with the average shape. Frames between fitted ones get interpolated poses.
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ PHENOTYPE_STEP = 2.0
 from the average, at the edge of reach of steps of 0.02 that decay."""
 CORRESPONDENCE_EVERY = 5
 """Iterations between searches for each point's nearest model vertex."""
+ROUND_STEP = 0.5
+"""The Adam step of each further pose round relative to ``learning_rate``: its poses start close."""
 RAY_DEPTH_WEIGHT = 0.1
 """How much a model vertex's offset along a point's camera ray counts, against its offset across
 the ray, in choosing the point's vertex: stereo noise moves points along their rays by several
@@ -71,6 +75,9 @@ class BodyFitParams(Params):
     shape_frames: int = Field(8, ge=1, le=100, description="Frames the shape is fitted on (spread over the flight)")
     shape_iterations: int = Field(80, ge=0, le=2000, description="Adam iterations of the shape-and-pose fit on those frames")
     pose_iterations: int = Field(60, ge=0, le=2000, description="Adam iterations of the pose fit of every fitted frame")
+    pose_rounds: int = Field(
+        3, ge=0, le=20, description="Further pose fits of pose_iterations each, every one from the last's poses on its smoothed ground path"
+    )
     learning_rate: float = Field(0.02, gt=0.0, le=1.0, description="Adam step (radians; metres at half of it); decays to a tenth")
     point_weight: float = Field(1.0, ge=0.0, description="Weight of the depth points' distance to the model")
     silhouette_weight: float = Field(0.3, ge=0.0, description="Weight of the model's distance outside the actor's silhouette")
@@ -406,7 +413,7 @@ def _fit_body(frames: list[FitFrame], params: BodyFitParams, seed: int, on_progr
     problem = _Problem(body, params)
     average = torch.full((len(PHENOTYPES),), 0.5, dtype=torch.float64)
     count = len(fitted)
-    total_steps = params.shape_iterations + params.pose_iterations
+    total_steps = params.shape_iterations + params.pose_iterations * (1 + params.pose_rounds)
     done = 0
 
     def step() -> None:
@@ -449,24 +456,33 @@ def _fit_body(frames: list[FitFrame], params: BodyFitParams, seed: int, on_progr
         normals, ground = body.reference_normals(phenotypes)
         with torch.no_grad():
             state = body.shape_state(phenotypes, normals).to(problem.dtype)
+        times_s = np.array([frames[i].stamp_ns / 1e9 for i in chosen])
         translation.requires_grad_(True)
         yaw.requires_grad_(True)
         rotvecs.requires_grad_(True)
-        terms = _adam(
-            torch,
-            problem,
-            [(translation, 0.5), (yaw, 1.0), (rotvecs, 1.0)],
-            params.pose_iterations,
-            lr,
-            lambda: problem.terms(state, batch, translation, yaw, rotvecs),
-            step,
-        )
+        for round_ in range(1 + params.pose_rounds):
+            if round_:
+                with torch.no_grad():
+                    xy, heading = smooth_path(
+                        times_s, translation[:, :2].double().numpy(), yaw.double().numpy(), half_window_s=params.root_smoothing_s
+                    )
+                    translation[:, :2] = torch.from_numpy(xy).to(problem.dtype)
+                    yaw[:] = torch.from_numpy(heading).to(problem.dtype)
+                problem.forget_correspondences()
+            terms = _adam(
+                torch,
+                problem,
+                [(translation, 0.5), (yaw, 1.0), (rotvecs, 1.0)],
+                params.pose_iterations,
+                lr * (ROUND_STEP if round_ else 1.0),
+                lambda: problem.terms(state, batch, translation, yaw, rotvecs),
+                step,
+            )
         timings["poses"] = time.perf_counter() - clock
     clock = time.perf_counter()
     shape = BodyShape(**{name: float(v) for name, v in zip(PHENOTYPES, phenotypes.tolist(), strict=True)})
     fitted_t, fitted_yaw, fitted_rot = (t.detach().double().numpy() for t in (translation, yaw, rotvecs))
     raw = _all_poses(frames, chosen, fitted_t, fitted_yaw, fitted_rot, ground_offset_m=ground)
-    times_s = np.array([frames[i].stamp_ns / 1e9 for i in chosen])
     smooth_xy, smooth_yaw = smooth_path(times_s, fitted_t[:, :2], fitted_yaw, half_window_s=params.root_smoothing_s)
     smooth_t = np.column_stack([smooth_xy, fitted_t[:, 2]])
     poses = _all_poses(frames, chosen, smooth_t, smooth_yaw, fitted_rot, ground_offset_m=ground)

@@ -3,7 +3,8 @@
 Whole simulated flights of every live planner (``ppacap.live.config.FlyPlanner``, each PPA objective
 separately) over scenarios, body shapes and seeds. A cell is one flight, a pure function of its
 parameters; its scores are cached on disk as one JSON file named by a hash of the cell and
-``STUDY_VERSION``, so a rerun or an extended study flies only the cells it has not seen. Planners
+``STUDY_VERSION`` (and, for a cell that builds the whole-body model, ``BODY_VERSION``), so a rerun or an
+extended study flies only the cells it has not seen. Planners
 are compared by paired differences over the same (scenario, body, seed) cells, with seeded
 bootstrap confidence intervals.
 """
@@ -44,6 +45,9 @@ from ppacap.sim.path import Scenario
 
 STUDY_VERSION = 6
 """Part of every cell's cache key: bump it when what a cell computes changes, so old results are not reused."""
+BODY_VERSION = 2
+"""Part of the cache key of the cells that build the whole-body model (only theirs): bump it when the
+body fit or the fusion changes, so a study without the model keeps its cells. 2: three more pose rounds."""
 
 
 class FlightsPreset(str, Enum):
@@ -140,8 +144,14 @@ class FlightCell:
         return FlightParams(camera=camera, seed=self.seed, camera_preset=CameraPreset(self.camera), plan=plan)
 
     @property
+    def versions(self) -> dict[str, int]:
+        """The code versions the cell's scores depend on: the study's, and the whole-body model's where it is built."""
+        body = {} if self.whole_body == BodyOutput.NONE.value else {"body_version": BODY_VERSION}
+        return {"study_version": STUDY_VERSION, **body}
+
+    @property
     def key(self) -> str:
-        text = json.dumps({"study_version": STUDY_VERSION, **asdict(self)}, sort_keys=True)
+        text = json.dumps({**self.versions, **asdict(self)}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
@@ -237,19 +247,20 @@ def _cached(cache_dir: Path, cell: FlightCell) -> dict | None:
 
 
 def _read_entry(cache_dir: Path, cell: FlightCell) -> dict | None:
-    """The entry stored under the cell's own key, if it is readable and of this study version."""
+    """The entry stored under the cell's own key, if it is readable and of this study's (and body model's) version."""
     try:
         entry = json.loads(_cache_path(cache_dir, cell).read_text())
     except (OSError, ValueError):
         return None
-    return entry if entry.get("cell") == asdict(cell) and entry.get("study_version") == STUDY_VERSION else None
+    current = entry.get("cell") == asdict(cell) and all(entry.get(name) == value for name, value in cell.versions.items())
+    return entry if current else None
 
 
 def _store(cache_dir: Path, cell: FlightCell, row: dict, compute_s: float) -> None:
     """Write a cell's entry atomically (a temporary file renamed into place), so readers never see half of one."""
     path = _cache_path(cache_dir, cell)
     path.parent.mkdir(parents=True, exist_ok=True)
-    entry = {"study_version": STUDY_VERSION, "cell": asdict(cell), "row": row, "compute_s": compute_s}
+    entry = {**cell.versions, "cell": asdict(cell), "row": row, "compute_s": compute_s}
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-", suffix=".json")
     with os.fdopen(handle, "w") as out:
         json.dump(entry, out)
