@@ -2,11 +2,33 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import contextlib
+import os
+from collections.abc import Callable, Iterator, Sequence
 from typing import TypeVar
 
 Cell = TypeVar("Cell")
 Result = TypeVar("Result")
+
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+"""The thread pools a cell's libraries start (Open3D's and torch's OpenMP, numpy's BLAS), sized by these at load."""
+
+
+@contextlib.contextmanager
+def worker_threads(workers: int) -> Iterator[None]:
+    """Processes spawned inside share the cores: each thread pool gets cores // workers threads (at least 1).
+
+    Unbounded, every worker starts a thread per core; on 2 cores two study cells then took 265-309 s
+    each instead of 154-174 s, with the same results. A variable the user set is kept.
+    """
+    threads = str(max(1, (os.cpu_count() or 1) // workers))
+    unset = [name for name in THREAD_VARIABLES if name not in os.environ]
+    os.environ.update({name: threads for name in unset})
+    try:
+        yield
+    finally:
+        for name in unset:
+            os.environ.pop(name, None)
 
 
 def map_cells(
@@ -41,7 +63,8 @@ def map_cells(
         from concurrent.futures import as_completed as completed
 
         # Forked workers would inherit warp's and torch's threads; spawn starts them clean.
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        context = multiprocessing.get_context("spawn")
+        with worker_threads(workers), ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
             futures = {pool.submit(function, cell): position for position, cell in enumerate(cells)}
             for future in completed(futures):
                 on_result(futures[future], future.result())
