@@ -78,6 +78,17 @@ def test_every_live_planner_joins_the_study_and_each_ppa_objective_is_its_own_pl
     assert {c.whole_body for c in lean} == {"none"} and lean[0].key != full[0].key, "--whole-body overrides the preset, in the key too"
 
 
+def test_a_planner_with_its_objective_flies_that_objective_only():
+    """The study's seven labels in one run: ppa-observed with the paper's objective beside ppa-cuboid with all three."""
+    chosen = ["none", "ppa-cuboid", "ppa-observed/front-cos", "ppa-cuboid/abs-cos"]
+    labels = list(dict.fromkeys(c.label for c in study_cells(FlightsParams(planners=chosen, seeds=[0], scenarios=[Scenario.LINE]))))
+    assert labels == ["none", *(f"ppa-cuboid/{o.value}" for o in Objective), "ppa-observed/front-cos"], "in the order asked, each once"
+    with pytest.raises(ValueError, match="unknown planner 'greedy/front-cos'"):
+        FlightsParams(planners=["greedy/front-cos"])
+    wrong = run("eval", "flights", "--planner", "ppa-cuboid/sideways", "-o", "unused")
+    assert_clean_error(wrong, "error: --planner: unknown planner 'ppa-cuboid/sideways': one of ppa-cuboid,")
+
+
 def test_a_cell_flies_its_planner_objective_scenario_body_and_seed():
     ppa, greedy = (c for c in study_cells(FlightsParams(planners=[FlyPlanner.PPA_CUBOID, FlyPlanner.GREEDY], objectives=[Objective.PIXEL_DENSITY],
                                                          scenarios=[Scenario.CIRCLE], bodies=["tall-male"], seeds=[4])))  # fmt: skip

@@ -174,7 +174,9 @@ def build_params(
         return model.model_validate(data)
     except ValidationError as exc:
         by_path = {leaf.path: leaf.flags[-1] for leaf in leaves}
-        problems = "; ".join(f"{_where(err['loc'], by_path, set(chosen))}: {err['msg']}" for err in exc.errors())
+        problems = "; ".join(
+            f"{_where(err['loc'], by_path, set(chosen))}: {err['msg'].removeprefix('Value error, ')}" for err in exc.errors()
+        )
         raise PpacapError(problems) from None
 
 

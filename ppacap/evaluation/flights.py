@@ -82,11 +82,21 @@ def uses_objective(planner: FlyPlanner) -> bool:
     return spec is not None and "objective" in spec.params
 
 
+def planner_labels() -> list[str]:
+    """What ``--planner`` takes: every live planner's name, and NAME/OBJECTIVE for those with an objective."""
+    names = [planner.value for planner in FlyPlanner]
+    return names + [f"{planner.value}/{objective.value}" for planner in FlyPlanner if uses_objective(planner) for objective in Objective]
+
+
 class FlightsParams(Params):
     """The flights ``ppacap eval flights`` flies and scores, where its cells run and where their results are cached."""
 
     preset: FlightsPreset = Field(FlightsPreset.QUICK, description="full (30 s, d435, 4 scenarios x 3 bodies x 3 seeds) or quick.")
-    planners: list[FlyPlanner] = Field([], description="Live planners to fly (repeat; default: every one ppacap fly knows).")
+    planners: list[str] = Field(
+        [],
+        description="Live planners to fly (repeat): NAME (one with an objective, each --objective) or NAME/OBJECTIVE "
+        "(that one only, e.g. ppa-observed/front-cos); default: every one ppacap fly knows.",
+    )
     objectives: list[Objective] = Field(
         list(Objective), min_length=1, description="PPA objectives, each flown as its own planner (repeat)."
     )
@@ -106,6 +116,15 @@ class FlightsParams(Params):
         "it must be a trusted cluster: Dask unpickles what it receives, so a scheduler can run any code here.",
     )
     cache_dir: Path | None = Field(None, description="Cell results go under DIR/flights (default: ppacap's cache directory).")
+
+    @field_validator("planners")
+    @classmethod
+    def _planner_labels(cls, values: list[str]) -> list[str]:
+        known = planner_labels()
+        unknown = [value for value in values if value not in known]
+        if unknown:
+            raise ValueError(f"unknown planner {unknown[0]!r}: one of {', '.join(known)}")
+        return values
 
     @field_validator("scheduler")
     @classmethod
@@ -158,9 +177,12 @@ class FlightCell:
 def study_cells(params: FlightsParams) -> list[FlightCell]:
     """Every cell of the study, scenario by scenario, body by body, seed by seed, planner by planner."""
     spec = FLIGHTS_PRESETS[params.preset]
-    planners = params.planners or list(FlyPlanner)
     objectives = [objective.value for objective in params.objectives]
-    labels = [(p.value, objective) for p in planners for objective in (objectives if uses_objective(p) else [""])]
+    labels: dict[tuple[str, str], None] = {}  # in the order asked, each once
+    for name in params.planners or [planner.value for planner in FlyPlanner]:
+        planner, _, objective = name.partition("/")
+        chosen = [objective] if objective else objectives if uses_objective(FlyPlanner(planner)) else [""]
+        labels.update(dict.fromkeys((planner, each) for each in chosen))
     duration_s = params.duration_s if params.duration_s is not None else spec.duration_s
     whole_body = params.whole_body if params.whole_body is not None else spec.whole_body
     return [
