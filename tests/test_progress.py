@@ -30,6 +30,15 @@ def test_a_plain_line_says_how_far_the_step_is_and_how_long_it_has_still_to_go()
     assert plain.line(190.0) == "train-heading: 7/? windows, 1:00 elapsed"
 
 
+def test_work_resumed_part_done_counts_its_rate_from_where_it_resumed():
+    """A study whose cache holds 33 of 48 cells: no estimate until a cell is flown, then the rate of the flown ones."""
+    plain = commands._PlainProgress("flying and scoring")
+    plain.update(Progress(33, 48, "cells"), 0.0)
+    assert plain.line(60.0) == "flying and scoring: 33/48 cells, 1:00 elapsed"
+    plain.update(Progress(34, 48, "cells"), 120.0)
+    assert plain.line(120.0) == "flying and scoring: 34/48 cells, 2:00 elapsed, about 28:00 left"
+
+
 def test_plain_lines_come_while_the_count_stands_still(capsys):
     """A cell of `eval flights` flies for minutes: the lines go on meanwhile."""
     with commands._progress("flying and scoring", plain_every_s=0.05) as update:

@@ -72,20 +72,22 @@ def _clock(seconds: float) -> str:
 
 class _PlainProgress:
     """What a plain progress line says: the latest report, with the time its step has taken and,
-    at the rate so far, is still to take."""
+    at the rate so far, is still to take (counting from the step's first report, so work that
+    started part done, a study resumed from its cache, is not credited with what it found done)."""
 
     def __init__(self, label: str) -> None:
         self.label = label
         self._lock = threading.Lock()
         self._latest: Progress | None = None
         self._step_start_s = 0.0
+        self._step_start_done = 0
 
     def update(self, progress: Progress, now_s: float) -> bool:
         """Keep the latest report; True when it starts a new step (another phase or unit)."""
         with self._lock:
             new_step = self._latest is None or (progress.phase, progress.unit) != (self._latest.phase, self._latest.unit)
             if new_step:
-                self._step_start_s = now_s
+                self._step_start_s, self._step_start_done = now_s, progress.done
             self._latest = progress
             return new_step
 
@@ -95,12 +97,12 @@ class _PlainProgress:
     def line(self, now_s: float) -> str | None:
         """``label: 12/50 windows, 0:24 elapsed, about 1:16 left``; None before the first report."""
         with self._lock:
-            progress, elapsed_s = self._latest, now_s - self._step_start_s
+            progress, elapsed_s, start_done = self._latest, now_s - self._step_start_s, self._step_start_done
         if progress is None:
             return None
         line = f"{self.title(progress)}: {_amount(progress)}, {_clock(elapsed_s)} elapsed"
-        if progress.total is not None and 0 < progress.done < progress.total and elapsed_s >= 1.0:
-            line += f", about {_clock(elapsed_s * (progress.total - progress.done) / progress.done)} left"
+        if progress.total is not None and start_done < progress.done < progress.total and elapsed_s >= 1.0:
+            line += f", about {_clock(elapsed_s * (progress.total - progress.done) / (progress.done - start_done))} left"
         return line
 
 
