@@ -3,10 +3,9 @@
 Whole simulated flights of every live planner (``ppacap.live.config.FlyPlanner``, each PPA objective
 separately) over scenarios, body shapes and seeds. A cell is one flight, a pure function of its
 parameters; its scores are cached on disk as one JSON file named by a hash of the cell and
-``STUDY_VERSION`` (and, for a cell that builds the whole-body model, ``BODY_VERSION``), so a rerun or an
-extended study flies only the cells it has not seen. Planners
-are compared by paired differences over the same (scenario, body, seed) cells, with seeded
-bootstrap confidence intervals.
+``STUDY_VERSION`` (and, for a cell that builds the whole-body model, ``BODY_VERSION``), so a rerun
+or an extended study flies only the cells it has not seen. Planners are compared by paired
+differences over the same (scenario, body, seed) cells, with seeded bootstrap confidence intervals.
 """
 
 from __future__ import annotations
