@@ -70,8 +70,8 @@ def test_the_correlation_figures_carry_the_command(tmp_path):
 
 def test_the_flights_box_figure_names_the_study(tmp_path):
     rows = [
-        {"scenario": s, "label": p, "view_coverage_pct": float(i)}
+        {"scenario": s, "label": p, "body": "average", "seed": i // 2, "view_coverage_pct": float(i)}
         for i, (s, p) in enumerate([("line", "greedy"), ("circle", "follow")] * 3)
     ]
     out = flights_box_figure(rows, "view_coverage_pct", "mean per-view coverage [%]", tmp_path / "f.png", command="ppacap eval flights")
-    assert "6 flights" in png_title(out) and png_title(out).startswith("ppacap eval flights\nmean per-view coverage [%]")
+    assert png_title(out) == "ppacap eval flights\nmean per-view coverage [%], 6 flights (1 body x 3 seeds a box)"

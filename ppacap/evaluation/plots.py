@@ -291,4 +291,6 @@ def flights_box_figure(rows: list[dict], metric: str, label: str, path: Path, *,
         axis.grid(axis="y", alpha=0.3)
     axes[0][0].set_ylabel(label)
     figure.supxlabel("planner, a panel per scenario; box: quartiles, line: median, triangle: mean, whiskers: 1.5 x IQR", fontsize=9)
-    return _save(figure, path, title=f"{command}\n{label}, {len(rows)} flights")
+    bodies, seeds = (len({r.get(key) for r in rows}) for key in ("body", "seed"))
+    each = f"{bodies} {'body' if bodies == 1 else 'bodies'} x {seeds} {'seed' if seeds == 1 else 'seeds'}"
+    return _save(figure, path, title=f"{command}\n{label}, {len(rows)} flights ({each} a box)")
