@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import re
 
@@ -22,7 +23,7 @@ from ppacap.pipeline.cache import CacheStore
 from ppacap.pipeline.frames import FrameGrouper
 from ppacap.pipeline.runner import run_stage
 from ppacap.pipeline.stage import Envelope
-from ppacap.reconstruction.fusion import ReconstructParams, _align, ground_correction, mean_transform, perturb_pose, segment_box
+from ppacap.reconstruction.fusion import ReconstructParams, _align, _Pyramid, ground_correction, mean_transform, perturb_pose, segment_box
 from ppacap.stages.reconstruct import RECONSTRUCT, ReconstructProcessor
 from ppacap.stages.trim import TRIM, TrimParams
 
@@ -90,7 +91,9 @@ def test_colored_icp_undoes_a_pose_error(example_frames):
         wrong = perturb_pose(cloud.world_from_camera, rng, sigma_m=0.03, sigma_rad=math.radians(2.0))
         error = wrong @ np.linalg.inv(cloud.world_from_camera)
         moved = cloud.points_m @ error[:3, :3].T + error[:3, 3]
-        correction, fitness, _, _ = _align(o3d_cloud(moved, cloud.colors), o3d_cloud(cloud.points_m, cloud.colors), ReconstructParams())
+        params = ReconstructParams()
+        source = _Pyramid(dataclasses.replace(cloud, points_m=moved), params.voxel_m)
+        correction, fitness, _, _ = _align(source, _Pyramid(cloud, params.voxel_m), params)
         residual = correction @ error
         assert fitness > 0.9
         assert np.linalg.norm(residual[:3, 3] + residual[:3, :3] @ cloud.points_m.mean(0) - cloud.points_m.mean(0)) < 0.005
@@ -108,7 +111,7 @@ def test_the_alignment_limits_pass_a_correct_alignment_and_reject_one_30_cm_off(
     processor = ReconstructProcessor(params)
     a, b = processor._cloud(example_frames[10]), processor._cloud(example_frames[11])
     source, target = o3d_cloud(a.points_m, a.colors), o3d_cloud(b.points_m, b.colors)
-    correction, fitness, rmse_m, voxel_m = _align(source, target, params)
+    correction, fitness, rmse_m, voxel_m = _align(_Pyramid(a, params.voxel_m), _Pyramid(b, params.voxel_m), params)
     noise_m = math.hypot(a.noise_m, b.noise_m)
     assert 0.08 < noise_m < 0.15
     assert rejection(fitness, rmse_m, voxel_m=voxel_m, noise_m=noise_m, params=params) is None

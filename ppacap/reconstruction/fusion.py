@@ -20,6 +20,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from enum import Enum
+from typing import Any
 
 import numpy as np
 from pydantic import Field
@@ -374,7 +375,32 @@ def rejection(fitness: float, rmse_m: float, *, voxel_m: float, noise_m: float, 
     return None
 
 
-def _align(source, target, params: ReconstructParams) -> tuple[np.ndarray, float, float, float]:
+class _Pyramid:
+    """A frame's cloud as ICP reads it: voxel-downsampled at each level, with normals, each level
+    made on first use and kept, so a frame aligned twice (a path link's source, then the next
+    link's target; a window's reference) is prepared once."""
+
+    def __init__(self, cloud: FrameCloud, voxel_m: float) -> None:
+        self.cloud, self._voxel_m = cloud, voxel_m
+        self._full: Any = None
+        """The open3d cloud at full resolution, made on first use."""
+        self._levels: dict[float, Any] = {}
+
+    def level(self, scale: float):
+        """The open3d cloud at ``scale`` times the voxel, with normals when it has MIN_ICP_POINTS."""
+        if scale not in self._levels:
+            o3d = open3d()
+            if self._full is None:
+                self._full = o3d_cloud(self.cloud.points_m, self.cloud.colors)
+            voxel = self._voxel_m * scale
+            down = self._full.voxel_down_sample(voxel)
+            if len(down.points) >= MIN_ICP_POINTS:
+                down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+            self._levels[scale] = down
+        return self._levels[scale]
+
+
+def _align(source: _Pyramid, target: _Pyramid, params: ReconstructParams) -> tuple[np.ndarray, float, float, float]:
     """Multi-scale colored ICP of source onto target (world frame): correction, fitness, RMSE and
     the voxel of the finest level run (levels too coarse for the clouds are skipped)."""
     o3d = open3d()
@@ -384,12 +410,9 @@ def _align(source, target, params: ReconstructParams) -> tuple[np.ndarray, float
     finest = params.voxel_m * ICP_SCALES[-1]
     for scale, iterations in zip(ICP_SCALES, ICP_ITERATIONS, strict=True):
         voxel = params.voxel_m * scale
-        src, tgt = source.voxel_down_sample(voxel), target.voxel_down_sample(voxel)
+        src, tgt = source.level(scale), target.level(scale)
         if len(src.points) < MIN_ICP_POINTS or len(tgt.points) < MIN_ICP_POINTS:
             continue
-        search = o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30)
-        src.estimate_normals(search)
-        tgt.estimate_normals(search)
         try:
             result = registration.registration_colored_icp(
                 src, tgt, 2 * voxel, correction,
@@ -437,6 +460,8 @@ class PathSmoother:
         self._count = 0
         self._segment = 0
         self._previous: FrameCloud | None = None
+        self._previous_pyramid: _Pyramid | None = None
+        """The last linked frame's pyramid: the next link's target."""
 
     def push(self, cloud: FrameCloud | None) -> list[FrameCloud | None]:
         """Add the next frame (None: no actor points); return the frames now final, in order."""
@@ -458,14 +483,16 @@ class PathSmoother:
 
     def _link(self, index: int, cloud: FrameCloud) -> None:
         time_s = cloud.stamp_ns / 1e9
+        source = _Pyramid(cloud, self.params.voxel_m)
+        target, self._previous_pyramid = self._previous_pyramid, source
         previous = self._path.get(index - 1)
         if self.params.path_frames == 0 or previous is None or self._previous is None:
             self._segment += previous is None
             self._path[index] = (self._segment, time_s, np.zeros(2))
             return
-        correction, fitness, rmse, voxel = _align(
-            o3d_cloud(cloud.points_m, cloud.colors), o3d_cloud(self._previous.points_m, self._previous.colors), self.params
-        )
+        if target is None or target.cloud is not self._previous:
+            target = _Pyramid(self._previous, self.params.voxel_m)
+        correction, fitness, rmse, voxel = _align(source, target, self.params)
         noise_m = math.hypot(cloud.noise_m, self._previous.noise_m)
         if rejection(fitness, rmse, voxel_m=voxel, noise_m=noise_m, params=self.params) is not None:
             self._segment += 1
@@ -504,12 +531,12 @@ def fuse_window(frames: list[FrameCloud], params: ReconstructParams) -> WindowCl
     to it.
     """
     reference = len(frames) // 2
-    target = o3d_cloud(frames[reference].points_m, frames[reference].colors)
+    target = _Pyramid(frames[reference], params.voxel_m)
     alignments = []
     for index, frame in enumerate(frames):
         alignment = Alignment(frame.stamp_ns, np.eye(4), 1.0, 0.0, True)
         if index != reference and params.registration is Registration.COLORED_ICP:
-            correction, fitness, rmse, voxel = _align(o3d_cloud(frame.points_m, frame.colors), target, params)
+            correction, fitness, rmse, voxel = _align(_Pyramid(frame, params.voxel_m), target, params)
             alignment = Alignment(frame.stamp_ns, correction, fitness, rmse, True)
             noise_m = math.hypot(frame.noise_m, frames[reference].noise_m)
             alignment.rejection = rejection(fitness, rmse, voxel_m=voxel, noise_m=noise_m, params=params)
