@@ -50,7 +50,9 @@ def test_a_tiny_study_runs_end_to_end_and_its_cache_flies_only_new_cells(tmp_pat
     assert "| greedy | line | 1 |" in (tmp_path / "a" / "flights.md").read_text()
     figures = list((tmp_path / "a").glob("flights_*.png"))
     assert all(math.isnan(float(r["body_cd_mm"])) for r in rows), "the quick preset builds no whole-body model"
-    assert len(figures) == 6 and all(png_title(f).startswith("ppacap eval flights --preset quick\n") for f in figures)
+    assert len(figures) == 8 and all(png_title(f).startswith("ppacap eval flights --preset quick\n") for f in figures)
+    differences = sorted(f.name for f in figures if f.name.endswith("_differences.png"))
+    assert differences == ["flights_cumulative_coverage_pct_differences.png", "flights_window_cd_mm_differences.png"]
     assert not any("body" in f.name for f in figures), "no empty plots of the whole-body model it did not build"
 
     again = run("eval", "flights", "--planner", "greedy", "--planner", "follow", *TINY, "--cache-dir", cache, "-o", str(tmp_path / "b"))

@@ -3,12 +3,24 @@ heading is where the camera looked."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+import pytest
 from PIL import Image
 
 from conftest import EXAMPLE
 from ppacap.evaluation.experiments import TABLE_I_PLANNERS
-from ppacap.evaluation.plots import DPI, correlation_figures, flights_box_figure, planners_figure, png_title, trajectory_figure
+from ppacap.evaluation.plots import (
+    DPI,
+    correlation_figures,
+    difference_reach,
+    flights_box_figure,
+    flights_difference_figure,
+    planners_figure,
+    png_title,
+    trajectory_figure,
+)
 from ppacap.evaluation.scoring import FlightPaths, trajectories
 
 
@@ -75,3 +87,27 @@ def test_the_flights_box_figure_names_the_study(tmp_path):
     ]
     out = flights_box_figure(rows, "view_coverage_pct", "mean per-view coverage [%]", tmp_path / "f.png", command="ppacap eval flights")
     assert png_title(out) == "ppacap eval flights\nmean per-view coverage [%], 6 flights (1 body x 3 seeds a box)"
+
+
+def test_the_flights_difference_figure_shows_each_planner_against_each_baseline(tmp_path):
+    """A far-off planner (none, 40 mm worse) is drawn at the panel's edge, so the others keep their scale."""
+    assert difference_reach([(40.0, 39.5, 40.5), (-1.0, -1.5, -0.5), (0.5, 0.0, 1.0)]) == pytest.approx(1.65)
+    assert difference_reach([(3.0, 2.0, 4.0), (-2.0, -3.0, -1.0)]) == pytest.approx(4.4), "no outlier: every interval fits"
+
+    def summary(label, scenario, difference):
+        row = {"label": label, "scenario": scenario, "flights": 3}
+        for baseline, value in (("greedy", difference), ("follow", math.nan)):
+            key = f"window_cd_mm_vs_{baseline}"
+            pairs = 0 if math.isnan(value) or label == baseline else 3
+            row |= {key: value if pairs else math.nan, f"{key}_low": value - 0.5, f"{key}_high": value + 0.5, f"{key}_pairs": pairs}
+        return row
+
+    summaries = [
+        summary(label, scenario, d) for scenario in ("line", "all") for label, d in (("none", 40.0), ("ppa", -1.0), ("greedy", 0.0))
+    ]
+    out = flights_difference_figure(
+        summaries, "window_cd_mm", "Δ window CD [mm]", ("greedy", "follow"), tmp_path / "d.png", command="ppacap eval flights"
+    )
+    assert png_title(out).startswith(
+        "ppacap eval flights\nΔ window CD [mm], planner minus baseline"
+    ) and "up to 3 pairs a dot" in png_title(out)

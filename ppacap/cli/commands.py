@@ -785,10 +785,20 @@ def eval_flights(**values: Any) -> None:
     their parameters, so a rerun flies only new ones. Writes flights.csv (one row per flight),
     flights_summary.csv and flights.md (paired differences to greedy, follow and the paper's
     ppa-cuboid/front-cos where flown, bootstrap 95 % intervals; the whole-body model's in a second
-    table) and a box plot PNG per metric that has values.
+    table), a box plot PNG per metric that has values and a PNG of the paired differences per
+    table metric.
     """
-    from ppacap.evaluation.flights import METRICS, markdown_table, run_study, summary_rows
-    from ppacap.evaluation.plots import flights_box_figure
+    from ppacap.evaluation.flights import (
+        BASELINES,
+        BODY_METRICS,
+        METRICS,
+        TABLE_METRICS,
+        TABLE_NAMES,
+        markdown_table,
+        run_study,
+        summary_rows,
+    )
+    from ppacap.evaluation.plots import flights_box_figure, flights_difference_figure
     from ppacap.evaluation.scoring import write_csv
 
     params = build_params(FlightsParams, values, names=_FLIGHTS_NAMES)
@@ -805,6 +815,13 @@ def eval_flights(**values: Any) -> None:
         flights_box_figure(study.rows, metric, label, out / f"flights_{metric}.png", command=command)
         for metric, label in METRICS.items()
         if any(math.isfinite(row[metric]) for row in study.rows)  # no empty plots of a model the cells did not build
+    ]
+    figures += [
+        flights_difference_figure(
+            summaries, metric, TABLE_NAMES[metric][1], BASELINES, out / f"flights_{metric}_differences.png", command=command
+        )
+        for metric in (*TABLE_METRICS, *BODY_METRICS)
+        if any(s[f"{metric}_vs_{baseline}_pairs"] for s in summaries for baseline in BASELINES if s["label"] != baseline)
     ]
     table = markdown_table(summaries)
     computed = len(study.rows) - study.reused

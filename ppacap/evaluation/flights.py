@@ -393,12 +393,13 @@ def _difference_text(summary: dict, metric: str, baseline: str) -> str:
     return f"{summary[key]:+.2f} [{summary[key + '_low']:+.2f}, {summary[key + '_high']:+.2f}]"
 
 
-_TABLE_NAMES = {
+TABLE_NAMES = {
     "cumulative_coverage_pct": ("cum. coverage [%]", "Δ cum. coverage [pp]"),
     "window_cd_mm": ("window CD [mm]", "Δ window CD [mm]"),
     "body_coverage_pct": ("body coverage [%]", "Δ body coverage [pp]"),
     "body_cd_mm": ("body CD [mm]", "Δ body CD [mm]"),
 }
+"""Each table metric's column names: its mean's and its paired difference's."""
 
 
 def markdown_table(summaries: list[dict]) -> str:
@@ -412,8 +413,8 @@ def markdown_table(summaries: list[dict]) -> str:
 
 def _metric_table(summaries: list[dict], metrics: tuple[str, ...]) -> str:
     baselines = [b for b in BASELINES if any(s[f"{metrics[0]}_vs_{b}_pairs"] for s in summaries)]
-    header = ["planner", "scenario", "flights", *(_TABLE_NAMES[m][0] for m in metrics)]
-    header += [f"{_TABLE_NAMES[m][1]} vs {baseline}" for baseline in baselines for m in metrics]
+    header = ["planner", "scenario", "flights", *(TABLE_NAMES[m][0] for m in metrics)]
+    header += [f"{TABLE_NAMES[m][1]} vs {baseline}" for baseline in baselines for m in metrics]
     lines = ["| " + " | ".join(header) + " |", "| --- | --- |" + " ---: |" * (len(header) - 2)]
     for s in summaries:
         cells = [s["label"], s["scenario"], str(s["flights"]), *(f"{s[m]:.2f}" for m in metrics)]

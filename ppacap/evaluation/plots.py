@@ -294,3 +294,71 @@ def flights_box_figure(rows: list[dict], metric: str, label: str, path: Path, *,
     bodies, seeds = (len({r.get(key) for r in rows}) for key in ("body", "seed"))
     each = f"{bodies} {'body' if bodies == 1 else 'bodies'} x {seeds} {'seed' if seeds == 1 else 'seeds'}"
     return _save(figure, path, title=f"{command}\n{label}, {len(rows)} flights ({each} a box)")
+
+
+OUTLIER_FACTOR = 4.0
+"""A difference further from zero than this many times the panel's median is drawn at the panel's
+edge with its value written, so that one far-off planner (``none`` off the actor) does not
+squeeze the others into a few pixels."""
+
+
+def difference_reach(differences: Sequence[tuple[float, float, float]]) -> float:
+    """Half the x-range of a panel of (mean, low, high) differences: 1.1 times the furthest interval
+    end among the differences within OUTLIER_FACTOR times the median distance from zero."""
+    typical = float(np.median([abs(mean) for mean, _, _ in differences]))
+    inside = [d for d in differences if abs(d[0]) <= OUTLIER_FACTOR * typical] or list(differences)
+    return 1.1 * max(max(abs(low), abs(high)) for _, low, high in inside)
+
+
+def flights_difference_figure(
+    summaries: list[dict], metric: str, label: str, baselines: Sequence[str], path: Path, *, command: str
+) -> Path:
+    """The closed-loop study's paired differences of one metric (``summary_rows``): a panel per scenario
+    and all together, a row per planner, and per baseline flown its mean difference (planner minus
+    baseline over the same flights) with the bootstrap 95 % interval: what the table says, at a glance."""
+    plt = _pyplot()
+    scenarios = list(dict.fromkeys(s["scenario"] for s in summaries))
+    planners = list(dict.fromkeys(s["label"] for s in summaries))
+    flown = [b for b in baselines if any(s.get(f"{metric}_vs_{b}_pairs", 0) for s in summaries)]
+    by_cell = {(s["scenario"], s["label"]): s for s in summaries}
+    offsets = np.linspace(-0.2, 0.2, len(flown)) if len(flown) > 1 else np.zeros(1)
+    figure, axes = plt.subplots(
+        1, len(scenarios), figsize=(max(6.5, 1.8 + 2.4 * len(scenarios)), 1.8 + 0.32 * len(planners) * max(1, len(flown)) ** 0.5),
+        sharey=True, squeeze=False, layout="constrained",
+    )  # fmt: skip
+    legend: dict[str, object] = {}
+    for axis, scenario in zip(axes[0], scenarios, strict=True):
+        # (row, mean, low, high, colour) of every planner-baseline pair with a difference
+        entries = [
+            (row + offset, *(by_cell[(scenario, name)][f"{metric}_vs_{baseline}{end}"] for end in ("", "_low", "_high")), colour)
+            for colour, (baseline, offset) in enumerate(zip(flown, offsets, strict=True))
+            for row, name in enumerate(planners)
+            if name != baseline and (scenario, name) in by_cell and math.isfinite(by_cell[(scenario, name)][f"{metric}_vs_{baseline}"])
+        ]
+        if not entries:
+            continue
+        reach = difference_reach([e[1:4] for e in entries])
+        for row, mean, low, high, colour in entries:
+            name = f"minus {flown[colour]}"
+            if abs(mean) <= reach:
+                low, high = max(low, -reach), min(high, reach)
+                bars = axis.errorbar(
+                    [mean], [row], xerr=[[mean - low], [high - mean]], fmt="o", color=f"C{colour}", markersize=4, capsize=3
+                )
+                legend.setdefault(name, bars)
+            else:
+                edge = math.copysign(reach, mean)
+                axis.plot([edge], [row], marker=">" if mean > 0 else "<", color=f"C{colour}", markersize=6)
+                axis.annotate(f"{mean:+.1f}", (edge, row), xytext=(-4 if mean > 0 else 4, 0), textcoords="offset points",
+                              ha="right" if mean > 0 else "left", va="center", fontsize=7, color=f"C{colour}")  # fmt: skip
+        axis.set_xlim(-reach, reach)
+        axis.axvline(0.0, color="0.4", linewidth=0.8)
+        axis.set_title(scenario, fontsize=10)
+        axis.grid(axis="x", alpha=0.3)
+    axes[0][0].set_yticks(range(len(planners)), planners, fontsize=8)
+    axes[0][0].invert_yaxis()
+    if legend:
+        figure.legend(list(legend.values()), list(legend), loc="outside lower center", ncols=len(legend), fontsize=9)
+    flights = max((s["flights"] for s in summaries if s["scenario"] == scenarios[-1]), default=0)
+    explained = "planner minus baseline over the same flights (dot: mean, bar: bootstrap 95 % interval, arrow: off the panel"
+    return _save(figure, path, title=f"{command}\n{label}, {explained}; up to {flights} pairs a dot)")
