@@ -93,6 +93,7 @@ def test_the_flights_difference_figure_shows_each_planner_against_each_baseline(
     """A far-off planner (none, 40 mm worse) is drawn at the panel's edge, so the others keep their scale."""
     assert difference_reach([(40.0, 39.5, 40.5), (-1.0, -1.5, -0.5), (0.5, 0.0, 1.0)]) == pytest.approx(1.65)
     assert difference_reach([(3.0, 2.0, 4.0), (-2.0, -3.0, -1.0)]) == pytest.approx(4.4), "no outlier: every interval fits"
+    assert difference_reach([(0.0, 0.0, 0.0)]) == 1.0, "two planners that flew alike still get an axis"
 
     def summary(label, scenario, difference):
         row = {"label": label, "scenario": scenario, "flights": 3}

@@ -304,10 +304,10 @@ squeeze the others into a few pixels."""
 
 def difference_reach(differences: Sequence[tuple[float, float, float]]) -> float:
     """Half the x-range of a panel of (mean, low, high) differences: 1.1 times the furthest interval
-    end among the differences within OUTLIER_FACTOR times the median distance from zero."""
+    end among the differences within OUTLIER_FACTOR times the median distance from zero (1 when all are 0)."""
     typical = float(np.median([abs(mean) for mean, _, _ in differences]))
     inside = [d for d in differences if abs(d[0]) <= OUTLIER_FACTOR * typical] or list(differences)
-    return 1.1 * max(max(abs(low), abs(high)) for _, low, high in inside)
+    return 1.1 * max(max(abs(low), abs(high)) for _, low, high in inside) or 1.0
 
 
 def flights_difference_figure(
