@@ -18,7 +18,10 @@ First the shape and the poses of a few frames spread over the flight are fitted 
 (``pose_iterations``, Adam), ``pose_rounds`` more times, each round starting from the last one's
 poses with the body's ground path smoothed (``root_smoothing_s``) and Adam's step and the robust
 scale restarted. Every frame starts from the tracker's position and heading and a standing pose,
-with the average shape. Frames between fitted ones get interpolated poses.
+with the average shape. Last, each fitted pose moves part of the way towards the poses of its
+neighbours at the same gait phase (``phase_pooling``, ppacap.bodyfit.gait_phase): a walk repeats
+every step, and one frame's depth noise places a limb no better than a few centimetres. Frames
+between fitted ones get interpolated poses.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from pydantic import Field
 
+from ppacap.bodyfit.gait_phase import GaitSeries, pool_by_phase, tricube
 from ppacap.bodyfit.observations import FitFrame, ObservationSettings, read_fit_frames
 from ppacap.bodyfit.skeleton import PosableBody
 from ppacap.errors import PpacapError
@@ -92,6 +96,19 @@ class BodyFitParams(Params):
         le=5.0,
         description="Place the body on its ground path smoothed over this long either side of each frame (local linear fits; 0: off)",
     )
+    phase_pooling: float = Field(
+        0.7,
+        ge=0.0,
+        le=1.0,
+        description="Share of each fitted pose replaced by a Fourier series in gait phase of its neighbours' (times the walk's periodicity there; 0: off)",
+    )
+    phase_window_s: float = Field(
+        4.0,
+        gt=0.0,
+        le=60.0,
+        description="The gait phase and its series come from the fitted frames within this long either side of a frame",
+    )
+    phase_harmonics: int = Field(3, ge=1, le=8, description="Harmonics of the gait phase series")
     robust_scale_m: float = Field(0.05, gt=0.0, description="Residuals beyond about this much count less (Geman-McClure)")
     min_frames: int = Field(3, ge=1, description="Refuse a flight with fewer usable frames (depth, actor pixels, camera pose, track)")
     silhouette_scale: int = Field(2, ge=1, le=16, description="The silhouette's distance image is kept at 1/this resolution")
@@ -488,6 +505,12 @@ def _fit_body(frames: list[FitFrame], params: BodyFitParams, seed: int, on_progr
     poses = _all_poses(frames, chosen, smooth_t, smooth_yaw, fitted_rot, ground_offset_m=ground)
     for pose, alone in zip(poses, raw, strict=True):
         pose.world_from_recorded = pose.world_from_actor @ np.linalg.inv(alone.world_from_actor)
+    if params.phase_pooling > 0:
+        series = GaitSeries.fit(times_s, fitted_rot, half_window_s=params.phase_window_s, harmonics=params.phase_harmonics)
+        stamps_s = np.array([pose.stamp_ns / 1e9 for pose in poses])
+        pooled = pool_by_phase(series, stamps_s, np.stack([pose.rotvecs for pose in poses]), share=params.phase_pooling)
+        for pose, rotvecs in zip(poses, pooled, strict=True):
+            pose.rotvecs = rotvecs
     timings["finish"] = time.perf_counter() - clock
     return BodyFit(shape=shape, poses=poses, terms={k: float(v.detach()) for k, v in terms.items()}, seconds=timings, warnings=warnings)
 
@@ -500,7 +523,7 @@ def smooth_path(times_s: np.ndarray, xy_m: np.ndarray, yaw_rad: np.ndarray, *, h
     if half_window_s <= 0 or len(times_s) < 3:
         return values[:, :2].copy(), values[:, 2].copy()
     dt = times_s[None, :] - times_s[:, None]  # (N, N): row i, each value's time after value i's
-    w = np.clip(1.0 - np.abs(dt / half_window_s) ** 3, 0.0, None) ** 3
+    w = tricube(dt, half_window_s)
     s0, s1, s2 = w.sum(1), (w * dt).sum(1), (w * dt**2).sum(1)
     t0, t1 = w @ values, (w * dt) @ values
     determinant = s0 * s2 - s1**2
