@@ -10,6 +10,7 @@ import shutil
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -153,6 +154,14 @@ def test_evaluation_scores_join_the_timeline_and_a_wrong_csv_is_refused(tmp_path
     assert_clean_error(run("view", str(flight), str(other), "--save", str(rrd)), "not a flight_scores.csv of `ppacap eval flight`")
 
 
+class WebDriverError(Exception):
+    """A WebDriver error response: its error code (``timeout``, ``no such element``, ...) and message."""
+
+    def __init__(self, error: str, message: str) -> None:
+        super().__init__(f"{error}: {message}")
+        self.error = error
+
+
 class WebDriver:
     """The few WebDriver calls the test needs, spoken to chromedriver over HTTP on 127.0.0.1."""
 
@@ -163,8 +172,12 @@ class WebDriver:
     def call(self, method: str, path: str, body: dict | None = None) -> dict:
         data = None if body is None else json.dumps(body).encode()
         request = urllib.request.Request(self.base + path, data=data, method=method, headers={"Content-Type": "application/json"})
-        with urllib.request.urlopen(request, timeout=CONTENT_TIMEOUT_S) as response:
-            return json.loads(response.read())
+        try:
+            with urllib.request.urlopen(request, timeout=CONTENT_TIMEOUT_S) as response:
+                return json.loads(response.read())
+        except urllib.error.HTTPError as error:
+            value = json.loads(error.read() or b"{}").get("value", {})
+            raise WebDriverError(value.get("error", str(error.code)), value.get("message", str(error))) from None
 
     def start(self, *arguments: str) -> None:
         options = {"binary": CHROMIUM, "args": ["--headless=new", "--no-sandbox", f"--window-size={WINDOW[0]},{WINDOW[1]}", *arguments]}
@@ -174,10 +187,19 @@ class WebDriver:
     def open(self, url: str) -> None:
         self.call("POST", f"/session/{self.session}/url", {"url": url})
 
-    def screenshot(self) -> np.ndarray:
+    def screenshot(self, *, deadline: float) -> np.ndarray:
+        """The page as RGB; asked again while chromedriver answers that the renderer is busy (its
+        "timeout" error, under a loaded machine's software GL) and the monotonic deadline allows."""
         import cv2
 
-        png = base64.b64decode(self.call("GET", f"/session/{self.session}/screenshot")["value"])
+        while True:
+            try:
+                png = base64.b64decode(self.call("GET", f"/session/{self.session}/screenshot")["value"])
+                break
+            except WebDriverError as error:
+                if error.error != "timeout" or time.monotonic() > deadline:
+                    raise
+                time.sleep(1.0)
         return cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
     def quit(self) -> None:
@@ -265,11 +287,11 @@ def test_the_web_viewer_shows_the_image_and_the_3d_scene_in_a_real_browser(tmp_p
         browser.start(*SOFTWARE_GL)
         browser.open(address)
         deadline = time.monotonic() + CONTENT_TIMEOUT_S
-        shot = browser.screenshot()
+        shot = browser.screenshot(deadline=deadline)
         found = panel_content(shot, palette, actor)
         while not content_shown(found) and time.monotonic() < deadline:
             time.sleep(1.0)
-            shot = browser.screenshot()
+            shot = browser.screenshot(deadline=deadline)
             found = panel_content(shot, palette, actor)
         import cv2
 
