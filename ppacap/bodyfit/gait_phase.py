@@ -2,10 +2,10 @@
 borrow the evidence of the frames at the same phase of other steps.
 
 Per frame, the noise of d435 depth at 4 m places a limb no better than about 3 cm; the fitted
-frames of a 30 s walk hold some 20 steps of the same gait. The phase comes from the fit itself
-(the left hip's flexion minus the right's swings once per gait cycle); each fitted frame's
-rotation vectors are then replaced, in part, by a low-order Fourier series in that phase fitted to
-its neighbours in time. Where the swing is not periodic (standing, turning on the spot) the frame
+frames of a 30 s walk hold some 20 cycles of the same gait. The phase comes from the fit itself
+(the left hip's flexion minus the right's swings once per gait cycle); each frame's rotation
+vectors then move part of the way towards a low-order Fourier series in that phase, fitted to the
+fitted frames near it in time. Where the swing is not periodic (standing, turning on the spot) the frame
 keeps its own pose.
 """
 
