@@ -10,8 +10,10 @@ scale ``robust_scale_m``) residuals, all in metres:
 - keypoints: the model's COCO keypoints projected, against the detector's (weighted by score,
   visible ones only), in metres at the keypoint's depth;
 - floor: every model vertex by its depth below the ground (z = 0, where the ground alignment puts it);
-- priors: the driven-bone rotations against a standing pose, the phenotypes against the average
-  (0.5), and the poses' second differences over time (temporal smoothness).
+- priors: the driven-bone rotations against a standing pose, each axis over how far a walk turns
+  it (``WALKING_SD_DEG``: wide where the limbs swing, a few degrees for a hinge's sideways turn),
+  the phenotypes against the average (0.5), and the poses' second differences over time
+  (temporal smoothness).
 
 First the shape and the poses of a few frames spread over the flight are fitted together
 (``shape_iterations``); then, with the shape fixed, the poses of every fitted frame
@@ -63,11 +65,32 @@ CORRESPONDENCE_EVERY = 5
 """Iterations between searches for each point's nearest model vertex."""
 ROUND_STEP = 0.5
 """The Adam step of each further pose round relative to ``learning_rate``: its poses start close."""
+WALKING_SD_DEG: dict[str, tuple[float, float, float]] = {
+    "root": (3.0, 4.0, 5.0),
+    "upperleg01": (30.0, 5.0, 6.0),
+    "lowerleg01": (35.0, 3.0, 5.0),
+    "foot": (30.0, 6.0, 6.0),
+    "spine01": (4.0, 4.0, 6.0),
+    "upperarm01": (20.0, 8.0, 10.0),
+    "lowerarm01": (20.0, 5.0, 20.0),
+}
+"""How far each driven bone turns from standing in a walk, in degrees, about anny's local-ref axes
+(at rest x across the body: flexion; y front to back: sideways, ab- and adduction; z up: a turn
+about the vertical, the forearm's twist): the pose prior's standard deviations. Wide about the
+axes a walk swings the hips, knees, ankles, shoulders and elbows through (the data decide those);
+a few degrees where the pelvis and trunk turn and where a knee or elbow, a hinge, would bend
+sideways (normal adult gait: Perry and Burnfield, "Gait Analysis", 2010). From one side a limb's
+turn towards or away from the camera is barely seen, and without the prior it wanders."""
 RAY_DEPTH_WEIGHT = 0.1
 """How much a model vertex's offset along a point's camera ray counts, against its offset across
 the ray, in choosing the point's vertex: stereo noise moves points along their rays by several
 centimetres at 4 m, and a plain nearest vertex then lies on a limb's side for a point behind its
 front, which pulls the fitted body thin."""
+
+
+def walking_precision() -> np.ndarray:
+    """(12, 3) the pose prior's precision (rad^-2) of each DRIVEN_BONES rotation-vector entry, from WALKING_SD_DEG."""
+    return np.array([[math.radians(sd) ** -2 for sd in WALKING_SD_DEG[bone.split(".")[0]]] for bone in DRIVEN_BONES])
 
 
 class BodyFitParams(Params):
@@ -86,7 +109,9 @@ class BodyFitParams(Params):
     point_weight: float = Field(1.0, ge=0.0, description="Weight of the depth points' distance to the model")
     silhouette_weight: float = Field(0.3, ge=0.0, description="Weight of the model's distance outside the actor's silhouette")
     keypoint_weight: float = Field(0.5, ge=0.0, description="Weight of the 2D keypoints' reprojection error (in metres at their depth)")
-    pose_prior_weight: float = Field(2e-5, ge=0.0, description="Weight of the joint rotations' squared distance (rad^2) to a standing pose")
+    pose_prior_weight: float = Field(
+        2e-5, ge=0.0, description="Weight of the joint rotations' squared distance to a standing pose, per WALKING_SD_DEG"
+    )
     shape_prior_weight: float = Field(1e-5, ge=0.0, description="Weight of the phenotypes' squared distance to the average (0.5)")
     floor_weight: float = Field(1.0, ge=0.0, description="Weight of the model's depth below the ground (z = 0, docs/conventions.md)")
     smoothness_weight: float = Field(1e-4, ge=0.0, description="Weight of the poses' squared second differences between fitted frames")
@@ -269,6 +294,7 @@ class _Problem:
         self.dtype = getattr(torch, DTYPE_NAME)
         self.actor_from_anny = torch.tensor(ACTOR_FROM_ANNY_ROTATION, dtype=self.dtype)
         self.prior = torch.tensor(standing_pose().rotvecs, dtype=self.dtype)
+        self.prior_precision = torch.tensor(walking_precision(), dtype=self.dtype)
         self._nearest: dict[int, tuple[Tensor, int]] = {}
         self.robust_factor = 1.0
         """Multiplies ``robust_scale_m``: each stage starts at ROBUST_START times it and narrows to it,
@@ -346,7 +372,7 @@ class _Problem:
         weights = batch.keypoint_weights
         out["keypoints"] = p.keypoint_weight * (self._robust((error_m**2).sum(-1)) * weights).sum() / weights.sum().clamp_min(1.0)
         out["floor"] = p.floor_weight * (torch.relu(-world[..., 2]) ** 2).mean()
-        out["pose_prior"] = p.pose_prior_weight * ((rotvecs - self.prior) ** 2).sum(-1).mean()
+        out["pose_prior"] = p.pose_prior_weight * ((rotvecs - self.prior) ** 2 * self.prior_precision).sum((-1, -2)).mean()
         if len(yaw) >= 3 and p.smoothness_weight > 0:
             times = batch.times_s
             step = (times[1:] - times[:-1]).clamp_min(1e-3)
