@@ -12,6 +12,7 @@ scale ``robust_scale_m``) residuals, all in metres:
 - floor: every model vertex by its depth below the ground (z = 0, where the ground alignment puts it);
 - priors: the driven-bone rotations against a standing pose, each axis over how far a walk turns
   it (``WALKING_SD_DEG``: wide where the limbs swing, a few degrees for a hinge's sideways turn),
+  and each foot's sole against level (``FOOT_LEVEL_SD_DEG``),
   the phenotypes against the average (0.5), and the poses' second differences over time
   (temporal smoothness).
 
@@ -81,6 +82,11 @@ axes a walk swings the hips, knees, ankles, shoulders and elbows through (the da
 a few degrees where the pelvis and trunk turn and where a knee or elbow, a hinge, would bend
 sideways (normal adult gait: Perry and Burnfield, "Gait Analysis", 2010). From one side a limb's
 turn towards or away from the camera is barely seen, and without the prior it wanders."""
+FOOT_LEVEL_SD_DEG = 20.0
+"""How far a foot's sole turns from level (its pitch: the flexions of the pelvis, hip, knee and ankle
+added) in a walk, in degrees: flat through most of the stance, toes up at heel strike and heel up
+at push-off. From behind, the ankle's flexion is barely seen (COCO has no toe or heel keypoint);
+the sole's level is what a walk keeps."""
 RAY_DEPTH_WEIGHT = 0.1
 """How much a model vertex's offset along a point's camera ray counts, against its offset across
 the ray, in choosing the point's vertex: stereo noise moves points along their rays by several
@@ -110,7 +116,9 @@ class BodyFitParams(Params):
     silhouette_weight: float = Field(0.3, ge=0.0, description="Weight of the model's distance outside the actor's silhouette")
     keypoint_weight: float = Field(0.5, ge=0.0, description="Weight of the 2D keypoints' reprojection error (in metres at their depth)")
     pose_prior_weight: float = Field(
-        2e-5, ge=0.0, description="Weight of the joint rotations' squared distance to a standing pose, per WALKING_SD_DEG"
+        2e-5,
+        ge=0.0,
+        description="Weight of the joint rotations' squared distance to a standing pose, per WALKING_SD_DEG, and of the soles' pitch, per FOOT_LEVEL_SD_DEG",
     )
     shape_prior_weight: float = Field(1e-5, ge=0.0, description="Weight of the phenotypes' squared distance to the average (0.5)")
     floor_weight: float = Field(1.0, ge=0.0, description="Weight of the model's depth below the ground (z = 0, docs/conventions.md)")
@@ -295,6 +303,7 @@ class _Problem:
         self.actor_from_anny = torch.tensor(ACTOR_FROM_ANNY_ROTATION, dtype=self.dtype)
         self.prior = torch.tensor(standing_pose().rotvecs, dtype=self.dtype)
         self.prior_precision = torch.tensor(walking_precision(), dtype=self.dtype)
+        self.foot_chains = [[DRIVEN_BONES.index(b) for b in ("root", f"upperleg01.{s}", f"lowerleg01.{s}", f"foot.{s}")] for s in "LR"]
         self._nearest: dict[int, tuple[Tensor, int]] = {}
         self.robust_factor = 1.0
         """Multiplies ``robust_scale_m``: each stage starts at ROBUST_START times it and narrows to it,
@@ -372,7 +381,9 @@ class _Problem:
         weights = batch.keypoint_weights
         out["keypoints"] = p.keypoint_weight * (self._robust((error_m**2).sum(-1)) * weights).sum() / weights.sum().clamp_min(1.0)
         out["floor"] = p.floor_weight * (torch.relu(-world[..., 2]) ** 2).mean()
-        out["pose_prior"] = p.pose_prior_weight * ((rotvecs - self.prior) ** 2 * self.prior_precision).sum((-1, -2)).mean()
+        joints = ((rotvecs - self.prior) ** 2 * self.prior_precision).sum((-1, -2))
+        soles = sum(rotvecs[:, chain, 0].sum(-1) ** 2 for chain in self.foot_chains) / math.radians(FOOT_LEVEL_SD_DEG) ** 2
+        out["pose_prior"] = p.pose_prior_weight * (joints + soles).mean()
         if len(yaw) >= 3 and p.smoothness_weight > 0:
             times = batch.times_s
             step = (times[1:] - times[:-1]).clamp_min(1e-3)
