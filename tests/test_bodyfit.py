@@ -141,22 +141,28 @@ def test_further_pose_rounds_bring_the_poses_closer(body):
     assert rounds_mm < 0.8 * once_mm, (rounds_mm, once_mm)
 
 
-def test_the_walking_prior_keeps_knees_and_elbows_hinges_where_the_views_cannot(body):
-    """From a few points and no keypoints a knee's or elbow's sideways turn is barely seen; the
-    walking prior (WALKING_SD_DEG: a hinge turns a few degrees off its axis, the hips tens about
-    theirs) keeps those turns small, where without it they wander."""
+def test_the_walking_prior_keeps_hinges_hinges_and_soles_level_where_the_views_cannot(body):
+    """From a few points and no keypoints a knee's or elbow's sideways turn and a foot's pitch are
+    barely seen; the walking prior (WALKING_SD_DEG: a hinge turns a few degrees off its axis, the
+    hips tens about theirs; FOOT_LEVEL_SD_DEG: a sole stays near level) keeps them small, where
+    without it they wander."""
     from ppacap.bodyfit.fit import BodyFitParams, fit_body
     from ppacap.sim.gait import DRIVEN_BONES
 
     frames, _ = synthetic_frames(BodyShape(), count=4, keypoints=False, points=40)
     hinges = [DRIVEN_BONES.index(b) for b in ("lowerleg01.L", "lowerleg01.R", "lowerarm01.L", "lowerarm01.R")]
+    soles = [[DRIVEN_BONES.index(b) for b in ("root", f"upperleg01.{side}", f"lowerleg01.{side}", f"foot.{side}")] for side in "LR"]
 
-    def off_axis_deg(weight: float) -> float:
-        fit = fit_body(frames, BodyFitParams(**FAST, pose_prior_weight=weight))
-        return float(np.degrees(np.sqrt(np.mean([p.rotvecs[hinges, 1] ** 2 for p in fit.poses]))))
+    def rms_deg(weight: float) -> tuple[float, float]:
+        """The hinges' sideways turn and the soles' pitch (RMS over the poses, degrees)."""
+        poses = fit_body(frames, BodyFitParams(**FAST, pose_prior_weight=weight)).poses
+        sideways = np.mean([p.rotvecs[hinges, 1] ** 2 for p in poses])
+        pitch = np.mean([[p.rotvecs[chain, 0].sum() ** 2 for chain in soles] for p in poses])
+        return float(np.degrees(np.sqrt(sideways))), float(np.degrees(np.sqrt(pitch)))
 
-    with_prior, without = off_axis_deg(BodyFitParams().pose_prior_weight), off_axis_deg(0.0)
-    assert with_prior < 0.2 * without, (with_prior, without)
+    (sideways, pitch), (sideways_free, pitch_free) = rms_deg(BodyFitParams().pose_prior_weight), rms_deg(0.0)
+    assert sideways < 0.2 * sideways_free, (sideways, sideways_free)
+    assert pitch < 0.5 * pitch_free, (pitch, pitch_free)
 
 
 def test_fit_is_deterministic_and_interpolates_the_frames_between(body):
