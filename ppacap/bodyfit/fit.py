@@ -12,9 +12,8 @@ scale ``robust_scale_m``) residuals, all in metres:
 - floor: every model vertex by its depth below the ground (z = 0, where the ground alignment puts it);
 - priors: the driven-bone rotations against a standing pose, each axis over how far a walk turns
   it (``WALKING_SD_DEG``: wide where the limbs swing, a few degrees for a hinge's sideways turn),
-  and each foot's sole against level (``FOOT_LEVEL_SD_DEG``),
-  the phenotypes against the average (0.5), and the poses' second differences over time
-  (temporal smoothness).
+  each foot's sole against level (``FOOT_LEVEL_SD_DEG``), the phenotypes against the average
+  (0.5), and the poses' second differences over time (temporal smoothness).
 
 First the shape and the poses of a few frames spread over the flight are fitted together
 (``shape_iterations``); then, with the shape fixed, the poses of every fitted frame
