@@ -36,8 +36,18 @@ def _project(points: np.ndarray, world_from_camera: np.ndarray, k: np.ndarray) -
     return camera[:, :2] / camera[:, 2:] * [k[0, 0], k[1, 1]] + k[:2, 2]
 
 
-def synthetic_frames(shape: BodyShape, *, count: int = 4, seed: int = 0, keypoints: bool = True, points: int = 150):
-    """FitFrames of an anny body walking past cameras orbiting it: its own surface points, silhouette and keypoints."""
+def synthetic_frames(
+    shape: BodyShape,
+    *,
+    count: int = 4,
+    seed: int = 0,
+    keypoints: bool = True,
+    points: int = 150,
+    orbit_rad: float = 2 * math.pi,
+    depth_noise_m: float = 0.0,
+):
+    """FitFrames of an anny body walking past cameras spread over ``orbit_rad`` around it: its own
+    surface points (moved along their camera rays by ``depth_noise_m`` RMS), silhouette and keypoints."""
     from ppacap.bodyfit.observations import FitFrame, outside_distance
 
     rng = np.random.default_rng(seed)
@@ -53,23 +63,26 @@ def synthetic_frames(shape: BodyShape, *, count: int = 4, seed: int = 0, keypoin
         vertices, kps = body.pose(pose.rotvecs[None])
         vertices = vertices[0] @ world_from_actor[:3, :3].T + world_from_actor[:3, 3]
         kps = kps[0] @ world_from_actor[:3, :3].T + world_from_actor[:3, 3]
-        angle = 2 * math.pi * i / count
+        angle = orbit_rad * i / count
         centre = world_from_actor[:3, 3] + [0.0, 0.0, 0.9]
         camera = _world_from_camera(centre + [4.0 * math.cos(angle), 4.0 * math.sin(angle), 0.8], centre)
         pixels = _project(vertices, camera, k)
-        mask = np.zeros((HEIGHT, WIDTH), dtype=np.uint8)
-        cv2.fillPoly(mask, list(np.round(pixels[body.triangles] * 8).astype(np.int32)), 1, shift=3)
+        fine = np.zeros((4 * HEIGHT, 4 * WIDTH), dtype=np.uint8)  # drawn at 4x and averaged: fillPoly alone fills every touched pixel
+        cv2.fillPoly(fine, list(np.round(pixels[body.triangles] * 32).astype(np.int32)), 255, shift=3)
+        mask = cv2.resize(fine, (WIDTH, HEIGHT), interpolation=cv2.INTER_AREA) >= 128
         normals = np.zeros_like(vertices)
         a, b, c = (vertices[body.triangles[:, j]] for j in range(3))
         for j in range(3):
             np.add.at(normals, body.triangles[:, j], np.cross(b - a, c - a))
         facing = np.flatnonzero(((camera[:3, 3] - vertices) * normals).sum(1) > 0)
         chosen = vertices[rng.choice(facing, min(points, len(facing)), replace=False)] if points else np.zeros((0, 3))
+        rays = chosen - camera[:3, 3]
+        chosen = chosen + rays / np.linalg.norm(rays, axis=1, keepdims=True) * rng.normal(0.0, depth_noise_m, (len(chosen), 1))
         frames.append(
             FitFrame(
                 stamp_ns=int(i * 1e9 / 15),
                 points_m=chosen,
-                outside_px=outside_distance(mask > 0, 1),
+                outside_px=outside_distance(mask, 1),
                 silhouette_scale=1,
                 intrinsics=k,
                 world_from_camera=camera,
@@ -163,6 +176,51 @@ def test_the_walking_prior_keeps_hinges_hinges_and_soles_level_where_the_views_c
     (sideways, pitch), (sideways_free, pitch_free) = rms_deg(BodyFitParams().pose_prior_weight), rms_deg(0.0)
     assert sideways < 0.2 * sideways_free, (sideways, sideways_free)
     assert pitch < 0.5 * pitch_free, (pitch, pitch_free)
+
+
+def test_silhouette_edge_points_lie_on_the_edge_and_face_out():
+    """A disc's edge points lie on its circle, with radial normals; none where the image's border cuts it."""
+    from ppacap.bodyfit.observations import EDGE_BORDER_PX, EDGE_POINTS, outside_distance, silhouette_edge
+
+    rows, cols = np.mgrid[:240, :320]
+    centre, radius = np.array([40.3, 100.7]), 60.0
+    disc = np.hypot(cols + 0.5 - centre[0], rows + 0.5 - centre[1]) < radius  # cut by the left border
+    at, normal = silhouette_edge(outside_distance(disc, 1), 1)
+    assert 0.8 * EDGE_POINTS <= len(at) <= EDGE_POINTS
+    offset = at - centre
+    distance = np.linalg.norm(offset, axis=1)
+    assert np.abs(distance - radius).max() < 0.6, np.abs(distance - radius).max()
+    assert np.all((normal * offset).sum(1) / distance > 0.9)  # radial
+    assert at[:, 0].min() >= EDGE_BORDER_PX
+
+
+def test_the_edge_term_fills_the_silhouette_the_points_leave_unfilled(body):
+    """Seen from one side with stereo-like depth noise, the points hardly tell a heavy body from a
+    thin one and the outside term never widens the body: the fit leaves part of the silhouette
+    uncovered. The edge term makes the fitted body fill it (and, one-sided against the mask's
+    pixel steps, a little beyond: docs/reconstruction.md)."""
+    from ppacap.bodyfit.fit import BodyFitParams, fit_body, posed_vertices
+
+    frames, _ = synthetic_frames(BodyShape(weight=0.85), count=4, orbit_rad=0.3, depth_noise_m=0.03)
+    triangles = body_model(BodyShape()).triangles
+
+    def fitted(edge_weight: float) -> tuple[float, float]:
+        """The fitted weight and the share of the silhouette's pixels the fitted body leaves uncovered."""
+        params = BodyFitParams(**{**FAST, "vertex_spacing_m": BodyFitParams().vertex_spacing_m}, edge_weight=edge_weight)
+        fit = fit_body(frames, params)
+        uncovered = []
+        for frame, vertices in zip(frames, posed_vertices(fit, [f.stamp_ns for f in frames]), strict=True):
+            pixels = _project(vertices, frame.world_from_camera, frame.intrinsics)
+            fine = np.zeros((4 * HEIGHT, 4 * WIDTH), dtype=np.uint8)
+            cv2.fillPoly(fine, list(np.round(pixels[triangles] * 32).astype(np.int32)), 255, shift=3)
+            model = cv2.resize(fine, (WIDTH, HEIGHT), interpolation=cv2.INTER_AREA) >= 128
+            silhouette = frame.outside_px < 0
+            uncovered.append((silhouette & ~model).sum() / silhouette.sum())
+        return fit.shape.weight, float(np.mean(uncovered))
+
+    (weight, uncovered), (weight_without, uncovered_without) = fitted(BodyFitParams().edge_weight), fitted(0.0)
+    assert uncovered < 0.6 * uncovered_without, (uncovered, uncovered_without)
+    assert weight > weight_without + 0.1, (weight, weight_without)
 
 
 def test_fit_is_deterministic_and_interpolates_the_frames_between(body):

@@ -7,6 +7,10 @@ scale ``robust_scale_m``) residuals, all in metres:
   vertex's normal (point to plane) and 20 % point to point;
 - silhouette: every model vertex projected into the image, by its distance outside the actor's
   mask (pixels times depth over focal length);
+- edge: points spread along the mask's edge (``observations.silhouette_edge``), each by how far
+  short of it, along the edge's normal, the model vertex projected nearest to it stops: the body
+  fills its silhouette. Without it nothing widens a body the points see from one side only, and
+  the stereo noise along the rays (4-5 cm at 3.5 m) let the fit choose a body too thin;
 - keypoints: the model's COCO keypoints projected, against the detector's (weighted by score,
   visible ones only), in metres at the keypoint's depth;
 - floor: every model vertex by its depth below the ground (z = 0, where the ground alignment puts it);
@@ -41,7 +45,7 @@ import numpy as np
 from pydantic import Field
 
 from ppacap.bodyfit.gait_phase import GaitSeries, pool_by_phase, tricube
-from ppacap.bodyfit.observations import FitFrame, ObservationSettings, read_fit_frames
+from ppacap.bodyfit.observations import EDGE_POINTS, FitFrame, ObservationSettings, read_fit_frames, silhouette_edge
 from ppacap.bodyfit.skeleton import PosableBody
 from ppacap.errors import PpacapError
 from ppacap.pipeline.stage import Params
@@ -113,6 +117,9 @@ class BodyFitParams(Params):
     learning_rate: float = Field(0.02, gt=0.0, le=1.0, description="Adam step (radians; metres at half of it); decays to a tenth")
     point_weight: float = Field(1.0, ge=0.0, description="Weight of the depth points' distance to the model")
     silhouette_weight: float = Field(0.3, ge=0.0, description="Weight of the model's distance outside the actor's silhouette")
+    edge_weight: float = Field(
+        1.0, ge=0.0, description="Weight of the model outline's distance short of the silhouette's edge (the model fills the silhouette)"
+    )
     keypoint_weight: float = Field(0.5, ge=0.0, description="Weight of the 2D keypoints' reprojection error (in metres at their depth)")
     pose_prior_weight: float = Field(
         2e-5,
@@ -247,6 +254,9 @@ class _Batch:
     focal: Tensor  # (F, 2)
     centre: Tensor  # (F, 2)
     image_size: Tensor  # (2,) width, height (full resolution)
+    edge_px: Tensor  # (F, K, 2) points on the silhouette's edge, full-resolution pixels
+    edge_normal: Tensor  # (F, K, 2) the edge's outward unit normal there
+    edge_valid: Tensor  # (F, K)
     keypoints: Tensor  # (F, 17, 2)
     keypoint_weights: Tensor  # (F, 17)
     times_s: Tensor  # (F,)
@@ -271,6 +281,12 @@ class _Batch:
             valid[i, : len(f.points_m)] = True
         h, w = frames[0].outside_px.shape
         scale = frames[0].silhouette_scale
+        edges = [silhouette_edge(f.outside_px, scale) for f in frames]
+        edge_px = np.zeros((len(frames), EDGE_POINTS, 2))
+        edge_normal = np.zeros((len(frames), EDGE_POINTS, 2))
+        edge_valid = np.zeros((len(frames), EDGE_POINTS), dtype=bool)
+        for i, (at, normal) in enumerate(edges):
+            edge_px[i, : len(at)], edge_normal[i, : len(at)], edge_valid[i, : len(at)] = at, normal, True
         return cls(
             points=tensor(points),
             point_valid=torch.from_numpy(valid),
@@ -280,6 +296,9 @@ class _Batch:
             focal=tensor([[f.intrinsics[0, 0], f.intrinsics[1, 1]] for f in frames]),
             centre=tensor([[f.intrinsics[0, 2], f.intrinsics[1, 2]] for f in frames]),
             image_size=tensor([w * scale, h * scale]),
+            edge_px=tensor(edge_px),
+            edge_normal=tensor(edge_normal),
+            edge_valid=torch.from_numpy(edge_valid),
             keypoints=tensor([f.keypoints_px for f in frames]),
             keypoint_weights=tensor([f.keypoint_weights for f in frames]),
             times_s=tensor([(f.stamp_ns - frames[0].stamp_ns) / 1e9 for f in frames]),
@@ -303,7 +322,7 @@ class _Problem:
         self.prior = torch.tensor(standing_pose().rotvecs, dtype=self.dtype)
         self.prior_precision = torch.tensor(walking_precision(), dtype=self.dtype)
         self.foot_chains = [[DRIVEN_BONES.index(b) for b in ("root", f"upperleg01.{s}", f"lowerleg01.{s}", f"foot.{s}")] for s in "LR"]
-        self._nearest: dict[int, tuple[Tensor, int]] = {}
+        self._nearest: dict[tuple[int, str], tuple[Tensor, int]] = {}
         self.robust_factor = 1.0
         """Multiplies ``robust_scale_m``: each stage starts at ROBUST_START times it and narrows to it,
         so that residuals of the starting pose and shape (a swinging leg 30 cm off) still pull."""
@@ -311,17 +330,24 @@ class _Problem:
     def forget_correspondences(self) -> None:
         self._nearest.clear()
 
-    def _nearest_vertices(self, batch: _Batch, world, world_normals: Callable[[], Tensor]):
-        """Per observed point, its nearest camera-facing model vertex (F, N), offsets along the point's
-        camera ray counting ``RAY_DEPTH_WEIGHT`` as much as across it; refreshed every
-        ``CORRESPONDENCE_EVERY`` evaluations of the same batch, as ICP does."""
-        torch = self.torch
-        key = id(batch)
+    def _refreshed(self, key: tuple[int, str], search: Callable[[], Tensor]) -> Tensor:
+        """A correspondence search's last result, searched again every ``CORRESPONDENCE_EVERY``
+        evaluations of the same batch, as ICP does."""
         found = self._nearest.get(key)
         if found is not None and found[1] < CORRESPONDENCE_EVERY:
             self._nearest[key] = (found[0], found[1] + 1)
             return found[0]
-        with torch.no_grad():
+        with self.torch.no_grad():
+            result = search()
+        self._nearest[key] = (result, 1)
+        return result
+
+    def _nearest_vertices(self, batch: _Batch, world, world_normals: Callable[[], Tensor]):
+        """Per observed point, its nearest camera-facing model vertex (F, N), offsets along the point's
+        camera ray counting ``RAY_DEPTH_WEIGHT`` as much as across it."""
+        torch = self.torch
+
+        def search() -> Tensor:
             facing = ((batch.camera_position[:, None] - world) * world_normals()).sum(-1) > 0
             points, vertices = batch.points, world
             rays = points - batch.camera_position[:, None]
@@ -333,9 +359,18 @@ class _Problem:
                 along = (points[part] * rays[part]).sum(-1)[..., None] - rays[part] @ vertices[part].transpose(1, 2)
                 cost = squared - (1.0 - RAY_DEPTH_WEIGHT) * along**2
                 chunks.append(cost.masked_fill(~facing[part, None, :], float("inf")).argmin(-1))
-            nearest = torch.cat(chunks)
-        self._nearest[key] = (nearest, 1)
-        return nearest
+            return torch.cat(chunks)
+
+        return self._refreshed((id(batch), "points"), search)
+
+    def _edge_vertices(self, batch: _Batch, pixels):
+        """Per silhouette edge point, the model vertex (F, K) that projects nearest to it (pixels (F, M, 2))."""
+        torch = self.torch
+
+        def search() -> Tensor:
+            return torch.cat([torch.cdist(batch.edge_px[i : i + 16], pixels[i : i + 16]).argmin(-1) for i in range(0, len(pixels), 16)])
+
+        return self._refreshed((id(batch), "edge"), search)
 
     def _robust(self, squared):
         s2 = (self.robust_factor * self.params.robust_scale_m) ** 2
@@ -374,6 +409,12 @@ class _Problem:
         outside_px = torch.nn.functional.grid_sample(batch.outside, grid, mode="bilinear", padding_mode="border", align_corners=False)
         outside_m = torch.relu(outside_px[:, 0, :, 0]) * depth / batch.focal[:, :1]
         out["silhouette"] = p.silhouette_weight * self._robust(outside_m**2).mean()
+        if p.edge_weight > 0:  # the silhouette's edge: how far short of it the model's outline stops, along its normal
+            edge_vertex = self._edge_vertices(batch, pixels.detach())
+            reach_px = ((torch.gather(pixels, 1, edge_vertex[..., None].expand(-1, -1, 2)) - batch.edge_px) * batch.edge_normal).sum(-1)
+            short_m = torch.relu(-reach_px) * torch.gather(depth, 1, edge_vertex) / batch.focal[:, :1]
+            edge_valid = batch.edge_valid.to(short_m.dtype)
+            out["edge"] = p.edge_weight * (self._robust(short_m**2) * edge_valid).sum() / edge_valid.sum().clamp_min(1.0)
         # Keypoints, in metres at their depth.
         pixels, depth = self._project(batch, world_keypoints)
         error_m = (pixels - batch.keypoints) * (depth / batch.focal[:, :1])[..., None]

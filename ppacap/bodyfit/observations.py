@@ -153,6 +153,44 @@ def outside_distance(mask: np.ndarray, scale: int) -> np.ndarray:
     return (np.where(small, 0.5 - inside, outside - 0.5) * scale).astype(np.float32)
 
 
+EDGE_POINTS = 128
+"""Points on the silhouette's edge per frame that the fit's outline reaches for."""
+EDGE_BORDER_PX = 4.0
+"""Edge points this near the image's border are left out: there the frame, not the actor, cuts the mask."""
+
+
+def silhouette_edge(outside_px: np.ndarray, scale: int, *, most: int = EDGE_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """Points (K, 2) on the silhouette's edge (column, row; full-resolution pixels) and the edge's
+    outward unit normals (K, 2) there, from ``outside_distance``'s image: at most ``most``, spread
+    evenly along the edge, each moved from its inside pixel's centre onto the edge (distance 0)."""
+    import cv2
+
+    contours, _ = cv2.findContours((outside_px < 0).astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    cols, rows = np.concatenate([c.reshape(-1, 2) for c in contours]).T
+    h, w = outside_px.shape
+    margin = EDGE_BORDER_PX / scale
+    away = (cols >= margin) & (cols < w - margin) & (rows >= margin) & (rows < h - margin)
+    cols, rows = cols[away], rows[away]
+    grad_col = cv2.Sobel(outside_px, cv2.CV_32F, 1, 0, ksize=5)  # the wide stencil smooths the pixel steps
+    grad_row = cv2.Sobel(outside_px, cv2.CV_32F, 0, 1, ksize=5)
+    normal = np.stack([grad_col[rows, cols], grad_row[rows, cols]], 1).astype(np.float64)
+    length = np.linalg.norm(normal, axis=1)
+    normal = normal / np.maximum(length, 1e-9)[:, None]
+    at = np.stack([cols + 0.5, rows + 0.5], 1) * scale
+    for _ in range(3):  # onto the zero of the image sampled bilinearly, the edge the outside term sees
+        small = (at / scale - 0.5).astype(np.float32)
+        distance = cv2.remap(outside_px, small[:, 0], small[:, 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        at = at - distance.reshape(-1, 1) * normal
+    keep = (length > 0) & np.all((at >= EDGE_BORDER_PX) & (at <= np.array([w, h]) * scale - EDGE_BORDER_PX), axis=1)
+    at, normal = at[keep], normal[keep]
+    if len(at) > most:
+        chosen = np.unique(np.linspace(0, len(at) - 1, most).round().astype(int))
+        at, normal = at[chosen], normal[chosen]
+    return at, normal
+
+
 def read_fit_frames(
     flight: str | os.PathLike[str], settings: ObservationSettings, *, on_progress: ProgressCallback | None = None
 ) -> tuple[list[FitFrame], Observer]:
