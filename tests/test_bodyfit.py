@@ -197,8 +197,8 @@ def test_silhouette_edge_points_lie_on_the_edge_and_face_out():
 def test_the_edge_term_fills_the_silhouette_the_points_leave_unfilled(body):
     """Seen from one side with stereo-like depth noise, the points hardly tell a heavy body from a
     thin one and the outside term never widens the body: the fit leaves part of the silhouette
-    uncovered. The edge term makes the fitted body fill it (and, one-sided against the mask's
-    pixel steps, a little beyond: docs/reconstruction.md)."""
+    uncovered. The edge term makes the fitted body fill it (and a little beyond: its vertices
+    nearest the edge lie inside the model's outline; docs/reconstruction.md)."""
     from ppacap.bodyfit.fit import BodyFitParams, fit_body, posed_vertices
 
     frames, _ = synthetic_frames(BodyShape(weight=0.85), count=4, orbit_rad=0.3, depth_noise_m=0.03)

@@ -8,9 +8,10 @@ scale ``robust_scale_m``) residuals, all in metres:
 - silhouette: every model vertex projected into the image, by its distance outside the actor's
   mask (pixels times depth over focal length);
 - edge: points spread along the mask's edge (``observations.silhouette_edge``), each by how far
-  short of it, along the edge's normal, the model vertex projected nearest to it stops: the body
-  fills its silhouette. Without it nothing widens a body the points see from one side only, and
-  the stereo noise along the rays (4-5 cm at 3.5 m) let the fit choose a body too thin;
+  from it, along the edge's normal and on either side, the model vertex projected nearest to it
+  lies: the body fills its silhouette. Without it nothing widens a body the points see from one
+  side only, and the stereo noise along the rays (4-5 cm at 3.5 m) let the fit choose a body too
+  thin; two-sided, the edge's pixel steps average out instead of widening the body;
 - keypoints: the model's COCO keypoints projected, against the detector's (weighted by score,
   visible ones only), in metres at the keypoint's depth;
 - floor: every model vertex by its depth below the ground (z = 0, where the ground alignment puts it);
@@ -118,7 +119,9 @@ class BodyFitParams(Params):
     point_weight: float = Field(1.0, ge=0.0, description="Weight of the depth points' distance to the model")
     silhouette_weight: float = Field(0.3, ge=0.0, description="Weight of the model's distance outside the actor's silhouette")
     edge_weight: float = Field(
-        1.0, ge=0.0, description="Weight of the model outline's distance short of the silhouette's edge (the model fills the silhouette)"
+        1.0,
+        ge=0.0,
+        description="Weight of the model outline's distance from the silhouette's edge, either side (the model fills the silhouette)",
     )
     keypoint_weight: float = Field(0.5, ge=0.0, description="Weight of the 2D keypoints' reprojection error (in metres at their depth)")
     pose_prior_weight: float = Field(
@@ -409,12 +412,12 @@ class _Problem:
         outside_px = torch.nn.functional.grid_sample(batch.outside, grid, mode="bilinear", padding_mode="border", align_corners=False)
         outside_m = torch.relu(outside_px[:, 0, :, 0]) * depth / batch.focal[:, :1]
         out["silhouette"] = p.silhouette_weight * self._robust(outside_m**2).mean()
-        if p.edge_weight > 0:  # the silhouette's edge: how far short of it the model's outline stops, along its normal
+        if p.edge_weight > 0:  # the silhouette's edge: how far from it, along its normal, the model's outline lies
             edge_vertex = self._edge_vertices(batch, pixels.detach())
-            reach_px = ((torch.gather(pixels, 1, edge_vertex[..., None].expand(-1, -1, 2)) - batch.edge_px) * batch.edge_normal).sum(-1)
-            short_m = torch.relu(-reach_px) * torch.gather(depth, 1, edge_vertex) / batch.focal[:, :1]
-            edge_valid = batch.edge_valid.to(short_m.dtype)
-            out["edge"] = p.edge_weight * (self._robust(short_m**2) * edge_valid).sum() / edge_valid.sum().clamp_min(1.0)
+            across_px = ((torch.gather(pixels, 1, edge_vertex[..., None].expand(-1, -1, 2)) - batch.edge_px) * batch.edge_normal).sum(-1)
+            across_m = across_px * torch.gather(depth, 1, edge_vertex) / batch.focal[:, :1]
+            edge_valid = batch.edge_valid.to(across_m.dtype)
+            out["edge"] = p.edge_weight * (self._robust(across_m**2) * edge_valid).sum() / edge_valid.sum().clamp_min(1.0)
         # Keypoints, in metres at their depth.
         pixels, depth = self._project(batch, world_keypoints)
         error_m = (pixels - batch.keypoints) * (depth / batch.focal[:, :1])[..., None]
