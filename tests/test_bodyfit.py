@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from ppacap.errors import PpacapError
+from ppacap.perception.detect import KeypointNoise, truth_keypoints
 from ppacap.sim.body import PHENOTYPES, BodyShape, body_model
 from ppacap.sim.gait import gait_pose
 
@@ -44,10 +45,13 @@ def synthetic_frames(
     keypoints: bool = True,
     points: int = 150,
     orbit_rad: float = 2 * math.pi,
+    start_rad: float = 0.0,
     depth_noise_m: float = 0.0,
 ):
-    """FitFrames of an anny body walking past cameras spread over ``orbit_rad`` around it: its own
-    surface points (moved along their camera rays by ``depth_noise_m`` RMS), silhouette and keypoints."""
+    """FitFrames of an anny body walking past cameras spread over ``orbit_rad`` around it from
+    ``start_rad`` (world frame; the body turns 0.3 rad a frame from facing +x): its own surface
+    points in the camera's sight (moved along their rays by ``depth_noise_m`` RMS), silhouette, and
+    the keypoints the truth detector would call visible (exact)."""
     from ppacap.bodyfit.observations import FitFrame, outside_distance
 
     rng = np.random.default_rng(seed)
@@ -63,7 +67,7 @@ def synthetic_frames(
         vertices, kps = body.pose(pose.rotvecs[None])
         vertices = vertices[0] @ world_from_actor[:3, :3].T + world_from_actor[:3, 3]
         kps = kps[0] @ world_from_actor[:3, :3].T + world_from_actor[:3, 3]
-        angle = orbit_rad * i / count
+        angle = start_rad + orbit_rad * i / count
         centre = world_from_actor[:3, 3] + [0.0, 0.0, 0.9]
         camera = _world_from_camera(centre + [4.0 * math.cos(angle), 4.0 * math.sin(angle), 0.8], centre)
         pixels = _project(vertices, camera, k)
@@ -74,10 +78,12 @@ def synthetic_frames(
         a, b, c = (vertices[body.triangles[:, j]] for j in range(3))
         for j in range(3):
             np.add.at(normals, body.triangles[:, j], np.cross(b - a, c - a))
-        facing = np.flatnonzero(((camera[:3, 3] - vertices) * normals).sum(1) > 0)
+        facing = np.flatnonzero((((camera[:3, 3] - vertices) * normals).sum(1) > 0) & _in_sight(vertices, body.triangles, camera[:3, 3]))
         chosen = vertices[rng.choice(facing, min(points, len(facing)), replace=False)] if points else np.zeros((0, 3))
         rays = chosen - camera[:3, 3]
         chosen = chosen + rays / np.linalg.norm(rays, axis=1, keepdims=True) * rng.normal(0.0, depth_noise_m, (len(chosen), 1))
+        exact = KeypointNoise(sigma_px=0.0, dropout=0.0)
+        seen = truth_keypoints(kps, vertices, body.triangles, k, camera, (WIDTH, HEIGHT), noise=exact, rng=np.random.default_rng(0))
         frames.append(
             FitFrame(
                 stamp_ns=int(i * 1e9 / 15),
@@ -87,13 +93,26 @@ def synthetic_frames(
                 intrinsics=k,
                 world_from_camera=camera,
                 keypoints_px=_project(kps, camera, k),
-                keypoint_weights=np.ones(17) if keypoints else np.zeros(17),
+                keypoint_weights=np.array([p.score for p in seen]) if keypoints else np.zeros(17),
                 track_xy_m=world_from_actor[:2, 3] + rng.normal(0.0, 0.05, 2),
                 track_yaw_rad=yaw + rng.normal(0.0, 0.1),
             )
         )
         truth.append(vertices)
     return frames, truth
+
+
+def _in_sight(vertices: np.ndarray, triangles: np.ndarray, eye: np.ndarray) -> np.ndarray:
+    """(V,) bool: whether the mesh leaves each of its vertices in sight of ``eye`` (within 1 cm)."""
+    from ppacap.geometry.o3d import open3d
+
+    o3d = open3d()
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32)))
+    offsets = vertices - eye
+    distance = np.linalg.norm(offsets, axis=1)
+    rays = np.hstack([np.broadcast_to(eye, offsets.shape), offsets / distance[:, None]]).astype(np.float32)
+    return scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy() >= distance - 0.01
 
 
 def _vertex_error_mm(fit, frames, truth) -> float:
@@ -178,6 +197,42 @@ def test_the_walking_prior_keeps_hinges_hinges_and_soles_level_where_the_views_c
     assert pitch < 0.5 * pitch_free, (pitch, pitch_free)
 
 
+def test_the_occlusion_test_keeps_the_surface_in_front():
+    """Of two overlapping sheets of vertices 0.3 m apart in depth, the back one is hidden where the
+    front one covers it and kept beside it; a tilted sheet (a surface seen at a slant) stays whole;
+    vertices off the image do not break it."""
+    import torch
+
+    from ppacap.bodyfit.fit import unoccluded
+
+    rng = np.random.default_rng(3)
+    focal, spacing_m = 500.0, 0.03
+    front = rng.uniform(-0.3, 0.3, (800, 2))
+    back = rng.uniform(-0.3, 0.9, (1600, 2))
+    slant = rng.uniform(-0.3, 0.3, (800, 2))
+    camera = np.concatenate(
+        [
+            np.column_stack([front, np.full(800, 4.0)]),
+            np.column_stack([back, np.full(1600, 4.3)]),
+            np.column_stack([slant + [0.0, 1.5], 5.0 + 0.5 * slant[:, 0]]),  # turned 27 degrees from the camera
+            [[40.0, 0.0, 4.0], [0.0, -30.0, 4.0]],  # off the image
+        ]
+    )
+    pixels = camera[:, :2] / camera[:, 2:] * focal + [320.0, 240.0]
+    kept = unoccluded(
+        torch.tensor(pixels[None]),
+        torch.tensor(camera[None, :, 2]),
+        torch.tensor([focal]),
+        torch.tensor([640.0, 480.0]),
+        spacing_m=spacing_m,
+    )[0].numpy()
+    covered = np.all(np.abs(back) < 0.22 * 4.3 / 4.0, axis=1)  # behind the front sheet, a cell or more inside its rim
+    beside = np.any(back > 0.34 * 4.3 / 4.0, axis=1)
+    assert kept[:800].all() and kept[2400:3200].all()
+    assert not kept[800:2400][covered].any()
+    assert kept[800:2400][beside].mean() > 0.95
+
+
 def test_silhouette_edge_points_lie_on_the_edge_and_face_out():
     """A disc's edge points lie on its circle, with radial normals; none where the image's border cuts it."""
     from ppacap.bodyfit.observations import EDGE_BORDER_PX, EDGE_POINTS, outside_distance, silhouette_edge
@@ -221,6 +276,28 @@ def test_the_edge_term_fills_the_silhouette_the_points_leave_unfilled(body):
     (weight, uncovered), (weight_without, uncovered_without) = fitted(BodyFitParams().edge_weight), fitted(0.0)
     assert uncovered < 0.6 * uncovered_without, (uncovered, uncovered_without)
     assert weight > weight_without + 0.1, (weight, weight_without)
+
+
+def test_a_limb_the_body_hides_is_not_pulled_onto_the_body_in_front(body, monkeypatch):
+    """Seen from its left side, the right hand is hidden behind the body: without the occlusion test
+    the depth points and the silhouette's edge of the body in front take the hand's vertices and pull
+    it out of place; with it, the hand stays nearer where it is."""
+    import ppacap.bodyfit.fit as fit_module
+
+    frames, truth = synthetic_frames(BodyShape(), count=4, orbit_rad=1.2, start_rad=math.pi / 2, depth_noise_m=0.01)
+    hand = np.array([label.endswith(".R") and label.startswith(("wrist", "metacarpal", "finger")) for label in body.dominant_bones])
+
+    def hand_error_mm() -> float:
+        fit = fit_module.fit_body(
+            frames, fit_module.BodyFitParams(**{**FAST, "vertex_spacing_m": fit_module.BodyFitParams().vertex_spacing_m})
+        )
+        fitted = fit_module.posed_vertices(fit, [f.stamp_ns for f in frames])
+        return float(np.mean([np.linalg.norm(a[hand] - b[hand], axis=1).mean() for a, b in zip(fitted, truth, strict=True)]) * 1000)
+
+    with_test = hand_error_mm()
+    monkeypatch.setattr(fit_module, "OCCLUSION_TOLERANCE_SPACINGS", math.inf)
+    without = hand_error_mm()
+    assert with_test < 0.8 * without, (with_test, without)
 
 
 def test_fit_is_deterministic_and_interpolates_the_frames_between(body):

@@ -4,7 +4,10 @@ The fit minimises, over every k-th usable frame at once, a sum of squared, robus
 scale ``robust_scale_m``) residuals, all in metres:
 
 - points: each observed actor point to the nearest camera-facing model vertex, 80 % along that
-  vertex's normal (point to plane) and 20 % point to point;
+  vertex's normal (point to plane) and 20 % point to point; only vertices the model itself leaves
+  in sight take points or edge points (``unoccluded``): a limb hidden behind the body would
+  otherwise be pulled onto the body's front and outline, which hold the hidden hand 5 cm out of
+  place when the camera sees the actor's other side;
 - silhouette: every model vertex projected into the image, by its distance outside the actor's
   mask (pixels times depth over focal length);
 - edge: points spread along the mask's edge (``observations.silhouette_edge``), each by how far
@@ -91,6 +94,14 @@ FOOT_LEVEL_SD_DEG = 20.0
 added) in a walk, in degrees: flat through most of the stance, toes up at heel strike and heel up
 at push-off. From behind, the ankle's flexion is barely seen (COCO has no toe or heel keypoint);
 the sole's level is what a walk keeps."""
+OCCLUSION_CELL_SPACINGS = 2.0
+"""The occlusion test's image cells, in model vertex spacings at the frame's median depth: small
+enough that a limb in front fills the cells it covers, large enough that each holds a few vertices."""
+OCCLUSION_TOLERANCE_SPACINGS = 5 / 3
+"""A vertex counts as unoccluded within this many vertex spacings (5 cm at the default 3 cm) behind
+the nearest vertex in its cell: a limb behind the body lies 15-30 cm back, while a surface at a
+slant spans some depth within a cell (on the flights 3 cm hid too much of the limbs' rims, 8 cm
+too little of what lay behind; docs/reconstruction.md)."""
 RAY_DEPTH_WEIGHT = 0.1
 """How much a model vertex's offset along a point's camera ray counts, against its offset across
 the ray, in choosing the point's vertex: stereo noise moves points along their rays by several
@@ -345,13 +356,13 @@ class _Problem:
         self._nearest[key] = (result, 1)
         return result
 
-    def _nearest_vertices(self, batch: _Batch, world, world_normals: Callable[[], Tensor]):
-        """Per observed point, its nearest camera-facing model vertex (F, N), offsets along the point's
-        camera ray counting ``RAY_DEPTH_WEIGHT`` as much as across it."""
+    def _nearest_vertices(self, batch: _Batch, world, world_normals: Callable[[], Tensor], visible: Callable[[], Tensor]):
+        """Per observed point, its nearest camera-facing, unoccluded model vertex (F, N), offsets along
+        the point's camera ray counting ``RAY_DEPTH_WEIGHT`` as much as across it."""
         torch = self.torch
 
         def search() -> Tensor:
-            facing = ((batch.camera_position[:, None] - world) * world_normals()).sum(-1) > 0
+            facing = (((batch.camera_position[:, None] - world) * world_normals()).sum(-1) > 0) & visible()
             points, vertices = batch.points, world
             rays = points - batch.camera_position[:, None]
             rays = rays / rays.norm(dim=-1, keepdim=True).clamp_min(1e-9)
@@ -366,12 +377,20 @@ class _Problem:
 
         return self._refreshed((id(batch), "points"), search)
 
-    def _edge_vertices(self, batch: _Batch, pixels):
-        """Per silhouette edge point, the model vertex (F, K) that projects nearest to it (pixels (F, M, 2))."""
+    def _edge_vertices(self, batch: _Batch, pixels, visible: Callable[[], Tensor]):
+        """Per silhouette edge point, the unoccluded model vertex (F, K) that projects nearest to it (pixels (F, M, 2))."""
         torch = self.torch
 
         def search() -> Tensor:
-            return torch.cat([torch.cdist(batch.edge_px[i : i + 16], pixels[i : i + 16]).argmin(-1) for i in range(0, len(pixels), 16)])
+            hidden = ~visible()
+            return torch.cat(
+                [
+                    torch.cdist(batch.edge_px[i : i + 16], pixels[i : i + 16])
+                    .masked_fill(hidden[i : i + 16, None, :], float("inf"))
+                    .argmin(-1)
+                    for i in range(0, len(pixels), 16)
+                ]
+            )
 
         return self._refreshed((id(batch), "edge"), search)
 
@@ -397,8 +416,12 @@ class _Problem:
         world = posed.vertices @ rotation.transpose(-1, -2) + translation[:, None]
         world_keypoints = posed.keypoints @ rotation.transpose(-1, -2) + translation[:, None]
         out = {}
-        # Points to the nearest camera-facing vertex (found without gradient).
-        nearest = self._nearest_vertices(batch, world, lambda: posed.normals() @ rotation.transpose(-1, -2))
+        pixels, depth = self._project(batch, world)
+        visible = functools.cache(
+            lambda: unoccluded(pixels.detach(), depth.detach(), batch.focal[:, 0], batch.image_size, spacing_m=p.vertex_spacing_m)
+        )
+        # Points to the nearest camera-facing, unoccluded vertex (found without gradient).
+        nearest = self._nearest_vertices(batch, world, lambda: posed.normals() @ rotation.transpose(-1, -2), visible)
         closest = torch.gather(world, 1, nearest[..., None].expand(-1, -1, 3))
         closest_normals = posed.normals(nearest) @ rotation.transpose(-1, -2)
         residual = batch.points - closest
@@ -407,13 +430,12 @@ class _Problem:
         valid = batch.point_valid.to(squared.dtype)
         out["points"] = p.point_weight * (self._robust(squared) * valid).sum() / valid.sum().clamp_min(1.0)
         # Silhouette: how far outside the actor's pixels each vertex lands.
-        pixels, depth = self._project(batch, world)
         grid = (2 * pixels / batch.image_size - 1)[:, :, None, :]
         outside_px = torch.nn.functional.grid_sample(batch.outside, grid, mode="bilinear", padding_mode="border", align_corners=False)
         outside_m = torch.relu(outside_px[:, 0, :, 0]) * depth / batch.focal[:, :1]
         out["silhouette"] = p.silhouette_weight * self._robust(outside_m**2).mean()
         if p.edge_weight > 0:  # the silhouette's edge: how far from it, along its normal, the model's outline lies
-            edge_vertex = self._edge_vertices(batch, pixels.detach())
+            edge_vertex = self._edge_vertices(batch, pixels.detach(), visible)
             across_px = ((torch.gather(pixels, 1, edge_vertex[..., None].expand(-1, -1, 2)) - batch.edge_px) * batch.edge_normal).sum(-1)
             across_m = across_px * torch.gather(depth, 1, edge_vertex) / batch.focal[:, :1]
             edge_valid = batch.edge_valid.to(across_m.dtype)
@@ -436,6 +458,25 @@ class _Problem:
             second = (rate[1:] - rate[:-1]) * typical**2
             out["smoothness"] = p.smoothness_weight * (second**2).sum(-1).mean()
         return out
+
+
+def unoccluded(pixels, depth, focal_px, image_size, *, spacing_m: float):
+    """(F, M) bool: whether each projected model vertex (pixels (F, M, 2), depth (F, M) m) is in front:
+    within ``OCCLUSION_TOLERANCE_SPACINGS`` of the nearest vertex in its image cell (a z-buffer of cells
+    ``OCCLUSION_CELL_SPACINGS`` vertex spacings wide at the frame's median depth; focal (F,) px,
+    image_size (2,) px; vertices off the image share its border cells). A hidden limb must not take
+    the points or the silhouette's edge of the body in front of it."""
+    import torch
+
+    frames = depth.shape[0]
+    cell_px = (OCCLUSION_CELL_SPACINGS * spacing_m * focal_px / depth.median(dim=1).values).clamp_min(1.0)
+    grid = torch.ceil(image_size[None] / cell_px[:, None]).long().amax(0)  # (2,) cells across and down
+    cells = torch.floor(pixels / cell_px[:, None, None]).long()
+    cells = torch.minimum(cells.clamp_min(0), grid - 1)
+    key = cells[..., 1] * grid[0] + cells[..., 0] + torch.arange(frames)[:, None] * int(grid[0] * grid[1])
+    nearest = torch.full((frames * int(grid[0] * grid[1]),), float("inf"), dtype=depth.dtype)
+    nearest = nearest.scatter_reduce(0, key.reshape(-1), depth.reshape(-1), "amin")
+    return depth <= nearest[key] + OCCLUSION_TOLERANCE_SPACINGS * spacing_m
 
 
 def _adam(torch, problem: _Problem, groups, iterations: int, learning_rate: float, closure, on_step) -> dict:
