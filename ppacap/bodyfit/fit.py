@@ -5,9 +5,9 @@ scale ``robust_scale_m``) residuals, all in metres:
 
 - points: each observed actor point to the nearest camera-facing model vertex, 80 % along that
   vertex's normal (point to plane) and 20 % point to point; only vertices the model itself leaves
-  in sight take points or edge points (``unoccluded``): a limb hidden behind the body would
-  otherwise be pulled onto the body's front and outline, which hold the hidden hand 5 cm out of
-  place when the camera sees the actor's other side;
+  in sight take points or edge points (``unoccluded``): otherwise a limb hidden behind the body
+  is pulled onto the body's front and outline (the hidden hand held 5 cm out of place on a
+  flight that saw the actor's other side);
 - silhouette: every model vertex projected into the image, by its distance outside the actor's
   mask (pixels times depth over focal length);
 - edge: points spread along the mask's edge (``observations.silhouette_edge``), each by how far
