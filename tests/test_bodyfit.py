@@ -233,6 +233,32 @@ def test_the_occlusion_test_keeps_the_surface_in_front():
     assert kept[800:2400][beside].mean() > 0.95
 
 
+def test_the_root_path_smoothing_follows_a_curved_walk_and_damps_each_frames_error():
+    """On a circle walked at the circle scenario's pace, a precise path stays on the circle (a local
+    line would cut it by 4.4 mm) and the heading on its tangent; where each frame errs by 6 cm (a
+    perturbed flight's order), the smoothing takes out more of it than a quadratic could (0.72 of
+    the error left); fewer than three values are left as they are."""
+    from ppacap.bodyfit.fit import smooth_path
+
+    radius_m, omega_rad_s = 4.0, 0.25
+    times_s = np.arange(0.0, 30.0, 0.2)
+    angle = omega_rad_s * times_s
+    xy = radius_m * np.column_stack([np.cos(angle), np.sin(angle)])
+    heading = angle + math.pi / 2
+    smooth_xy, smooth_heading = smooth_path(times_s, xy, heading, half_window_s=0.5)
+    assert np.abs(np.linalg.norm(smooth_xy, axis=1) - radius_m).max() < 1e-3
+    assert np.abs(smooth_heading - heading).max() < 1e-3
+
+    rng = np.random.default_rng(0)
+    noise_xy, noise_yaw = rng.normal(0.0, 0.06, xy.shape), rng.normal(0.0, 0.02, len(times_s))
+    noisy_xy, noisy_heading = smooth_path(times_s, xy + noise_xy, heading + noise_yaw, half_window_s=0.5)
+    assert np.std(noisy_xy - xy) < 0.62 * np.std(noise_xy)
+    assert np.std(noisy_heading - heading) < 0.62 * np.std(noise_yaw)
+
+    few_xy, few_heading = smooth_path(times_s[:2], xy[:2], heading[:2], half_window_s=0.5)
+    assert np.array_equal(few_xy, xy[:2]) and np.array_equal(few_heading, heading[:2])
+
+
 def test_silhouette_edge_points_lie_on_the_edge_and_face_out():
     """A disc's edge points lie on its circle, with radial normals; none where the image's border cuts it."""
     from ppacap.bodyfit.observations import EDGE_BORDER_PX, EDGE_POINTS, outside_distance, silhouette_edge

@@ -160,7 +160,7 @@ STAGE_KEYS = {
     "heading": "f0077ea487d03f8ee3043f8a7fe128e28dcb27fa42088c690a28dfa4734d5267",  # version 2: flags mean "inside the image" (issue 16)
     "track": "56b3a9c6ecf3abb15eec15fe155efcd3bc9002549e0f6a00597acc7cdaa792e7",  # accel_sigma_mps2 1.5: the gate let a turning actor go (issue 20)
     "plan": "b7e2d67bd5dfa76c11bdddeefa3f341efbe4fc0360c06fe51fad443200f97062",  # version 4: ppa-complete's elevation cap (issue 20)
-    "reconstruct": "1d5a44d5a4df31f9d04e0040a7d7f1264057dfc84d17e8e939567ec4bae074ba",  # version 10: the body fit's occlusion test (issue 14)
+    "reconstruct": "17965cd10cece277ada19345fe260e813d838763093454b9f15698c44ad7e438",  # version 11: the root path smoothed by a local line or quadratic (issue 14)
 }
 """Every stage's key with its default parameters: a refactoring that changes one (a renamed or
 moved field, a new default) would silently invalidate every user's cached results."""

@@ -638,21 +638,45 @@ def _fit_body(frames: list[FitFrame], params: BodyFitParams, seed: int, on_progr
 
 def smooth_path(times_s: np.ndarray, xy_m: np.ndarray, yaw_rad: np.ndarray, *, half_window_s: float) -> tuple[np.ndarray, np.ndarray]:
     """A ground path (N, 2) and its unwrapped heading (N,) at times (N,), each value replaced by a
-    local linear fit over the values within ``half_window_s`` (tricube weights): a walk is smooth,
-    each frame's own estimate carries that frame's camera pose error. Unchanged for 0 or < 3 values."""
+    local fit over the values within ``half_window_s`` (tricube weights): a walk is smooth, each
+    frame's own estimate carries that frame's camera pose error.
+
+    A local line cuts a curve's corners (on a circle of radius R walked at w rad/s by about
+    R w^2 h^2 / 14: 4 mm on the circle scenario at h = 0.5 s); a local quadratic follows the curve
+    but passes on more of each frame's error (0.72 of white noise's standard deviation at 5 Hz,
+    against the line's 0.54). Each coordinate takes the one of the two with the lower estimated
+    risk (Mallows' C_L, the noise estimated from the quadratic's residuals): the quadratic where the
+    path is precise, the line where the frames' errors dominate. Where too few neighbours carry
+    weight for a line, their mean; unchanged for 0 or < 3 values."""
     values = np.column_stack([xy_m, yaw_rad])
     if half_window_s <= 0 or len(times_s) < 3:
         return values[:, :2].copy(), values[:, 2].copy()
     dt = times_s[None, :] - times_s[:, None]  # (N, N): row i, each value's time after value i's
     w = tricube(dt, half_window_s)
-    s0, s1, s2 = w.sum(1), (w * dt).sum(1), (w * dt**2).sum(1)
-    t0, t1 = w @ values, (w * dt) @ values
-    determinant = s0 * s2 - s1**2
-    linear = determinant > 1e-12 * np.maximum(s0 * s2, 1e-300)  # else too few neighbours for a slope: their mean
-    fitted = np.where(
-        linear[:, None], (s2[:, None] * t0 - s1[:, None] * t1) / np.where(linear, determinant, 1.0)[:, None], t0 / s0[:, None]
-    )
+    mean, line, quadratic = (_local_polynomial_kernel(dt / half_window_s, w, degree=d) for d in (0, 1, 2))
+    line = np.where(np.isnan(line[:, :1]), mean, line)
+    quadratic = np.where(np.isnan(quadratic[:, :1]), line, quadratic)
+    by_line, by_quadratic = line @ values, quadratic @ values
+    residual_dof = len(values) - 2 * np.trace(quadratic) + (quadratic**2).sum()
+    noise_var = ((values - by_quadratic) ** 2).sum(0) / max(residual_dof, 1e-9)  # (3,)
+    risk_line = ((values - by_line) ** 2).sum(0) + 2 * noise_var * np.trace(line)
+    risk_quadratic = ((values - by_quadratic) ** 2).sum(0) + 2 * noise_var * np.trace(quadratic)
+    fitted = np.where(risk_quadratic < risk_line, by_quadratic, by_line)
     return fitted[:, :2], fitted[:, 2]
+
+
+def _local_polynomial_kernel(u: np.ndarray, w: np.ndarray, *, degree: int) -> np.ndarray:
+    """The equivalent kernel (N, N) of a weighted local polynomial fit: row i holds the weights by
+    which the fit at value i takes every value, for offsets ``u`` and weights ``w`` (N, N); rows too
+    ill-conditioned for this degree are NaN."""
+    powers = u[..., None] ** np.arange(degree + 1)  # (N, N, degree + 1)
+    gram = np.einsum("ij,ija,ijb->iab", w, powers, powers)
+    kernel = np.full(w.shape, np.nan)
+    solvable = np.linalg.cond(gram) < 1e8
+    if solvable.any():
+        first = np.linalg.solve(gram[solvable], np.eye(degree + 1)[0][None, :, None].repeat(solvable.sum(), 0))[..., 0]
+        kernel[solvable] = np.einsum("ia,ija,ij->ij", first, powers[solvable], w[solvable])
+    return kernel
 
 
 def _clamped(closure, phenotypes):

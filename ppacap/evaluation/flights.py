@@ -44,12 +44,12 @@ from ppacap.sim.path import Scenario
 
 STUDY_VERSION = 6
 """Part of every cell's cache key: bump it when what a cell computes changes, so old results are not reused."""
-BODY_VERSION = 8
+BODY_VERSION = 9
 """Part of the cache key of the cells that build the whole-body model (only theirs): bump it when the
 body fit or the fusion changes, so a study without the model keeps its cells. 2: three more pose rounds;
 3: poses pooled by gait phase;
 4: the pose prior over each joint's walking range; 5: and the soles' level; 6: the body fills its silhouette; 7: from either side of its edge;
-8: hidden model vertices take no points or edge."""
+8: hidden model vertices take no points or edge; 9: the root path smoothed by a local line or quadratic, by their estimated risk."""
 
 
 class FlightsPreset(str, Enum):

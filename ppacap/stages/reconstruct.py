@@ -230,7 +230,7 @@ def _processor(params: ReconstructStageParams) -> ReconstructProcessor:
 
 RECONSTRUCT = Stage(
     name="reconstruct",
-    version=10,  # 3: the depth filter leaves of correlated stereo noise what StereoDepthNoise.box_average_factor says; 4: the mixed-pixel filter; 5: the whole-body model; 6: the body fit's walking prior; 7: and its level soles; 8: the fitted body fills its silhouette (the edge term); 9: the edge term two-sided; 10: the occlusion test
+    version=11,  # 3: the depth filter leaves of correlated stereo noise what StereoDepthNoise.box_average_factor says; 4: the mixed-pixel filter; 5: the whole-body model; 6: the body fit's walking prior; 7: and its level soles; 8: the fitted body fills its silhouette (the edge term); 9: the edge term two-sided; 10: the occlusion test; 11: the root path smoothed by a local line or quadratic, by their estimated risk
     summary="Reconstruct the moving actor: fuse short windows of RGB-D frames with multi-scale colored ICP, and fit and fuse one whole-body model.",
     params_model=ReconstructStageParams,
     factory=Framewise(_processor),
